@@ -5,6 +5,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
+bash scripts/install_vulkan.sh
 VENV=${SKEPTIC_VENV:-.venv}
 
 if [ ! -x "$VENV/bin/python" ]; then

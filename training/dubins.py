@@ -19,11 +19,12 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from envs.dubins import DubinsConfig, render_batch, step_dynamics
+from envs.dubins import DubinsConfig, obstacle_margin, render_batch, step_dynamics
 from service.aci import conformal_quantile
 from service.bundle import Manifest
 from training import dubins_data
 from training.export import ValueAndGrad, write_bundle
+from training.margin import MarginFitConfig, fit_margin, graded_target
 from training.quality import (
     auroc,
     binary_scores,
@@ -57,6 +58,10 @@ class DubinsPreset:
     hj_grid: tuple[int, int, int] = (81, 81, 48)
     v_score_grid: tuple[int, int, int] = (41, 41, 8)
     max_quality_transitions: int = 4000
+    margin_scale: float | None = 0.5
+    """Graded margin l* = clip(d / scale, -1, 1) (training/margin.py); the obstacle's radius, about
+    the head-on doom distance (0.525 at turn radius 0.8). None keeps the co-trained hinge head."""
+    margin_fit: MarginFitConfig = field(default_factory=MarginFitConfig)
 
 
 PRESETS: dict[str, DubinsPreset] = {
@@ -75,6 +80,7 @@ PRESETS: dict[str, DubinsPreset] = {
         hj_grid=(21, 21, 12),
         v_score_grid=(9, 9, 4),
         max_quality_transitions=300,
+        margin_fit=MarginFitConfig(steps=40, batch=256),
     ),
 }
 
@@ -126,6 +132,49 @@ def stage_world_model(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, train:
     log(f"world model: {len(stream)} frames, {int(stream.failure.sum())} in the obstacle")
     return train_world_model(stream, p.rssm, replace(p.wm, seed=job.seed), job.work,
                              progress=job.progress)
+
+
+def stage_margin(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, model: RSSM,
+                 train: dict) -> dict[str, float] | None:
+    """Refit model.margin_head to the graded target on frozen posterior and prior features."""
+    if p.margin_scale is None:
+        return None
+    ckpt = job.work / "margin.pt"
+    if ckpt.is_file():
+        state = torch.load(ckpt, weights_only=False)
+        if state["scale"] == p.margin_scale:
+            model.margin_head.load_state_dict(state["head"])
+            return state["stats"]
+    feats, targets = [], []
+    with torch.no_grad():
+        for i, L in enumerate(data_lengths(train)):
+            st = train["states"][i, : L + 1]
+            obs = dubins_data.observation(st, env)
+            h, post, prior = filter_means(
+                model, to_tensor(obs["image"]), to_tensor(obs["heading"]),
+                to_tensor(train["actions"][i, :L].reshape(-1, 1)))
+            y = torch.from_numpy(graded_target(obstacle_margin(st, env), p.margin_scale))
+            feats += [torch.cat([h, post], -1), torch.cat([h[1:], prior[1:]], -1)]
+            targets += [y, y[1:]]
+    stale = job.work / "value.pt"
+    if stale.is_file():  # a value trained on another margin is not this margin's value
+        log(f"margin: new margin head, so the old safety value {stale} is discarded")
+        stale.unlink()
+    torch.manual_seed(job.seed)
+    stats = fit_margin(model.margin_head, torch.cat(feats), torch.cat(targets),
+                       replace(p.margin_fit, seed=job.seed), job.work / "margin.jsonl",
+                       progress=job.progress)
+    for prm in model.margin_head.parameters():
+        prm.requires_grad_(False)
+    stats["scale"] = p.margin_scale
+    log(f"margin: graded target clip(d / {p.margin_scale}, -1, 1): {stats}")
+    torch.save({"head": model.margin_head.state_dict(), "scale": p.margin_scale,
+                "stats": stats}, ckpt)
+    return stats
+
+
+def data_lengths(data: dict) -> list[int]:
+    return [int(L) for L in data["lengths"]]
 
 
 def step_fn(model: RSSM):
@@ -297,6 +346,11 @@ def stage_quality(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, model: RSS
     v_true = grid.value_at(states)
     result["value_vs_hj"] = binary_scores(v > 0.0, v_true > 0.0)
     result["value_vs_hj_at_delta"] = binary_scores(v > p.delta, v_true > 0.0)
+    if p.margin_scale is not None:  # V should be the HJ value in the margin's units
+        graded = np.clip(v_true / p.margin_scale, -1.0, 1.0)
+        result["value_vs_hj_graded_mae"] = float(np.abs(v - graded).mean())
+        near = np.abs(graded) < 0.5
+        result["value_vs_hj_graded_mae_near"] = float(np.abs(v - graded)[near].mean())
     log("quality: " + json.dumps({k: v for k, v in result.items() if k != "displacement"}))
     log("quality: displacement " + json.dumps(disp))
     return result
@@ -459,9 +513,11 @@ def run(job: DubinsJob) -> Manifest:
     data = stage_collect(job, p, env)
     model = stage_world_model(job, p, env, data["train"])
     model.eval()
+    margin_stats = stage_margin(job, p, env, model, data["train"])
     learner = stage_value(job, p, env, model, data["train"])
     calibration = stage_calibrate(job, p, env, model, data["calib"])
     quality = stage_quality(job, p, env, model, learner, data["test"])
+    quality["margin_fit"] = margin_stats
     (job.work / "quality.json").write_text(json.dumps(quality, indent=2))
     manifest = export_bundle(job, p, env, model, learner, calibration, quality,
                              dubins_data.summary(data["train"]))

@@ -1,0 +1,88 @@
+"""Refit the margin head l(feat) to a graded, distance-shaped target on frozen world-model features.
+
+Why: the hinge-trained margin (relu(0.75 - l) on safe steps, relu(0.75 + l) on failed ones) is
+flat wherever a step is clearly safe, so the safety value built on it is flat (about +1) except in
+a thin band at the boundary of the unsafe set. Two things break on a flat V: PGD, which follows
+dV/dfeat, finds nothing lower inside the ball, and delta means "a few pixels from the boundary"
+rather than a clearance. A privileged analogue of the hinge (training time only, like the
+world model's privileged head), l* = clip(d / scale, -1, 1) with d the signed distance to the
+failure set, keeps the hinge's sign (l* < 0 exactly on failed steps) and grades l, hence V, over
+the band where avoidance is decided; `scale` saturates it beyond. docs/results/dubins.md has the
+measurement that led here (a privileged HJ filter with a position ball of the calibrated size
+gains nothing at delta = 0 and most of the paper's effect at a graded delta).
+
+The head is fitted on detached posterior and prior features (the value backups evaluate l on
+imagined, prior features), so the refit leaves the latent and the calibrated error untouched.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from tqdm import tqdm
+
+
+@dataclass(frozen=True)
+class MarginFitConfig:
+    steps: int = 3000
+    batch: int = 1024
+    lr: float = 1e-3
+    seed: int = 0
+    log_every: int = 250
+
+
+def graded_target(signed_distance: np.ndarray, scale: float) -> np.ndarray:
+    """l* = clip(d / scale, -1, 1): negative exactly inside the failure set."""
+    if scale <= 0:
+        raise ValueError(f"margin scale must be positive, got {scale}")
+    return np.clip(np.asarray(signed_distance, dtype=np.float64) / scale, -1.0, 1.0).astype(
+        np.float32
+    )
+
+
+def fit_margin(
+    head: nn.Module,
+    feats: Tensor,
+    targets: Tensor,
+    cfg: MarginFitConfig,
+    log_path: Path | None = None,
+    progress: bool = True,
+) -> dict[str, float]:
+    """Least squares of head(feat) onto targets; returns the final fit statistics."""
+    if feats.shape[0] != targets.shape[0] or feats.shape[0] == 0:
+        raise ValueError(f"{feats.shape[0]} features for {targets.shape[0]} targets")
+    gen = torch.Generator().manual_seed(cfg.seed)
+    for p in head.parameters():
+        p.requires_grad_(True)
+    head.train()
+    opt = torch.optim.Adam(head.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.steps, 1))
+    log = log_path.open("a") if log_path is not None else None
+    t0 = time.time()
+    for step in tqdm(range(1, cfg.steps + 1), desc="margin", disable=not progress):
+        idx = torch.randint(0, feats.shape[0], (min(cfg.batch, feats.shape[0]),), generator=gen)
+        loss = ((head(feats[idx]).squeeze(-1) - targets[idx]) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if log is not None and (step % cfg.log_every == 0 or step == cfg.steps):
+            row = {"step": step, "mse": float(loss.detach()), "s": time.time() - t0}
+            log.write(json.dumps(row) + "\n")
+            log.flush()
+    head.eval()
+    with torch.no_grad():
+        pred = torch.cat([head(feats[k : k + 4096]).squeeze(-1)
+                          for k in range(0, feats.shape[0], 4096)])
+    if log is not None:
+        log.close()
+    err = (pred - targets).abs()
+    sign_ok = ((pred < 0) == (targets < 0)).float().mean()
+    return {"mae": float(err.mean()), "rmse": float(err.pow(2).mean().sqrt()),
+            "sign_accuracy": float(sign_ok), "samples": int(feats.shape[0])}
