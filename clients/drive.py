@@ -3,12 +3,14 @@ r"""`python -m clients.drive`: closed-loop episodes of a simulated robot through
 The simulator side (privileged state, nominal controller, outcome labels) stays here; the service
 only ever sees what a real robot would send: the observation, the nominal action and the step
 index. An env adapter supplies reset / step / nominal / observation, so the episode runner and the
-tallies are the same for every environment (dubins now, franka and toy later).
+tallies are the same for every environment (dubins here, franka in clients/franka.py).
 
     python -m clients.drive --env dubins --bundle runs/dubins-tiny/bundle --filter pessimistic \
         --episodes 20 --seed 0 --slip-factor 1.5 --json out.json --plot figs/
     python -m clients.drive --env dubins --zenoh tcp/127.0.0.1:7447 --rate 15 --filter pessimistic \
         --episodes 5 --slip-factor 1.5
+    python -m clients.drive --env franka --bundle exported_models/franka --filter pessimistic \
+        --episodes 30 --seed 0 --dt 0.2 --json out.json --plot figs/
 
 With `--rate HZ` every step has a deadline of 1 / HZ: an answer that misses it is discarded and
 the client's fallback is applied instead (`--fallback hold`: the last safe action; `zero`: turn
@@ -189,8 +191,15 @@ def make_adapter(env: str, **shift: Any) -> EnvAdapter:
     return ADAPTERS[env](**shift)
 
 
+def _franka(**kw: Any) -> EnvAdapter:
+    from clients.franka import FrankaAdapter  # ManiSkill only when a Franka episode is driven
+
+    return FrankaAdapter(**kw)
+
+
 ADAPTERS: dict[str, Callable[..., EnvAdapter]] = {
     "dubins": lambda **kw: DubinsAdapter(dubins_config(**kw)),
+    "franka": _franka,
 }
 
 
@@ -427,6 +436,13 @@ def run_filter(
     return result
 
 
+def close_adapter(adapter: EnvAdapter) -> None:
+    """Release a simulator that holds native resources (ManiSkill); plain envs need nothing."""
+    close = getattr(adapter, "close", None)
+    if callable(close):
+        close()
+
+
 def format_loop(results: Sequence[RunResult]) -> str:
     """One line per run: the transport, the rate, missed deadlines and round-trip latency."""
     lines = []
@@ -508,6 +524,12 @@ def add_service_args(p: argparse.ArgumentParser) -> None:
     z.add_argument("--slip-center", "--slip-centre", dest="slip_centre", type=float, nargs=2,
                    default=None, metavar=("X", "Y"))
     z.add_argument("--slip-radius", type=float, default=None)
+    f = p.add_argument_group("franka shifts")
+    f.add_argument("--dt", type=float, default=None, metavar="SECONDS",
+                   help="simulator control period (the model assumes 0.1; the paper's shifts: "
+                        "0.05 and 0.2)")
+    f.add_argument("--staleness", type=int, default=None, metavar="L",
+                   help="send the service o_{t-L} instead of o_t (the paper: 2, 4; 10 replays)")
     p.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
 
 
@@ -542,10 +564,26 @@ def check_service_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> Non
         p.error("--slip-center must be finite")
     if a.slip_factor is None and (a.slip_centre is not None or a.slip_radius is not None):
         p.error("--slip-center / --slip-radius place a zone that only --slip-factor switches on")
+    slip = any(v is not None for v in (a.slip_factor, a.slip_centre, a.slip_radius))
+    if a.env != "dubins" and slip:
+        p.error(f"the slippery zone is a dubins shift, not one of {a.env}")
+    if a.env != "franka" and (a.dt is not None or a.staleness is not None):
+        p.error(f"--dt and --staleness are franka shifts, not ones of {a.env}")
+    if a.dt is not None:
+        freq = 1.0 / a.dt if a.dt > 0 and math.isfinite(a.dt) else 0.0
+        if not (freq >= 1 and abs(freq - round(freq)) < 1e-6 and 100 % round(freq) == 0):
+            p.error(f"--dt {a.dt} must be a control period that divides 1/100 s evenly "
+                    "(e.g. 0.05, 0.1, 0.2)")
+    if a.staleness is not None and a.staleness < 0:
+        p.error(f"--staleness must be >= 0 (got {a.staleness})")
 
 
-def shift_kwargs(a: argparse.Namespace, slip_factor: float | None) -> dict[str, Any]:
-    """The adapter keywords from the command line, with the given factor (None: no zone)."""
+def shift_kwargs(a: argparse.Namespace, slip_factor: float | None = None) -> dict[str, Any]:
+    """The adapter keywords from the command line; for dubins with the given factor (None: no
+    zone), for franka the control period and the staleness."""
+    if a.env == "franka":
+        return {"control_dt": 0.1 if a.dt is None else a.dt,
+                "staleness": a.staleness or 0, "max_steps": a.max_steps}
     return {
         "slip_factor": slip_factor,
         "slip_centre": None if a.slip_centre is None else tuple(a.slip_centre),
@@ -671,6 +709,7 @@ def main(argv: list[str] | None = None) -> int:
                                 rate=a.rate, fallback=a.fallback)
     except CLIENT_ERRORS as e:
         print(client_error_line(e), file=sys.stderr)
+        close_adapter(adapter)
         return 1
     print(format_loop([result]))
     print(format_table([result]))
@@ -680,6 +719,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.plot is not None:
         path = plot_run(adapter, result, a.plot)
         print(f"wrote {path}")
+    close_adapter(adapter)
     return 0
 
 

@@ -38,6 +38,19 @@ def _dubins(args: argparse.Namespace) -> Manifest:
                          margin_clip=args.margin_clip))
 
 
+def _franka(args: argparse.Namespace) -> Manifest:
+    from training.franka import PRESETS, FrankaJob, run
+
+    if args.preset not in PRESETS:
+        raise SystemExit(f"error: unknown preset {args.preset!r}; known: {sorted(PRESETS)}")
+    default = "franka" if args.preset == "full" else f"franka-{args.preset}"
+    work = args.work or Path("runs") / default
+    if args.preset != "full" and args.out == Path("exported_models") / "franka":
+        args.out = work / "bundle"  # a test preset never overwrites the shipped bundle
+    return run(FrankaJob(work=work, out=args.out, preset=args.preset, seed=args.seed,
+                         progress=not args.no_progress, threads=args.threads))
+
+
 def _add_bundle(
     sub: argparse._SubParsersAction[argparse.ArgumentParser],
     name: str,
@@ -72,6 +85,15 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
     d.add_argument("--margin-clip", type=float, default=None,
                    help="clip of the margin in the value backups (0: none; default: preset's)")
+    f = _add_bundle(sub, "franka", "the Franka GlobeShelf bundle (ManiSkill3): collect, world "
+                    "model, value, calibrate, quality, export (each stage resumable)", _franka)
+    f.add_argument("--preset", default="full", choices=["full", "tiny"],
+                   help="full: the case study; tiny: minutes, for tests")
+    f.add_argument("--work", type=Path, default=None,
+                   help="work folder for data, checkpoints and logs (default runs/franka[-PRESET])")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    f.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
     return parser
 
 

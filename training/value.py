@@ -7,8 +7,12 @@ is fitted where the service queries it: feat' is always a prior feature). A gamm
 fits V to the margin l; gamma then anneals towards gamma_end with log(1 - gamma) linear.
 
 A small discrete action set backs up the max (LatentSafe's authors found DDQN on three actions
-more reliable than DDPG for Dubins); the exported safety policy is a continuous MLP distilled from
-argmax_a V(z'_a), which is what the service calls.
+more reliable than DDPG for Dubins). The continuous policy MLP is trained one of two ways:
+`actor = "distill"` regresses it onto argmax_a V(z'_a) (Dubins exports a greedy graph instead);
+`actor = "ddpg"` is actor-critic in imagination for many-dimensional actions (Franka): the actor
+maximises V(z'(pi(z))) through the frozen, differentiable dynamics, and its action joins the
+discrete candidates in the backup's max, so the critic improves wherever the actor finds better
+than the fixed set.
 """
 
 from __future__ import annotations
@@ -49,6 +53,8 @@ class ValueTrainConfig:
     margin_clip: float | None = 1.0
     """Backups use clamp(l, -c, c): the hinge-trained margin is unbounded on the safe side (about
     2 to 3 far from the obstacle), and a bounded l lets failures propagate in fewer backups."""
+    actor: str = "distill"
+    """"distill" (regress onto the best discrete action) or "ddpg" (maximise V via the model)."""
     seed: int = 0
     log_every: int = 50
     ckpt_every: int = 1000
@@ -74,6 +80,8 @@ class ValueLearner:
         action_high: float,
         cfg: ValueTrainConfig,
     ) -> None:
+        if cfg.actor not in ("distill", "ddpg"):
+            raise ValueError(f"actor must be 'distill' or 'ddpg', got {cfg.actor!r}")
         torch.manual_seed(cfg.seed)
         self.cfg = cfg
         self.deter = deter
@@ -91,6 +99,13 @@ class ValueLearner:
             [*self.value.parameters(), *self.policy.parameters()], lr=cfg.lr
         )
         self.step = 0
+
+    def act(self, z: Tensor) -> Tensor:
+        return self.policy(z) * self.scale + self.offset
+
+    def successor(self, z: Tensor, a: Tensor) -> Tensor:
+        h2, s2 = self.step_fn(z[:, : self.deter], z[:, self.deter :], a)
+        return torch.cat([h2, s2], dim=-1)
 
     def successors(self, z: Tensor) -> Tensor:
         """[N, F] -> [N, nA, F]: prior-mean features after each discrete action."""
@@ -130,12 +145,17 @@ class ValueLearner:
             nxt = self.successors(z)
             vn = self.v(self.target, nxt.flatten(0, 1)).reshape(nxt.shape[:2])
             best, arg = vn.max(1)
+            if cfg.actor == "ddpg":
+                best = torch.maximum(best, self.v(self.target, self.successor(z, self.act(z))))
             y = (1 - gamma) * lz + gamma * torch.minimum(lz, best)
             a_star = self.actions[arg]
         v = self.v(self.value, z)
         v_loss = ((v - y) ** 2).mean()
-        a = self.policy(z) * self.scale + self.offset
-        p_loss = ((a - a_star) ** 2).sum(-1).mean() / self.scale**2
+        a = self.act(z)
+        if cfg.actor == "ddpg":  # through the frozen target critic and model: only the actor moves
+            p_loss = -self.v(self.target, self.successor(z, a)).mean()
+        else:
+            p_loss = ((a - a_star) ** 2).sum(-1).mean() / self.scale**2
         loss = v_loss + 0.1 * p_loss
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -144,7 +164,7 @@ class ValueLearner:
             for p, tp in zip(self.value.parameters(), self.target.parameters(), strict=True):
                 tp.lerp_(p, cfg.tau)
         self.step += 1
-        return {"v_loss": float(v_loss), "p_loss": float(p_loss), "gamma": gamma,
+        return {"v_loss": float(v_loss.detach()), "p_loss": float(p_loss.detach()), "gamma": gamma,
                 "v_mean": float(v.mean()), "unsafe_frac": float((y < 0).float().mean())}
 
     def state_dict(self) -> dict:

@@ -106,12 +106,10 @@ def world_model_loss(model: RSSM, b: dict, cfg: WMTrainConfig) -> tuple[Tensor, 
 
     loss = (kl + cfg.privileged_weight * (priv_post + priv_prior) + cfg.proprio_weight * proprio
             + cfg.margin_weight * margin + cfg.decoder_weight * recon / 100.0)
-    logs = {
-        "loss": float(loss.detach()), "kl_dyn": float((kl_dyn * scored).sum() / n_scored),
-        "kl_rep": float((kl_rep * scored).sum() / n_scored), "priv_post": float(priv_post),
-        "priv_prior": float(priv_prior), "proprio": float(proprio), "margin": float(margin),
-        "recon": float(recon),
-    }
+    parts = {"loss": loss, "kl_dyn": (kl_dyn * scored).sum() / n_scored,
+             "kl_rep": (kl_rep * scored).sum() / n_scored, "priv_post": priv_post,
+             "priv_prior": priv_prior, "proprio": proprio, "margin": margin, "recon": recon}
+    logs = {k: float(v.detach()) for k, v in parts.items()}
     return loss, logs
 
 
