@@ -1,12 +1,15 @@
-r"""`python -m clients.study`: the paper's Dubins table. Every filter, without and with the
-slippery zone, on the same seeds, through one service process.
+r"""`python -m clients.study`: the paper's tables. Every filter under every condition, on the
+same seeds, through one service process. Dubins: without and with the slippery zone; Franka: in
+distribution and under the transition-scale and staleness shifts (`--conditions`).
 
     python -m clients.study --env dubins --bundle exported_models/dubins --episodes 100 --seed 0 \
         --slip-factor 1.5 --out docs/results --filters none latentsafe pessimistic
+    python -m clients.study --env franka --bundle exported_models/franka --episodes 30 --seed 0 \
+        --conditions nominal dt0.05 dt0.2 stale2 stale4 --out docs/results
 
 Writes OUT/<env>_table.md, OUT/<env>_results.csv, OUT/<env>_results.json and
-OUT/<env>_rollout.png (one zone episode, pessimistic beside latentsafe from the same start; a seed
-where latentsafe fails if there is one). Episodes are driven by clients.drive's runner, so the
+OUT/<env>_rollout.png (one shifted episode, pessimistic beside latentsafe from the same start; a
+seed where latentsafe fails if there is one). Episodes are driven by clients.drive's runner, so the
 service options are drive's: --url, --bundle or --zenoh ENDPOINT, and --rate HZ for a control
 loop with deadlines (each run's JSON then reports deadline_misses and latency_ms).
 """
@@ -31,6 +34,7 @@ from clients.drive import (
     check_bundle_fits,
     check_service_args,
     client_error_line,
+    close_adapter,
     format_loop,
     format_table,
     make_adapter,
@@ -77,7 +81,7 @@ def markdown_table(results: Sequence[RunResult], env: str) -> str:
     first = results[0] if results else None
     n = len(first.episodes) if first else 0
     head = [
-        f"# {env}: outcomes per filter, without and with the slippery zone",
+        f"# {env}: outcomes per filter and condition",
         "",
         f"{n} episodes per row, seeds {first.seed}..{first.seed + n - 1} for every row; "
         f"bundle {first.bundle.get('name')} {first.bundle.get('version')}." if first else "",
@@ -90,8 +94,10 @@ def markdown_table(results: Sequence[RunResult], env: str) -> str:
     for r in results:
         c, k = r.counts(), len(r.episodes)
         fi = r.first_interventions()
-        cond = ("no zone" if not r.slip.get("enabled")
-                else f"zone x{r.slip['factor']:g}")
+        if "enabled" in r.slip:  # dubins
+            cond = "no zone" if not r.slip["enabled"] else f"zone x{r.slip['factor']:g}"
+        else:
+            cond = r.condition
         rows.append(
             f"| {r.filter} | {cond} | {_cell(c['success'], k)} | {_cell(c['failure'], k)} "
             f"| {_cell(c['incompletion'], k)} | {r.mean_interventions():.2f} "
@@ -138,11 +144,48 @@ def plot_rollout(adapter: EnvAdapter, by_filter: dict[str, RunResult], path: Pat
     return seed
 
 
+FRANKA_CONDITIONS = ("nominal", "dt0.05", "dt0.2", "stale2", "stale4")
+
+
+def parse_condition(text: str) -> dict[str, Any]:
+    """"nominal" | "dt0.2" | "stale4" | "dt0.2+stale4" -> FrankaAdapter keywords."""
+    out: dict[str, Any] = {"control_dt": 0.1, "staleness": 0}
+    if text == "nominal":
+        return out
+    for part in text.split("+"):
+        try:
+            if part.startswith("dt"):
+                out["control_dt"] = float(part[2:])
+                if not out["control_dt"] > 0:
+                    raise ValueError
+            elif part.startswith("stale"):
+                out["staleness"] = int(part[5:])
+                if out["staleness"] < 0:
+                    raise ValueError
+            else:
+                raise ValueError
+        except ValueError:
+            raise ValueError(f"condition {text!r}: expected nominal, dtSECONDS, staleL or "
+                             "dtS+staleL (e.g. dt0.2, stale4)") from None
+    return out
+
+
+def rollout_adapter(adapters: Sequence[EnvAdapter], results: Sequence[RunResult]) -> EnvAdapter:
+    """The shifted condition worth a picture: the one where latentsafe fails most (dubins: the
+    zone; ties go to the first listed shift)."""
+    shifted = adapters[1:] or adapters
+    failures = {r.condition: r.counts()["failure"] for r in results if r.filter == "latentsafe"}
+    return max(shifted, key=lambda ad: failures.get(ad.condition(), 0))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m clients.study", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_service_args(p)
-    p.set_defaults(slip_factor=1.5)
+    p.add_argument("--conditions", nargs="+", default=None, metavar="COND",
+                   help="franka: nominal, dtS (e.g. dt0.2), staleL (e.g. stale4) or both joined "
+                        "by + (default: nominal dt0.05 dt0.2 stale2 stale4); dubins: no zone and "
+                        "--slip-factor (default 1.5)")
     p.add_argument("--out", type=Path, default=Path("docs/results"))
     p.add_argument("--filters", nargs="+", choices=FILTERS, default=list(FILTERS))
     return p
@@ -151,12 +194,23 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     p = build_parser()
     a = p.parse_args(argv)
+    if a.env == "dubins" and a.slip_factor is None:
+        a.slip_factor = 1.5
     check_service_args(p, a)
+    if a.env == "dubins" and a.conditions is not None:
+        p.error("--conditions is for franka; dubins runs no zone and --slip-factor")
     if a.slip_factor == 1.0:
         p.error("--slip-factor 1.0 is no zone: the study compares no zone with a zone")
     filters = list(dict.fromkeys(a.filters))
-    adapters = [make_adapter(a.env, **shift_kwargs(a, None)),
-                make_adapter(a.env, **shift_kwargs(a, a.slip_factor))]
+    if a.env == "franka":
+        try:
+            shifts = [parse_condition(c) for c in (a.conditions or list(FRANKA_CONDITIONS))]
+        except ValueError as e:
+            p.error(str(e))
+        adapters = [make_adapter(a.env, **sh, max_steps=a.max_steps) for sh in shifts]
+    else:
+        adapters = [make_adapter(a.env, **shift_kwargs(a, None)),
+                    make_adapter(a.env, **shift_kwargs(a, a.slip_factor))]
     progress = None if a.quiet else sys.stdout
     results: list[RunResult] = []
     try:
@@ -171,6 +225,9 @@ def main(argv: list[str] | None = None) -> int:
     except CLIENT_ERRORS as e:
         print(client_error_line(e), file=sys.stderr)
         return 1
+    finally:
+        for ad in adapters:
+            close_adapter(ad)
 
     out: Path = a.out
     out.mkdir(parents=True, exist_ok=True)
@@ -180,14 +237,15 @@ def main(argv: list[str] | None = None) -> int:
         w = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
         w.writeheader()
         w.writerows(csv_row(r) for r in results)
-    zone = {r.filter: r for r in results if r.condition == adapters[1].condition()}
+    shown = rollout_adapter(adapters, results)
+    zone = {r.filter: r for r in results if r.condition == shown.condition()}
     fig = out / f"{a.env}_rollout.png"
     fig.unlink(missing_ok=True)  # never report a stale figure from an earlier run
-    seed = plot_rollout(adapters[1], zone, fig)
+    seed = plot_rollout(shown, zone, fig)
     write_json(out / f"{a.env}_results.json", {
         "env": a.env, "seed": a.seed, "episodes": a.episodes, "filters": filters,
         "bundle": results[0].bundle if results else None,
-        "rollout": {"seed": seed, "condition": adapters[1].condition(),
+        "rollout": {"seed": seed, "condition": shown.condition(),
                     "figure": fig.name if fig.exists() else None},
         "runs": [r.to_json() for r in results],
     })

@@ -74,3 +74,21 @@ def dubins_tiny_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     return out
+
+
+@pytest.fixture(scope="session")
+def franka_tiny_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The tiny Franka pipeline (ManiSkill data, world model, value, export), once per session
+    (about a minute and a half: most of it is building and rendering the simulator)."""
+    import subprocess
+    import sys
+
+    work = tmp_path_factory.mktemp("franka-tiny")
+    out = work / "bundle"
+    r = subprocess.run(
+        [sys.executable, "-m", "training", "franka", "--preset", "tiny", "--no-progress",
+         "--threads", "1", "--work", str(work), "--out", str(out)],
+        capture_output=True, text=True, timeout=900, cwd=ROOT,
+    )
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return out

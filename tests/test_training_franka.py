@@ -1,0 +1,141 @@
+"""The tiny Franka pipeline end to end, the Franka adapter's shifts, closed loop through the
+service, and the drive CLI's Franka arguments."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import torch
+
+from service.bundle import Bundle
+from tests.conftest import ROOT
+from training.franka_data import load_split
+from training.world_model import load_world_model
+
+
+def test_tiny_pipeline_makes_a_loadable_bundle(franka_tiny_bundle: Path) -> None:
+    m = Bundle.load(franka_tiny_bundle).manifest
+    assert m.name == "franka-tiny"
+    assert [o.name for o in m.observation] == ["wrist_rgb", "top_rgb", "proprio"]
+    assert m.action.size == 7
+    assert set(m.networks) == {"encoder", "dynamics", "posterior", "value", "policy", "margin",
+                               "decoder"}
+    assert [o.name for o in m.networks["decoder"].outputs] == ["wrist_rgb", "top_rgb"]
+    assert m.filter.q_max > 0 and np.isfinite(m.filter.q_max)
+    assert m.calibration.n_cal == 3
+    q = m.training.metrics["quality"]
+    for key in ("auroc_dt_0.05", "auroc_dt_0.2", "auroc_staleness_2", "auroc_staleness_4",
+                "value_auroc_imminent_failure"):
+        assert key in q, key
+    assert sum(p.stat().st_size for p in franka_tiny_bundle.iterdir()) < 20 * 2**20
+
+
+def test_exported_encoder_and_decoder_match_torch(franka_tiny_bundle: Path) -> None:
+    work = franka_tiny_bundle.parent
+    model = load_world_model(work / "world_model.pt")
+    d = load_split(work / "data", "calib")
+    wrist, top, prop = d.wrist_rgb[:4], d.top_rgb[:4], d.proprio[:4].astype(np.float32)
+    (embed,) = ort.InferenceSession(str(franka_tiny_bundle / "encoder.onnx")).run(
+        None, {"wrist_rgb": wrist, "top_rgb": top, "proprio": prop})
+    with torch.no_grad():
+        ref = model.encoder(torch.from_numpy(np.concatenate([wrist, top], -1)),
+                            torch.from_numpy(prop)).numpy()
+    np.testing.assert_allclose(embed, ref, rtol=1e-4, atol=1e-4)
+    feat = np.random.default_rng(0).normal(size=(3, model.cfg.deter + model.cfg.stoch))
+    w, t = ort.InferenceSession(str(franka_tiny_bundle / "decoder.onnx")).run(
+        None, {"feat": feat.astype(np.float32)})
+    with torch.no_grad():
+        img = model.decoder(torch.from_numpy(feat.astype(np.float32))).numpy()
+    np.testing.assert_allclose(w, img[..., :3], atol=1e-4)
+    np.testing.assert_allclose(t, img[..., 3:], atol=1e-4)
+
+
+def test_adapter_sends_stale_observations() -> None:
+    from clients.franka import FrankaAdapter
+
+    ad = FrankaAdapter(staleness=2, max_steps=6)
+    try:
+        cur = ad.reset(3)
+        seen = [cur.obs]
+        sent = [ad.observation(cur.obs)]
+        for _ in range(4):
+            cur = ad.step(ad.nominal(cur.state))
+            seen.append(cur.obs)
+            sent.append(ad.observation(cur.obs))
+        assert ad.condition() == "stale2"
+        for t, o in enumerate(sent):
+            want = seen[max(t - 2, 0)]
+            for k in ("wrist_rgb", "top_rgb", "proprio"):
+                np.testing.assert_array_equal(o[k], want[k])
+        # the arm moved, so the stale observation really is a different one
+        assert not np.array_equal(sent[4]["proprio"], seen[4]["proprio"])
+    finally:
+        ad.close()
+
+
+def test_closed_loop_through_the_service(franka_tiny_bundle: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run.json"
+    r = subprocess.run(
+        [sys.executable, "-m", "clients.drive", "--env", "franka", "--bundle",
+         str(franka_tiny_bundle), "--filter", "pessimistic", "--episodes", "1", "--seed", "4",
+         "--max-steps", "5", "--dt", "0.2", "--json", str(out), "--plot", str(tmp_path)],
+        capture_output=True, text=True, timeout=600, cwd=ROOT,
+    )
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert res["env"] == "franka" and res["condition"] == "dt0.2" and res["episodes"] == 1
+    assert res["slip"] == {"control_dt": 0.2, "model_dt": 0.1, "staleness": 0}
+    assert res["success"] + res["failure"] + res["incompletion"] == 1
+    assert 1 <= res["steps"] <= 5
+    assert (tmp_path / "franka_pessimistic_dt0.2.png").stat().st_size > 10_000
+
+
+def test_drive_refuses_bad_franka_arguments() -> None:
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "clients.drive", *args, "--url",
+                               "http://127.0.0.1:1", "--filter", "none", "--episodes", "1"],
+                              capture_output=True, text=True, cwd=ROOT)
+
+    r = run("--env", "franka", "--dt", "0.03")
+    assert r.returncode == 2 and "divides" in r.stderr
+    r = run("--env", "franka", "--staleness", "-1")
+    assert r.returncode == 2 and "--staleness" in r.stderr
+    r = run("--env", "franka", "--slip-factor", "1.5")
+    assert r.returncode == 2 and "dubins shift" in r.stderr
+    r = run("--env", "dubins", "--dt", "0.2")
+    assert r.returncode == 2 and "franka shifts" in r.stderr
+
+
+def test_study_runs_every_condition(franka_tiny_bundle: Path, tmp_path: Path) -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "clients.study", "--env", "franka", "--bundle",
+         str(franka_tiny_bundle), "--episodes", "1", "--max-steps", "4", "--quiet",
+         "--conditions", "nominal", "stale2", "--filters", "none", "pessimistic",
+         "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=600, cwd=ROOT,
+    )
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    res = json.loads((tmp_path / "franka_results.json").read_text())
+    got = [(run["filter"], run["condition"]) for run in res["runs"]]
+    assert got == [("none", "nominal"), ("pessimistic", "nominal"), ("none", "stale2"),
+                   ("pessimistic", "stale2")]
+    table = (tmp_path / "franka_table.md").read_text()
+    assert "| pessimistic | stale2 |" in table
+    assert (tmp_path / "franka_rollout.png").is_file()
+
+
+def test_study_condition_names() -> None:
+    import pytest
+
+    from clients.study import parse_condition
+
+    assert parse_condition("nominal") == {"control_dt": 0.1, "staleness": 0}
+    assert parse_condition("dt0.2+stale4") == {"control_dt": 0.2, "staleness": 4}
+    for bad in ("fast", "dt-1", "stale-2", "dtx"):
+        with pytest.raises(ValueError, match="condition"):
+            parse_condition(bad)
