@@ -98,6 +98,11 @@ class HttpClient:
     def episode(self, episode_id: str) -> dict[str, Any]:
         return self._check(self.http.get(f"/episodes/{episode_id}"))
 
+    def imagination(self, episode_id: str) -> dict[str, Any]:
+        """GET /episodes/{id}/imagination: the last step's decoded nominal and worst-case
+        imaginations (images as {"dtype", "shape", "data": base64})."""
+        return self._check(self.http.get(f"/episodes/{episode_id}/imagination"))
+
     def model(self) -> dict[str, Any]:
         return self._check(self.http.get("/model"))
 

@@ -268,6 +268,12 @@ def create_app(runtime: Runtime) -> FastAPI:
         _check_id(episode_id)
         return runtime.store.get(episode_id)
 
+    @app.get("/episodes/{episode_id}/imagination")
+    async def imagination(episode_id: str) -> dict[str, Any]:
+        """The last step's nominal and worst-case imaginations, decoded (base64 uint8 images)."""
+        _check_id(episode_id)
+        return runtime.store.imagination(episode_id)
+
     @app.post("/episodes/{episode_id}/end", response_model=EpisodeSummary)
     async def end_episode(episode_id: str) -> dict[str, Any]:
         _check_id(episode_id)

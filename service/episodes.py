@@ -14,10 +14,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from service.audit import AuditLog
 from service.filters import FilterState, SafetyFilter
 from service.metrics import Metrics
-from service.protocol import ProtocolError, StepRequest
+from service.protocol import ProtocolError, StepRequest, encode_array
 from service.validation import CheckedStep
 
 
@@ -173,6 +175,29 @@ class EpisodeStore:
             ep = self._find(episode_id)
             return {**ep.summary(), "restarts": ep.restarts, "gaps": ep.gaps,
                     "last_response": ep.last_response}
+
+    def imagination(self, episode_id: str) -> dict[str, Any]:
+        """The last step's nominal imagination feat' and, for pessimistic, the worst point of the
+        ball, decoded to images by the bundle's decoder (the paper's Fig. 4 pictures)."""
+        model = self.safety.model
+        with self.lock:
+            ep = self._find(episode_id)
+            st = ep.state
+            if st is None or st.imagined is None:
+                raise ProtocolError(409, "no_step", f"episode {episode_id!r} has no step yet",
+                                    "id")
+            feats = [st.imagined] + ([st.worst] if st.worst is not None else [])
+            t = ep.last_t
+            last = ep.last_response or {}
+        if not model.has_decoder:
+            raise ProtocolError(404, "no_decoder", "the bundle has no decoder", None)
+        images = model.decode(np.stack(feats))
+        pick = {k: [encode_array(v[i]) for i in range(len(feats))] for k, v in images.items()}
+        diag = last.get("diagnostics", {})
+        return {"episode_id": episode_id, "t": t, "radius": diag.get("radius"),
+                "value": diag.get("value"), "pessimistic_value": diag.get("pessimistic_value"),
+                "nominal": {k: v[0] for k, v in pick.items()},
+                "worst": {k: v[1] for k, v in pick.items()} if len(feats) > 1 else None}
 
     def end(self, episode_id: str) -> dict[str, Any]:
         with self.lock:

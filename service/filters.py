@@ -62,6 +62,10 @@ class FilterState:
     """The action taken at the last step (rolls h forward at the next one)."""
     aci: AdaptiveConformal
     warm_offset: np.ndarray | None = None
+    imagined: np.ndarray | None = None
+    """feat' of the last step: the nominal imagination V was evaluated at."""
+    worst: np.ndarray | None = None
+    """The point of the ball where PGD found V_bar (pessimistic only): the worst imagination."""
 
 
 @dataclass(frozen=True)
@@ -148,9 +152,11 @@ class SafetyFilter:
         v_bar: float | None = None
         iters = 0
         offset = None
+        worst = None
         if mode == "pessimistic":
             res = self.pgd(feat_pred, radius, warm_offset=warm)
             v, v_bar, iters, offset = res.value, res.pessimistic, res.iterations, res.offset
+            worst = res.worst
             _check_finite(v_bar, "pessimistic value")
             intervene = v_bar <= self.settings.delta
         else:
@@ -176,7 +182,8 @@ class SafetyFilter:
             filter=mode,
             pgd_iterations=iters,
         )
-        new_state = FilterState(h=h, s=s, executed=action, aci=aci, warm_offset=offset)
+        new_state = FilterState(h=h, s=s, executed=action, aci=aci, warm_offset=offset,
+                                imagined=feat_pred, worst=worst)
         return decision, new_state
 
 

@@ -55,6 +55,20 @@ class LatentModel:
         a = self._s["policy"].run(None, {"feat": feat[None]})[0][0]
         return np.clip(a, self.action_low, self.action_high)
 
+    @property
+    def has_decoder(self) -> bool:
+        return "decoder" in self._s
+
+    def decode(self, feats: np.ndarray) -> dict[str, np.ndarray]:
+        """Batched: feat [B, F] -> each decoded image as uint8 [B, H, W, C] (for pictures)."""
+        if not self.has_decoder:
+            raise KeyError("the bundle has no decoder")
+        sess = self._s["decoder"]
+        outs = sess.run(None, {"feat": np.asarray(feats, dtype=np.float32)})
+        names = [o.name for o in sess.get_outputs()]
+        return {n: np.clip(np.rint(o * 255.0), 0, 255).astype(np.uint8)
+                for n, o in zip(names, outs, strict=True)}
+
     @staticmethod
     def feat(h: np.ndarray, s: np.ndarray) -> np.ndarray:
         return np.concatenate([h, s]).astype(np.float32, copy=False)
