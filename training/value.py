@@ -165,7 +165,7 @@ class ValueLearner:
                 tp.lerp_(p, cfg.tau)
         self.step += 1
         return {"v_loss": float(v_loss.detach()), "p_loss": float(p_loss.detach()), "gamma": gamma,
-                "v_mean": float(v.mean()), "unsafe_frac": float((y < 0).float().mean())}
+                "v_mean": float(v.detach().mean()), "unsafe_frac": float((y < 0).float().mean())}
 
     def state_dict(self) -> dict:
         return {"value": self.value.state_dict(), "target": self.target.state_dict(),
