@@ -58,6 +58,7 @@ __all__ = [
 ]
 
 MODES: tuple[str, ...] = tuple(FILTERS)
+"""Every filter the runtime knows; a run measures the ones its bundle supports."""
 TARGETS = {"pessimistic_p50_ms": 10.0, "http_adds_p50_ms": 2.0, "ratio_p50": 1.5}
 
 
@@ -268,7 +269,7 @@ def measure_in_process(
 ) -> dict[str, dict[str, float]]:
     """In-process step latency only (no service): {filter: stats in ms, plus intervention rate}."""
     bundle, safety = load_filter(bundle_dir, threads)
-    lanes = [InProcessLane(safety, m) for m in MODES]
+    lanes = [InProcessLane(safety, m) for m in safety.available()]
     res = run_lanes(lanes, bundle.manifest, steps=steps, warmup=warmup,
                     episode_len=episode_len, seed=seed)
     return {r.mode: {**stats(r.ms), "intervention_rate": r.interventions / max(len(r.ms), 1)}
@@ -441,7 +442,8 @@ def run_benchmark(
     machine = machine_info()
     bundle, safety = load_filter(bundle_dir, threads)
     m = bundle.manifest
-    lanes: list[Lane] = [InProcessLane(safety, mode) for mode in MODES]
+    modes = safety.available()
+    lanes: list[Lane] = [InProcessLane(safety, mode) for mode in modes]
     service = None
     clients: list[Any] = []
     with tempfile.TemporaryDirectory(prefix="skeptic-bench-") as logs:
@@ -457,7 +459,7 @@ def run_benchmark(
                                       ("http_msgpack", {"msgpack": True})):
                     c = HttpClient(service.url, **kw)
                     clients.append(c)
-                    lanes += [HttpLane(c, mode, transport, f"bench{seed}") for mode in MODES]
+                    lanes += [HttpLane(c, mode, transport, f"bench{seed}") for mode in modes]
                 lanes.append(FloorLane(clients[0]))
             results = run_lanes(lanes, m, steps=steps, warmup=warmup, episode_len=episode_len,
                                 seed=seed, progress=progress)
@@ -484,10 +486,10 @@ def run_benchmark(
         base = entry["in_process"]["p50"]
         entry["http_adds_p50_ms"] = {t: entry[t]["p50"] - base for t in entry
                                      if t.startswith("http_")}
-    rates = {mode: table[mode]["in_process"]["intervention_rate"] for mode in MODES}
+    rates = {mode: table[mode]["in_process"]["intervention_rate"] for mode in modes}
     ratio = table["pessimistic"]["in_process"]["p50"] / table["latentsafe"]["in_process"]["p50"]
-    adds = [v for mode in MODES for v in table[mode]["http_adds_p50_ms"].values()]
-    adds_json = [table[mode]["http_adds_p50_ms"].get("http_json", float("nan")) for mode in MODES]
+    adds = [v for mode in modes for v in table[mode]["http_adds_p50_ms"].values()]
+    adds_json = [table[mode]["http_adds_p50_ms"].get("http_json", float("nan")) for mode in modes]
     pess = table["pessimistic"]["in_process"]["p50"]
     targets = {
         "pessimistic_p50_ms": {"value": pess, "target": TARGETS["pessimistic_p50_ms"],
@@ -541,7 +543,7 @@ def render_markdown(res: dict[str, Any]) -> str:
     out.append("| filter | in-process p50 / p99 ms | HTTP JSON p50 / p99 | HTTP msgpack p50 / p99 "
                "| HTTP adds (p50) JSON / msgpack | interventions |")
     out.append("| --- | --- | --- | --- | --- | --- |")
-    for mode in MODES:
+    for mode in res["filters"]:
         e = res["filters"][mode]
         adds = e["http_adds_p50_ms"]
         add_s = " / ".join(f"{adds[t]:+.2f}" for t in ("http_json", "http_msgpack") if t in adds)
@@ -554,7 +556,7 @@ def render_markdown(res: dict[str, Any]) -> str:
         out.append("| filter | server p50 JSON / msgpack | round trip - server (p50) "
                    "JSON / msgpack |")
         out.append("| --- | --- | --- |")
-        for mode in MODES:
+        for mode in res["filters"]:
             e = res["filters"][mode]
             srv = [e[t]["server_latency_ms"]["p50"] for t in ("http_json", "http_msgpack")]
             rt = [e[t]["p50"] for t in ("http_json", "http_msgpack")]
@@ -590,7 +592,7 @@ def render_markdown(res: dict[str, Any]) -> str:
     out.append("\nSum of a non-anchor step's calls (p50s) vs the measured in-process p50:\n")
     out.append("| filter | sum of calls | measured | rest (Python, numpy, cache effects) |")
     out.append("| --- | --- | --- | --- |")
-    for mode in MODES:
+    for mode in res["filters"]:
         meas = res["filters"][mode]["in_process"]["p50"]
         out.append(f"| {mode} | {pred[mode]:.2f} | {meas:.2f} | {meas - pred[mode]:+.2f} |")
     return "\n".join(out)

@@ -187,7 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "by + (default: nominal dt0.05 dt0.2 stale2 stale4); dubins: no zone and "
                         "--slip-factor (default 1.5)")
     p.add_argument("--out", type=Path, default=Path("docs/results"))
-    p.add_argument("--filters", nargs="+", choices=FILTERS, default=list(FILTERS))
+    p.add_argument("--filters", nargs="+", choices=FILTERS, default=None,
+                   help="default: every filter the service's bundle supports")
     return p
 
 
@@ -201,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--conditions is for franka; dubins runs no zone and --slip-factor")
     if a.slip_factor == 1.0:
         p.error("--slip-factor 1.0 is no zone: the study compares no zone with a zone")
-    filters = list(dict.fromkeys(a.filters))
+    filters = list(dict.fromkeys(a.filters)) if a.filters else []
     if a.env == "franka":
         try:
             shifts = [parse_condition(c) for c in (a.conditions or list(FRANKA_CONDITIONS))]
@@ -216,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with service_session(a) as (client, info):
             check_bundle_fits(adapters[0], info["_model"], adapters[0].reset(a.seed))
+            if not filters:
+                filters = list(info["_model"].get("filters") or FILTERS[:3])
             for adapter in adapters:
                 for f in filters:
                     results.append(run_filter(client, adapter, f, a.episodes, a.seed,

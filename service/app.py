@@ -25,7 +25,7 @@ from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.audit import AuditLog
-from service.bundle import Bundle, SessionOptions
+from service.bundle import Bundle, BundleError, SessionOptions
 from service.episodes import EpisodeStore, StoreConfig
 from service.filters import FilterSettings, NonFiniteOutputError, SafetyFilter
 from service.latent import LatentModel
@@ -100,6 +100,10 @@ class Runtime:
             seed=config.seed,
         )
         self.filter = SafetyFilter(LatentModel(self.bundle), settings)
+        default = config.filter or m.filter.default_filter
+        if default not in self.filter.available():
+            raise BundleError(f"filter {default!r} needs networks bundle {m.name} does not have; "
+                              f"available: {', '.join(self.filter.available())}")
         self.metrics = Metrics()
         self.audit = AuditLog(config.log_dir, fsync=config.fsync) if config.log_dir else None
         self.store = EpisodeStore(
@@ -129,7 +133,7 @@ class Runtime:
             obs[o.name] = np.full(o.shape, fill, dtype=dtype)
         a = ((np.asarray(m.action.low) + np.asarray(m.action.high)) / 2).astype(np.float32)
         a = a.reshape(m.action.shape)
-        for mode in ("latentsafe", "pessimistic"):
+        for mode in self.filter.available()[1:]:
             _, state = self.filter.step(None, obs, a, mode, anchor=True)
             self.filter.step(state, obs, a, mode, anchor=False)
         self.ready = True
@@ -158,6 +162,7 @@ class Runtime:
             "latent": m.latent.model_dump(),
             "filter_defaults": m.filter.model_dump(),
             "default_filter": self.store.config.default_filter,
+            "filters": list(self.filter.available()),
             "effective": {
                 "delta": self.filter.settings.delta,
                 "pgd_steps": self.filter.settings.pgd.steps,

@@ -15,6 +15,10 @@ Network roles and their tensors (every tensor has a leading batch axis named ``b
 - ``policy``:    ``feat`` [B, F] -> ``action`` [B, A]
 - ``margin``:    ``feat`` [B, F] -> ``margin`` [B]
 - ``decoder``:   ``feat`` [B, F] -> one output per image observation (optional)
+- ``critic``:    ``feat`` [B, F], ``action`` [B, A] -> ``q`` [B]   (optional; ACoFi's Q(z, a))
+- ``ood``:       ``h`` [B, D], ``s`` [B, S], ``action`` [B, A] -> ``score`` [B]
+                 (optional; UNISafe's ensemble divergence, computed in-graph)
+- ``unisafe_value``: as ``value`` (optional; UNISafe's own value, trained on the OOD margin)
 
 ``prior`` and ``post`` are deterministic summaries of the stochastic state (means for Gaussian
 latents, probabilities for categorical ones), and ``feat = concat(h, s)`` with F = D + S.
@@ -39,7 +43,7 @@ MANIFEST_NAME = "manifest.json"
 BATCH = "batch"
 
 REQUIRED_ROLES = ("encoder", "dynamics", "posterior", "value", "policy")
-OPTIONAL_ROLES = ("margin", "decoder")
+OPTIONAL_ROLES = ("margin", "decoder", "critic", "ood", "unisafe_value")
 ALL_ROLES = REQUIRED_ROLES + OPTIONAL_ROLES
 
 DType = Literal["float32", "uint8"]
@@ -152,7 +156,14 @@ class FilterDefaults(_Model):
     pgd_restarts: int = Field(4, ge=1)
     pgd_step_scale: float = Field(2.5, gt=0.0)
     """Step size is pgd_step_scale * r / pgd_steps (normalised-gradient steps)."""
-    default_filter: Literal["none", "latentsafe", "pessimistic"] = "pessimistic"
+    default_filter: Literal["none", "latentsafe", "pessimistic", "acofi", "unisafe"] = (
+        "pessimistic")
+    acofi_q_max: float | None = Field(None, ge=0.0)
+    """Cap of ACoFi's conformal quantile (calibrated like q_max on its Bellman residuals)."""
+    ood_threshold: float | None = None
+    """UNISafe: above this ensemble divergence a transition is out of distribution."""
+    ood_penalty: float = Field(1.0, gt=0.0)
+    """UNISafe: the margin (and so the value) is -ood_penalty for an OOD transition."""
 
     @field_validator("q_max")
     @classmethod
@@ -230,6 +241,9 @@ class Manifest(_Model):
             "value": ([t("feat", F)], [t("value"), t("grad", F)]),
             "policy": ([t("feat", F)], [t("action", A)]),
             "margin": ([t("feat", F)], [t("margin")]),
+            "critic": ([t("feat", F), t("action", A)], [t("q")]),
+            "ood": ([t("h", D), t("s", S), t("action", A)], [t("score")]),
+            "unisafe_value": ([t("feat", F)], [t("value"), t("grad", F)]),
         }
         if "decoder" in self.networks:
             outs = [o.name for o in self.networks["decoder"].outputs]

@@ -98,10 +98,14 @@ class EpisodeStore:
                         503, "too_many_episodes",
                         f"{len(self.episodes)} live episodes (cap {self.config.max_episodes})",
                     )
-                ep = Episode(
-                    id=req.episode_id, filter=req.filter or self.config.default_filter,
-                    created=now, last_seen=now,
-                )
+                mode = req.filter or self.config.default_filter
+                if mode not in self.safety.available():
+                    raise ProtocolError(
+                        422, "unavailable_filter",
+                        f"filter {mode!r} needs networks bundle {self.bundle_name} does not "
+                        f"have; available: {', '.join(self.safety.available())}", "filter",
+                    )
+                ep = Episode(id=req.episode_id, filter=mode, created=now, last_seen=now)
                 restarted = req.t > 0
                 anchor = True
                 is_new = True

@@ -27,6 +27,11 @@ class FilterSettings:
     delta: float
     aci: ACIConfig
     pgd: PGDConfig
+    gamma: float = 0.9999
+    acofi_aci: ACIConfig | None = None
+    """ACoFi's own ACI on its Bellman-residual scores (None: the bundle has no ACoFi cap)."""
+    ood_threshold: float | None = None
+    ood_penalty: float = 1.0
 
     @classmethod
     def from_defaults(
@@ -39,9 +44,16 @@ class FilterSettings:
         warm_start: bool = False,
         seed: int = 0,
     ) -> FilterSettings:
+        acofi = (None if d.acofi_q_max is None else
+                 ACIConfig(alpha=d.aci_alpha, lam=d.aci_lambda, window=d.window,
+                           q_max=d.acofi_q_max))
         return cls(
             delta=d.delta if delta is None else delta,
             aci=ACIConfig(alpha=d.aci_alpha, lam=d.aci_lambda, window=d.window, q_max=d.q_max),
+            gamma=d.gamma,
+            acofi_aci=acofi,
+            ood_threshold=d.ood_threshold,
+            ood_penalty=d.ood_penalty,
             pgd=PGDConfig(
                 steps=d.pgd_steps if pgd_steps is None else pgd_steps,
                 restarts=d.pgd_restarts if pgd_restarts is None else pgd_restarts,
@@ -66,6 +78,10 @@ class FilterState:
     """feat' of the last step: the nominal imagination V was evaluated at."""
     worst: np.ndarray | None = None
     """The point of the ball where PGD found V_bar (pessimistic only): the worst imagination."""
+    acofi: AdaptiveConformal | None = None
+    """ACoFi: ACI over the critic's Bellman residuals."""
+    margin: float | None = None
+    """ACoFi: l(z_t) of this step, for the next step's realised backup R_t."""
 
 
 @dataclass(frozen=True)
@@ -82,6 +98,8 @@ class Decision:
     threshold: float
     filter: str
     pgd_iterations: int
+    acofi_score: float | None = None
+    ood_score: float | None = None
 
     def diagnostics(self) -> dict[str, object]:
         return {
@@ -94,6 +112,8 @@ class Decision:
             "threshold": self.threshold,
             "filter": self.filter,
             "pgd_iterations": self.pgd_iterations,
+            "acofi_score": self.acofi_score,
+            "ood_score": self.ood_score,
         }
 
 
@@ -112,6 +132,16 @@ class SafetyFilter:
     def new_aci(self) -> AdaptiveConformal:
         return AdaptiveConformal(self.settings.aci)
 
+    def available(self) -> tuple[str, ...]:
+        """The filters this bundle can run: the baselines need their networks and settings."""
+        m, st = self.model, self.settings
+        out = ["none", "latentsafe", "pessimistic"]
+        if m.has("critic") and m.has("margin") and st.acofi_aci is not None:
+            out.append("acofi")
+        if m.has("ood") and m.has("unisafe_value") and st.ood_threshold is not None:
+            out.append("unisafe")
+        return tuple(out)
+
     def step(
         self,
         state: FilterState | None,
@@ -125,11 +155,14 @@ class SafetyFilter:
         """One control step. `anchor` starts from the initial state (t = 0, gap, restart)."""
         if mode not in FILTERS:
             raise ValueError(f"unknown filter {mode!r}")
+        if mode in ("acofi", "unisafe") and mode not in self.available():
+            raise ValueError(f"filter {mode!r} needs networks this bundle does not have")
         m = self.model
         embed = m.embed(obs)
         aci = state.aci.copy() if state is not None else self.new_aci()
         e: float | None = None
         err: int | None = None
+        a_prev: np.ndarray | None = None
         if anchor or state is None:
             h = m.initial()
             s = m.posterior(h, embed)
@@ -153,12 +186,28 @@ class SafetyFilter:
         iters = 0
         offset = None
         worst = None
+        threshold = self.settings.delta
+        acofi_aci: AdaptiveConformal | None = None
+        acofi_score: float | None = None
+        margin_t: float | None = None
+        ood: float | None = None
         if mode == "pessimistic":
             res = self.pgd(feat_pred, radius, warm_offset=warm)
             v, v_bar, iters, offset = res.value, res.pessimistic, res.iterations, res.offset
             worst = res.worst
             _check_finite(v_bar, "pessimistic value")
             intervene = v_bar <= self.settings.delta
+        elif mode == "acofi":
+            acofi_aci, acofi_score, margin_t, threshold, v = self._acofi(
+                state, anchor, a_prev, feat_t, nominal)
+            intervene = v <= threshold
+        elif mode == "unisafe":
+            ood = m.ood(h, s, nominal)
+            _check_finite(ood, "ensemble divergence")
+            assert self.settings.ood_threshold is not None
+            v = (m.unisafe_value(feat_pred) if ood <= self.settings.ood_threshold
+                 else -self.settings.ood_penalty)
+            intervene = v <= self.settings.delta
         else:
             v = self.pgd.value(feat_pred)
             intervene = mode == "latentsafe" and v <= self.settings.delta
@@ -168,23 +217,55 @@ class SafetyFilter:
             _check_finite(action, "safety action")
         else:
             action = nominal.astype(np.float32)
+        shown = acofi_aci if acofi_aci is not None else aci
         decision = Decision(
             action=action,
             intervened=bool(intervene),
             prediction_error=e,
             err=err,
-            alpha=aci.alpha,
-            quantile=aci.quantile,
-            radius=radius,
+            alpha=shown.alpha,
+            quantile=shown.quantile,
+            radius=shown.radius if acofi_aci is not None else radius,
             value=v,
             pessimistic_value=v_bar,
-            threshold=self.settings.delta,
+            threshold=threshold,
             filter=mode,
             pgd_iterations=iters,
+            acofi_score=acofi_score,
+            ood_score=ood,
         )
         new_state = FilterState(h=h, s=s, executed=action, aci=aci, warm_offset=offset,
-                                imagined=feat_pred, worst=worst)
+                                imagined=feat_pred, worst=worst, acofi=acofi_aci,
+                                margin=margin_t)
         return decision, new_state
+
+    def _acofi(
+        self, state: FilterState | None, anchor: bool, a_prev: np.ndarray | None,
+        feat_t: np.ndarray, nominal: np.ndarray,
+    ) -> tuple[AdaptiveConformal, float | None, float, float, float]:
+        """ACoFi: ACI on s_t = max(Q(z_{t-1}, a_{t-1}) - R_{t-1}, 0) with the realised backup
+        R_{t-1} = (1 - gamma) l(z_{t-1}) + gamma min(l(z_{t-1}), V(z_t)); the threshold on
+        Q(z_t, a_nom) is q_t + gamma delta + (1 - gamma) l(z_t), q_t capped at acofi_q_max.
+
+        Returns the new ACI state, the score, l(z_t), the threshold and Q(z_t, a_nom)."""
+        m, st = self.model, self.settings
+        assert st.acofi_aci is not None
+        g = st.gamma
+        prev = None if anchor or state is None else state
+        aci = (prev.acofi.copy() if prev is not None and prev.acofi is not None
+               else AdaptiveConformal(st.acofi_aci))
+        score = None
+        if prev is not None and prev.margin is not None and a_prev is not None:
+            q_prev = m.critic(m.feat(prev.h, prev.s), a_prev)
+            realised = (1 - g) * prev.margin + g * min(prev.margin, self.pgd.value(feat_t))
+            score = max(q_prev - realised, 0.0)
+            _check_finite(score, "ACoFi score")
+            aci.update(score)
+        margin_t = m.margin(feat_t)
+        threshold = aci.radius + g * st.delta + (1 - g) * margin_t
+        q_nom = m.critic(feat_t, nominal)
+        _check_finite(q_nom, "critic")
+        return aci, score, margin_t, threshold, q_nom
 
 
 def _check_finite(x: float | np.ndarray, what: str) -> None:

@@ -55,6 +55,26 @@ class LatentModel:
         a = self._s["policy"].run(None, {"feat": feat[None]})[0][0]
         return np.clip(a, self.action_low, self.action_high)
 
+    def has(self, role: str) -> bool:
+        return role in self._s
+
+    def margin(self, feat: np.ndarray) -> float:
+        return float(self._s["margin"].run(None, {"feat": feat[None]})[0].reshape(-1)[0])
+
+    def critic(self, feat: np.ndarray, a: np.ndarray) -> float:
+        """ACoFi's Q(z, a)."""
+        q = self._s["critic"].run(None, {"feat": feat[None], "action": a.astype(np.float32)[None]})
+        return float(q[0].reshape(-1)[0])
+
+    def ood(self, h: np.ndarray, s: np.ndarray, a: np.ndarray) -> float:
+        """UNISafe's ensemble divergence of the transition (h, s, a)."""
+        out = self._s["ood"].run(
+            None, {"h": h[None], "s": s[None], "action": a.astype(np.float32)[None]})
+        return float(out[0].reshape(-1)[0])
+
+    def unisafe_value(self, feat: np.ndarray) -> float:
+        return float(self._s["unisafe_value"].run(None, {"feat": feat[None]})[0].reshape(-1)[0])
+
     @property
     def has_decoder(self) -> bool:
         return "decoder" in self._s

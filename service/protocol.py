@@ -17,8 +17,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError
 
 EPISODE_ID_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
-FilterName = Literal["none", "latentsafe", "pessimistic"]
-FILTERS: tuple[str, ...] = ("none", "latentsafe", "pessimistic")
+FilterName = Literal["none", "latentsafe", "pessimistic", "acofi", "unisafe"]
+FILTERS: tuple[str, ...] = ("none", "latentsafe", "pessimistic", "acofi", "unisafe")
+"""acofi and unisafe are the paper's baselines; they need their networks in the bundle."""
 MAX_BODY_BYTES = 4 * 1024 * 1024
 JSON_TYPE = "application/json"
 MSGPACK_TYPE = "application/msgpack"
@@ -71,6 +72,10 @@ class Diagnostics(_Model):
     threshold: float
     filter: FilterName
     pgd_iterations: int
+    acofi_score: float | None = None
+    """ACoFi: max(Q(z_{t-1}, a_{t-1}) - R_{t-1}, 0), the critic's Bellman residual."""
+    ood_score: float | None = None
+    """UNISafe: the Jensen-Renyi divergence of the dynamics ensemble for (z_t, a_nom)."""
 
 
 class StepResponse(_Model):

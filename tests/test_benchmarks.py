@@ -52,7 +52,8 @@ def test_in_process_latency_has_finite_positive_numbers_for_every_filter(
     small_bundle: Path,
 ) -> None:
     res = measure_in_process(small_bundle, steps=8, warmup=2, episode_len=4, seed=0)
-    assert set(res) == set(MODES)
+    assert set(res) == {"none", "latentsafe", "pessimistic"}  # no baselines in a synthetic one
+    assert set(res) <= set(MODES)
     for stats in res.values():
         assert stats["n"] == 8
         for key in ("p50", "p99", "mean", "min", "max"):

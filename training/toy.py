@@ -32,11 +32,18 @@ STEP = 0.1
 _EPS = 1e-12
 """Norm floor: the gradient and the policy are 0 at the origin instead of NaN."""
 
+GAMMA = 0.9999
+DATA_RADIUS = 3.0
+"""The baselines' toy: transitions ending beyond this radius are out of the "training data"."""
+OOD_THRESHOLD = 0.5
+
 DESCRIPTION = (
     "Analytic toy bundle: the latent is the planar state s itself, dynamics s' = s + 0.1 a with "
     "a in [-1, 1]^2, value V(s) = ||s||_2 - 1 (the unit disc at the origin is the obstacle), "
     "margin l = V, safety policy a = s / ||s||. No learning involved: for the prior s' and any "
-    "radius r < ||s'||, the pessimistic value is exactly V_bar = ||s'|| - r - 1."
+    "radius r < ||s'||, the pessimistic value is exactly V_bar = ||s'|| - r - 1. Baselines: "
+    "critic Q(s, a) = (1 - gamma) l(s) + gamma min(l(s), V(s + 0.1 a)); OOD score "
+    "relu(||s + 0.1 a|| - 3) with threshold 0.5; UNISafe value min(||s|| - 1, 3.5 - ||s||)."
 )
 
 
@@ -88,6 +95,35 @@ class ToyMargin(nn.Module):
         return _norm(feat) - 1.0
 
 
+class ToyCritic(nn.Module):
+    """ACoFi's Q(s, a) = (1 - gamma) l(s) + gamma min(l(s), V(s + 0.1 a)), exact for the toy."""
+
+    def forward(self, feat: Tensor, action: Tensor) -> Tensor:
+        margin = _norm(feat) - 1.0
+        v_next = _norm(feat + STEP * action) - 1.0
+        return (1 - GAMMA) * margin + GAMMA * torch.minimum(margin, v_next)
+
+
+class ToyOOD(nn.Module):
+    """UNISafe's score stand-in: how far the transition ends outside the data disc (radius 3)."""
+
+    def forward(self, h: Tensor, s: Tensor, action: Tensor) -> Tensor:
+        del h
+        return torch.relu(_norm(s + STEP * action) - DATA_RADIUS)
+
+
+class ToyUnisafeValue(nn.Module):
+    """V_u = min(||s|| - 1, 3.5 - ||s||): the obstacle, and the edge of the known region."""
+
+    def forward(self, feat: Tensor) -> tuple[Tensor, Tensor]:
+        n = _norm(feat)
+        unit = feat / n.clamp_min(_EPS).unsqueeze(-1)
+        inner = n - 1.0
+        outer = DATA_RADIUS + OOD_THRESHOLD - n
+        near = (inner <= outer).unsqueeze(-1)
+        return torch.minimum(inner, outer), torch.where(near, unit, -unit)
+
+
 def toy_networks(batch: int = 4) -> dict[str, tuple[nn.Module, tuple[Tensor, ...]]]:
     """Every role with seeded example inputs (the values only steer the parity check)."""
     gen = torch.Generator().manual_seed(0)
@@ -105,6 +141,9 @@ def toy_networks(batch: int = 4) -> dict[str, tuple[nn.Module, tuple[Tensor, ...
         "value": (ToyValue(), (s,)),
         "policy": (ToyPolicy(), (s,)),
         "margin": (ToyMargin(), (s,)),
+        "critic": (ToyCritic(), (s, a)),
+        "ood": (ToyOOD(), (h, s * 2.0, a)),
+        "unisafe_value": (ToyUnisafeValue(), (s,)),
     }
 
 
@@ -119,7 +158,7 @@ def build_toy(out_dir: Path | str) -> Manifest:
         latent=LatentLayout(deter_size=0, stoch_size=2, stoch_kind="identity", embed_size=2),
         filter=FilterDefaults(
             delta=0.0,
-            gamma=0.9999,
+            gamma=GAMMA,
             aci_alpha=0.2,
             aci_lambda=0.05,
             window=None,
@@ -128,6 +167,9 @@ def build_toy(out_dir: Path | str) -> Manifest:
             pgd_restarts=4,
             pgd_step_scale=2.5,
             default_filter="pessimistic",
+            acofi_q_max=0.5,
+            ood_threshold=OOD_THRESHOLD,
+            ood_penalty=1.0,
         ),
         networks=toy_networks(),
         calibration=CalibrationRecord(method="fixed by design (analytic toy): q_max = 0.5"),
