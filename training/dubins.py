@@ -23,6 +23,15 @@ from envs.dubins import DubinsConfig, obstacle_margin, render_batch, step_dynami
 from service.aci import conformal_quantile
 from service.bundle import Manifest
 from training import dubins_data
+from training.baselines import (
+    BaselineConfig,
+    CompositeCritic,
+    EnsembleConfig,
+    OODScore,
+    acofi_scores,
+    fit_ensemble_stage,
+    scores,
+)
 from training.export import ValueAndGrad, write_bundle
 from training.margin import MarginFitConfig, fit_margin, graded_target
 from training.quality import (
@@ -62,6 +71,7 @@ class DubinsPreset:
     """Graded margin l* = clip(d / scale, -1, 1) (training/margin.py); the obstacle's radius, about
     the head-on doom distance (0.525 at turn radius 0.8). None keeps the co-trained hinge head."""
     margin_fit: MarginFitConfig = field(default_factory=MarginFitConfig)
+    baselines: BaselineConfig = field(default_factory=BaselineConfig)
 
 
 PRESETS: dict[str, DubinsPreset] = {
@@ -81,6 +91,8 @@ PRESETS: dict[str, DubinsPreset] = {
         v_score_grid=(9, 9, 4),
         max_quality_transitions=300,
         margin_fit=MarginFitConfig(steps=40, batch=256),
+        baselines=BaselineConfig(ensemble=EnsembleConfig(members=5, hidden=32, steps=30,
+                                                         batch=64)),
     ),
 }
 
@@ -198,14 +210,15 @@ def feature_bank(model: RSSM, data: dict, env: DubinsConfig) -> Tensor:
     return torch.cat(feats)
 
 
-def make_learner(model: RSSM, p: DubinsPreset, seed: int) -> ValueLearner:
+def make_learner(model: RSSM, p: DubinsPreset, seed: int, **ood: Any) -> ValueLearner:
+    """The safety value's learner; `ood` (ood_fn, ood_threshold, ood_penalty) makes UNISafe's."""
     cfg = model.cfg
     for prm in model.parameters():
         prm.requires_grad_(False)
     return ValueLearner(
         feat_size=cfg.deter + cfg.stoch, deter=cfg.deter, actions=ACTIONS, step_fn=step_fn(model),
         margin_fn=lambda z: model.margin_head(z).squeeze(-1), action_low=-1.25, action_high=1.25,
-        cfg=replace(p.value, seed=seed),
+        cfg=replace(p.value, seed=seed), **ood,
     )
 
 
@@ -258,6 +271,61 @@ def stage_calibrate(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, model: R
             "trajectory_quantiles": [q if math.isfinite(q) else 1e9 for q in q_i],
             "method": "trajectory-level conformal over held-out nominal-dynamics episodes",
             "q_max": q_max}
+
+
+@torch.no_grad()
+def episode_features(model: RSSM, data: dict, env: DubinsConfig) -> list[tuple[Tensor, ...]]:
+    """(h, posterior, actions) per episode, filtered as the service does."""
+    out = []
+    for i, L in enumerate(data_lengths(data)):
+        st = data["states"][i, : L + 1]
+        obs = dubins_data.observation(st, env)
+        acts = to_tensor(data["actions"][i, :L].reshape(-1, 1).astype(np.float32))
+        h, post, _ = filter_means(model, to_tensor(obs["image"]), to_tensor(obs["heading"]), acts)
+        out.append((h, post, acts))
+    return out
+
+
+def stage_baselines(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, model: RSSM,
+                    learner: ValueLearner, data: dict) -> dict[str, Any]:
+    """ACoFi (critic = the value's own backup, q cap calibrated on its scores) and UNISafe
+    (dynamics ensemble, JRD threshold, a value trained with the OOD margin)."""
+    c, b = model.cfg, p.baselines
+    train = episode_features(model, data["train"], env)
+    trans = tuple(torch.cat(x) for x in zip(*[(h[:-1], s[:-1], a, h[1:]) for h, s, a in train],
+                                            strict=True))
+    ens = fit_ensemble_stage(job.work, (c.deter, c.stoch, 1), trans,
+                             replace(b.ensemble, seed=job.seed), job.progress)
+    ood = OODScore(ens)
+    calib = episode_features(model, data["calib"], env)
+    cal = [torch.cat(x) for x in zip(*[(h[:-1], s[:-1], a) for h, s, a in calib], strict=True)]
+    ood_cal = scores(ood, *cal)
+    ood_threshold = conformal_quantile(ood_cal.tolist(), b.ood_alpha)
+    log(f"unisafe: JRD threshold {ood_threshold:.4f} (1 - {b.ood_alpha} quantile of "
+        f"{len(ood_cal)} calibration transitions; training median "
+        f"{float(np.median(scores(ood, *trans[:3]))):.4f})")
+    uni = make_learner(model, p, job.seed, ood_fn=ood, ood_threshold=ood_threshold,
+                       ood_penalty=b.ood_penalty)
+    ckpt = job.work / "value_unisafe.pt"
+    if ckpt.is_file():
+        uni.load_state_dict(torch.load(ckpt, weights_only=False))
+    if uni.step < p.value.steps:
+        uni = train_value(uni, torch.load(job.work / "bank.pt"), job.work,
+                          progress=job.progress, name="value_unisafe")
+    uni.value.eval()
+    critic = CompositeCritic(_Dynamics(model), model.margin_head, learner.value, c.deter,
+                             p.value.gamma_end)
+    acofi = [acofi_scores(critic, learner.value, model.margin_head, torch.cat([h, s], -1), a,
+                          p.value.gamma_end) for h, s, a in calib]
+    q_i = [conformal_quantile(e.tolist(), p.alpha_traj) for e in acofi if len(e)]
+    acofi_q_max = conformal_quantile(q_i, p.alpha_cal)
+    log(f"acofi: q cap {acofi_q_max:.4f} from {len(q_i)} trajectories")
+    return {"critic": critic, "ood": ood, "unisafe": uni, "acofi_q_max": acofi_q_max,
+            "ood_threshold": ood_threshold, "ood_penalty": b.ood_penalty,
+            "record": {"acofi_q_max": acofi_q_max, "acofi_trajectory_quantiles": q_i,
+                       "ood_threshold": ood_threshold, "ood_alpha": b.ood_alpha,
+                       "ood_calibration_transitions": len(ood_cal),
+                       "ensemble_members": b.ensemble.members}}
 
 
 def _shifted_next(states: np.ndarray, actions: np.ndarray, env: DubinsConfig,
@@ -451,7 +519,7 @@ class _Decoder(nn.Module):
 
 def export_bundle(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, model: RSSM,
                   learner: ValueLearner, calibration: dict, quality: dict,
-                  data_summary: dict) -> Manifest:
+                  data_summary: dict, baselines: dict[str, Any] | None = None) -> Manifest:
     c = model.cfg
     F_ = c.deter + c.stoch
     B = 2
@@ -471,6 +539,14 @@ def export_bundle(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, model: RSS
         "margin": (_Margin(model), (feat,)),
         "decoder": (_Decoder(model), (feat,)),
     }
+    extra: dict[str, Any] = {}
+    if baselines is not None:
+        networks["critic"] = (baselines["critic"], (feat, torch.tensor([[0.5], [-1.0]])))
+        networks["ood"] = (baselines["ood"], (h, s, torch.tensor([[0.5], [-1.0]])))
+        networks["unisafe_value"] = (ValueAndGrad(baselines["unisafe"].value), (feat,))
+        extra = {k: baselines[k] for k in ("acofi_q_max", "ood_threshold", "ood_penalty")}
+        calibration = {**calibration, "method": calibration["method"]
+                       + "; baselines: " + json.dumps(baselines["record"])}
     q_max = calibration.pop("q_max")
     return write_bundle(
         job.out,
@@ -490,7 +566,8 @@ def export_bundle(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, model: RSS
         latent={"deter_size": c.deter, "stoch_size": c.stoch, "stoch_kind": "gaussian",
                 "embed_size": c.embed},
         filter={"delta": p.delta, "gamma": p.value.gamma_end, "aci_alpha": 0.2,
-                "aci_lambda": 0.05, "q_max": q_max, "pgd_steps": 20, "pgd_restarts": 4},
+                "aci_lambda": 0.05, "q_max": q_max, "pgd_steps": 20, "pgd_restarts": 4,
+                **extra},
         networks=networks,
         calibration=calibration,
         training={
@@ -518,8 +595,10 @@ def run(job: DubinsJob) -> Manifest:
     calibration = stage_calibrate(job, p, env, model, data["calib"])
     quality = stage_quality(job, p, env, model, learner, data["test"])
     quality["margin_fit"] = margin_stats
+    baselines = stage_baselines(job, p, env, model, learner, data)
+    quality["baselines"] = baselines["record"]
     (job.work / "quality.json").write_text(json.dumps(quality, indent=2))
     manifest = export_bundle(job, p, env, model, learner, calibration, quality,
-                             dubins_data.summary(data["train"]))
+                             dubins_data.summary(data["train"]), baselines)
     log(f"bundle written to {job.out}")
     return manifest

@@ -79,7 +79,13 @@ class ValueLearner:
         action_low: float,
         action_high: float,
         cfg: ValueTrainConfig,
+        ood_fn: Callable[[Tensor, Tensor, Tensor], Tensor] | None = None,
+        ood_threshold: float = math.inf,
+        ood_penalty: float = 1.0,
     ) -> None:
+        """`ood_fn(h, s, a)` (UNISafe): where its score exceeds `ood_threshold`, the margin of
+        that transition is -ood_penalty, so the value learns to avoid what the data never
+        showed."""
         if cfg.actor not in ("distill", "ddpg"):
             raise ValueError(f"actor must be 'distill' or 'ddpg', got {cfg.actor!r}")
         torch.manual_seed(cfg.seed)
@@ -88,6 +94,9 @@ class ValueLearner:
         self.actions = torch.as_tensor(actions, dtype=torch.float32).reshape(len(actions), -1)
         self.step_fn = step_fn
         self.margin_fn = margin_fn
+        self.ood_fn = ood_fn
+        self.ood_threshold = ood_threshold
+        self.ood_penalty = ood_penalty
         hid = [cfg.hidden] * cfg.layers
         self.value = MLP(feat_size, hid, 1, activation="silu", layer_norm=True)
         self.target = copy.deepcopy(self.value).requires_grad_(False)
@@ -144,11 +153,15 @@ class ValueLearner:
                 lz = lz.clamp(-cfg.margin_clip, cfg.margin_clip)
             nxt = self.successors(z)
             vn = self.v(self.target, nxt.flatten(0, 1)).reshape(nxt.shape[:2])
-            best, arg = vn.max(1)
+            cands = self.actions.unsqueeze(0).expand(len(z), -1, -1)
             if cfg.actor == "ddpg":
-                best = torch.maximum(best, self.v(self.target, self.successor(z, self.act(z))))
-            y = (1 - gamma) * lz + gamma * torch.minimum(lz, best)
-            a_star = self.actions[arg]
+                a_pi = self.act(z)
+                vn = torch.cat([vn, self.v(self.target, self.successor(z, a_pi))[:, None]], 1)
+                cands = torch.cat([cands, a_pi[:, None]], 1)
+            la = self.transition_margin(z, lz, cands)
+            ya = (1 - gamma) * la + gamma * torch.minimum(la, vn)
+            y, arg = ya.max(1)
+            a_star = cands[torch.arange(len(z)), arg]
         v = self.v(self.value, z)
         v_loss = ((v - y) ** 2).mean()
         a = self.act(z)
@@ -167,6 +180,19 @@ class ValueLearner:
         return {"v_loss": float(v_loss.detach()), "p_loss": float(p_loss.detach()), "gamma": gamma,
                 "v_mean": float(v.detach().mean()), "unsafe_frac": float((y < 0).float().mean())}
 
+    def transition_margin(self, z: Tensor, lz: Tensor, cands: Tensor) -> Tensor:
+        """l per (state, candidate action) [N, K]: l(z), or -penalty where the ensemble says the
+        transition is out of distribution."""
+        la = lz[:, None].expand(-1, cands.shape[1])
+        if self.ood_fn is None:
+            return la
+        n, k = cands.shape[:2]
+        h, s = z[:, : self.deter], z[:, self.deter :]
+        score = self.ood_fn(h.repeat_interleave(k, 0), s.repeat_interleave(k, 0),
+                            cands.reshape(n * k, -1)).reshape(n, k)
+        return torch.where(score > self.ood_threshold, torch.full_like(la, -self.ood_penalty),
+                           la)
+
     def state_dict(self) -> dict:
         return {"value": self.value.state_dict(), "target": self.target.state_dict(),
                 "policy": self.policy.state_dict(), "opt": self.opt.state_dict(),
@@ -181,17 +207,19 @@ class ValueLearner:
 
 
 def train_value(
-    learner: ValueLearner, bank: Tensor, out_dir: Path, progress: bool = True
+    learner: ValueLearner, bank: Tensor, out_dir: Path, progress: bool = True,
+    name: str = "value",
 ) -> ValueLearner:
-    """Train (or resume) on a bank of posterior features; checkpoints and a log in out_dir."""
+    """Train (or resume) on a bank of posterior features; checkpoints and a log in out_dir
+    (`name`.pt, `name`.jsonl: UNISafe's value trains beside the main one)."""
     cfg = learner.cfg
     out_dir.mkdir(parents=True, exist_ok=True)
-    ckpt = out_dir / "value.pt"
+    ckpt = out_dir / f"{name}.pt"
     if ckpt.is_file():
         learner.load_state_dict(torch.load(ckpt, weights_only=False))
     rng = np.random.default_rng([cfg.seed, learner.step])
-    log = (out_dir / "value.jsonl").open("a")
-    bar = tqdm(total=cfg.steps, initial=learner.step, desc="safety value", disable=not progress)
+    log = (out_dir / f"{name}.jsonl").open("a")
+    bar = tqdm(total=cfg.steps, initial=learner.step, desc=name, disable=not progress)
     t0 = time.time()
     while learner.step < cfg.steps:
         starts = bank[torch.from_numpy(rng.integers(0, len(bank), cfg.batch // 4))]

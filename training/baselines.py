@@ -1,0 +1,204 @@
+"""The paper's baselines, training side: ACoFi's critic and UNISafe's ensemble and OOD score.
+
+- ACoFi needs a critic Q(z, a). Ours is the one the safety value's backup already defines,
+  Q(z, a) = (1 - gamma) l(z) + gamma min(l(z), V(z'(a))), with z'(a) the world model's
+  prior-mean successor: exported as one graph (dynamics step, margin head, value MLP), so the
+  critic ACoFi checks is exactly the one V was fitted to, not a second learned approximation.
+- UNISafe needs epistemic uncertainty of the dynamics: an ensemble of one-step predictors of the
+  next deterministic state h' from (h, s, a), each a diagonal Gaussian trained with the Gaussian
+  negative log-likelihood beside the (frozen) world model, and the Jensen-Renyi divergence (order
+  2) of the ensemble as the OOD score, computed in the exported graph:
+  JRD = H2(mixture) - mean_i H2(N_i), with H2 the Renyi-2 entropy, closed form for Gaussian
+  mixtures. Its threshold is a conformal quantile of the score on held-out in-distribution
+  transitions; above it, UNISafe's margin is an OOD penalty (training/value.py's ood_fn).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from training.export import MLP
+
+StepFn = Callable[[Tensor, Tensor, Tensor], tuple[Tensor, Tensor]]
+LOG_2PI = math.log(2 * math.pi)
+
+
+class CompositeCritic(nn.Module):
+    """(feat, action) -> Q(z, a) = (1 - gamma) l(z) + gamma min(l(z), V(z'(a)))."""
+
+    def __init__(self, step: nn.Module, margin: nn.Module, value: nn.Module, deter: int,
+                 gamma: float) -> None:
+        super().__init__()
+        self.step, self.margin, self.value = step, margin, value
+        self.deter, self.gamma = deter, gamma
+
+    def forward(self, feat: Tensor, action: Tensor) -> Tensor:
+        h, s = feat[:, : self.deter], feat[:, self.deter :]
+        h2, s2 = self.step(h, s, action)
+        v = self.value(torch.cat([h2, s2], dim=-1)).squeeze(-1)
+        lz = self.margin(feat).squeeze(-1)
+        return (1 - self.gamma) * lz + self.gamma * torch.minimum(lz, v)
+
+
+@dataclass(frozen=True)
+class EnsembleConfig:
+    members: int = 5
+    hidden: int = 256
+    layers: int = 2
+    steps: int = 3000
+    batch: int = 512
+    lr: float = 1e-3
+    min_logvar: float = -8.0
+    max_logvar: float = 2.0
+    seed: int = 0
+    log_every: int = 250
+
+
+class DynamicsEnsemble(nn.Module):
+    """E independent MLPs (h, s, a) -> mean and log-variance of h' (diagonal Gaussians)."""
+
+    def __init__(self, deter: int, stoch: int, action: int, cfg: EnsembleConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.deter = deter
+        self.members = nn.ModuleList(
+            MLP(deter + stoch + action, [cfg.hidden] * cfg.layers, 2 * deter,
+                activation="silu", layer_norm=True)
+            for _ in range(cfg.members)
+        )
+
+    def member(self, e: int, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Member e on x = [h, s, a]: mean and log-variance (soft-clamped to the range)."""
+        out = self.members[e](x)
+        mean, raw = out[..., : self.deter], out[..., self.deter :]
+        lo, hi = self.cfg.min_logvar, self.cfg.max_logvar
+        logvar = hi - nn.functional.softplus(hi - raw)
+        return mean, lo + nn.functional.softplus(logvar - lo)
+
+    def forward(self, h: Tensor, s: Tensor, a: Tensor) -> tuple[Tensor, Tensor]:
+        """mean, logvar: [B, E, D] each."""
+        x = torch.cat([h, s, a], dim=-1)
+        outs = [self.member(e, x) for e in range(len(self.members))]
+        return torch.stack([o[0] for o in outs], 1), torch.stack([o[1] for o in outs], 1)
+
+
+def renyi2_jrd(mean: Tensor, logvar: Tensor) -> Tensor:
+    """Jensen-Renyi divergence (order 2) of an equal-weight mixture of diagonal Gaussians.
+
+    mean, logvar [B, E, D] -> [B]. H2(sum_i w_i N_i) = -log sum_ij w_i w_j N(mu_i; mu_j, S_i+S_j)
+    and H2(N_i) = D/2 log(4 pi) + 1/2 sum log var_i.
+    """
+    B, E, D = mean.shape
+    var = logvar.exp()
+    vs = var.unsqueeze(2) + var.unsqueeze(1)  # [B, E, E, D]
+    diff = mean.unsqueeze(2) - mean.unsqueeze(1)
+    log_n = -0.5 * (D * LOG_2PI + vs.log().sum(-1) + (diff * diff / vs).sum(-1))  # [B, E, E]
+    h_mix = -(torch.logsumexp(log_n.reshape(B, E * E), dim=-1) - 2 * math.log(E))
+    h_each = 0.5 * D * math.log(4 * math.pi) + 0.5 * logvar.sum(-1)  # [B, E]
+    return h_mix - h_each.mean(-1)
+
+
+class OODScore(nn.Module):
+    """(h, s, a) -> the ensemble's JRD: the exported `ood` role."""
+
+    def __init__(self, ensemble: DynamicsEnsemble) -> None:
+        super().__init__()
+        self.ensemble = ensemble
+
+    def forward(self, h: Tensor, s: Tensor, action: Tensor) -> Tensor:
+        mean, logvar = self.ensemble(h, s, action)
+        return renyi2_jrd(mean, logvar)
+
+
+def gaussian_nll(mean: Tensor, logvar: Tensor, target: Tensor) -> Tensor:
+    """Diagonal Gaussian NLL, summed over dimensions, averaged over the batch."""
+    return 0.5 * (logvar + (target - mean) ** 2 / logvar.exp() + LOG_2PI).sum(-1).mean()
+
+
+def train_ensemble(ens: DynamicsEnsemble, h: Tensor, s: Tensor, a: Tensor, h_next: Tensor,
+                   out_dir: Path, progress: bool = True) -> dict[str, float]:
+    """Each member sees its own bootstrap resample of the transitions (diversity)."""
+    cfg = ens.cfg
+    n = len(h)
+    if n == 0 or not (len(s) == len(a) == len(h_next) == n):
+        raise ValueError("ensemble training needs equally many (h, s, a, h') transitions")
+    gen = torch.Generator().manual_seed(cfg.seed)
+    boot = torch.randint(0, n, (cfg.members, n), generator=gen)
+    opt = torch.optim.Adam(ens.parameters(), lr=cfg.lr)
+    log = (out_dir / "ensemble.jsonl").open("a")
+    t0 = time.time()
+    nll = torch.zeros(cfg.members)
+    for step in tqdm(range(1, cfg.steps + 1), desc="ensemble", disable=not progress):
+        cols = torch.randint(0, n, (min(cfg.batch, n),), generator=gen)
+        idx = boot[:, cols]  # [E, batch]: member e trains on its own resample
+        nll = torch.stack([
+            gaussian_nll(*ens.member(e, torch.cat([h[idx[e]], s[idx[e]], a[idx[e]]], -1)),
+                         h_next[idx[e]])
+            for e in range(cfg.members)])
+        loss = nll.sum()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            log.write(json.dumps({"step": step, "nll": nll.detach().tolist(),
+                                  "s": round(time.time() - t0, 1)}) + "\n")
+            log.flush()
+    log.close()
+    ens.eval()
+    for p in ens.parameters():
+        p.requires_grad_(False)
+    return {"nll_per_member": [float(x) for x in nll.detach()], "transitions": n}
+
+
+@torch.no_grad()
+def scores(score: nn.Module, h: Tensor, s: Tensor, a: Tensor, chunk: int = 2048) -> np.ndarray:
+    return torch.cat([score(h[k : k + chunk], s[k : k + chunk], a[k : k + chunk])
+                      for k in range(0, len(h), chunk)]).numpy()
+
+
+@torch.no_grad()
+def acofi_scores(critic: nn.Module, value: nn.Module, margin: nn.Module, feats: Tensor,
+                 actions: Tensor, gamma: float) -> np.ndarray:
+    """ACoFi's scores along one trajectory, as the service computes them: feats [T, F] are the
+    posterior features, actions [T - 1, A] the executed actions; returns [T - 1]."""
+    q = critic(feats[:-1], actions)
+    lz = margin(feats[:-1]).reshape(-1)
+    realised = (1 - gamma) * lz + gamma * torch.minimum(lz, value(feats[1:]).reshape(-1))
+    return (q - realised).clamp(min=0.0).numpy()
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    ensemble: EnsembleConfig = EnsembleConfig()
+    ood_alpha: float = 0.05
+    """The OOD threshold is the (1 - ood_alpha) conformal quantile of in-distribution scores."""
+    ood_penalty: float = 1.0
+
+
+def fit_ensemble_stage(work: Path, model_dims: tuple[int, int, int],
+                       transitions: tuple[Tensor, ...], cfg: EnsembleConfig,
+                       progress: bool) -> DynamicsEnsemble:
+    """Train (or load, from work/ensemble.pt) the dynamics ensemble on (h, s, a, h') tuples."""
+    deter, stoch, action = model_dims
+    ens = DynamicsEnsemble(deter, stoch, action, cfg)
+    ckpt = work / "ensemble.pt"
+    if ckpt.is_file():
+        ens.load_state_dict(torch.load(ckpt, weights_only=False)["ensemble"])
+        ens.eval()
+        for p in ens.parameters():
+            p.requires_grad_(False)
+        return ens
+    torch.manual_seed(cfg.seed)
+    stats = train_ensemble(ens, *transitions, work, progress=progress)
+    torch.save({"ensemble": ens.state_dict(), "stats": stats}, ckpt)
+    return ens
