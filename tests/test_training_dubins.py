@@ -23,7 +23,7 @@ def test_tiny_pipeline_makes_a_loadable_bundle(dubins_tiny_bundle: Path) -> None
     assert m.name == "dubins-tiny"
     assert {o.name for o in m.observation} == {"image", "heading"}
     assert set(m.networks) == {"encoder", "dynamics", "posterior", "value", "policy", "margin",
-                               "decoder"}
+                               "decoder", "critic", "ood", "unisafe_value"}
     assert m.filter.q_max > 0 and np.isfinite(m.filter.q_max)
     assert m.calibration.n_cal == 12 and len(m.calibration.trajectory_quantiles) == 12
     q = m.training.metrics["quality"]
