@@ -139,3 +139,30 @@ def test_study_condition_names() -> None:
     for bad in ("fast", "dt-1", "stale-2", "dtx"):
         with pytest.raises(ValueError, match="condition"):
             parse_condition(bad)
+
+
+def test_replay_through_the_service(franka_tiny_bundle: Path, tmp_path: Path) -> None:
+    from clients.replay import DEFAULT_SET, load_set
+
+    _, episodes = load_set(DEFAULT_SET)
+    counts = {o: sum(e["outcome"] == o for e in episodes) for o in ("success", "failure")}
+    assert counts == {"success": 20, "failure": 20}
+    out = tmp_path / "replay.json"
+    r = subprocess.run(
+        [sys.executable, "-m", "clients.replay", "--env", "franka", "--bundle",
+         str(franka_tiny_bundle), "--filter", "latentsafe", "--per-outcome", "1",
+         "--json", str(out)],
+        capture_output=True, text=True, timeout=600, cwd=ROOT,
+    )
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert res["failures"] == 1 and res["successes"] == 1
+    assert 0 <= res["rescued"] <= 1 and 0 <= res["preserved"] <= 1
+    fail = next(e for e in res["per_episode"] if e["recorded"] == "failure")
+    recorded = next(e for e in episodes if e["outcome"] == "failure")
+    # re-rendered from the recorded states, the failure happens where it was recorded
+    assert fail["outcome"] == "failure" and fail["failure_step"] == recorded["first_event_step"]
+    r = subprocess.run([sys.executable, "-m", "clients.replay", "--env", "franka", "--url",
+                        "http://127.0.0.1:1", "--filter", "none", "--trajectories",
+                        str(tmp_path / "nothing")], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 2 and "trajectories.json" in r.stderr
