@@ -24,7 +24,8 @@ def test_tiny_pipeline_makes_a_loadable_bundle(franka_tiny_bundle: Path) -> None
     assert [o.name for o in m.observation] == ["wrist_rgb", "top_rgb", "proprio"]
     assert m.action.size == 7
     assert set(m.networks) == {"encoder", "dynamics", "posterior", "value", "policy", "margin",
-                               "decoder"}
+                               "decoder", "critic", "ood", "unisafe_value"}
+    assert m.filter.acofi_q_max is not None and m.filter.ood_threshold is not None
     assert [o.name for o in m.networks["decoder"].outputs] == ["wrist_rgb", "top_rgb"]
     assert m.filter.q_max > 0 and np.isfinite(m.filter.q_max)
     assert m.calibration.n_cal == 3

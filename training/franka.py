@@ -32,6 +32,15 @@ from torch import Tensor, nn
 from service.aci import conformal_quantile
 from service.bundle import Manifest
 from training import franka_data
+from training.baselines import (
+    BaselineConfig,
+    CompositeCritic,
+    EnsembleConfig,
+    OODScore,
+    acofi_scores,
+    fit_ensemble_stage,
+    scores,
+)
 from training.export import ValueAndGrad, write_bundle
 from training.franka_data import CollectConfig, FrankaData
 from training.quality import auroc, filter_means, to_tensor
@@ -82,6 +91,8 @@ class FrankaPreset:
     shift_dts: tuple[float, ...] = (0.05, 0.2)
     fail_horizon: int = 10
     """V's score: does V(feat) <= 0 flag the steps within this many steps of a failure?"""
+    baselines: BaselineConfig | None = field(default_factory=BaselineConfig)
+    """ACoFi's and UNISafe's networks (None: the bundle ships the paper's method only)."""
 
 
 PRESETS: dict[str, FrankaPreset] = {
@@ -101,6 +112,8 @@ PRESETS: dict[str, FrankaPreset] = {
                                warmup_steps=10, log_every=20, ckpt_every=20, actor="ddpg"),
         alpha_cal=0.5,
         alpha_traj=0.5,
+        baselines=BaselineConfig(ensemble=EnsembleConfig(members=5, hidden=32, steps=20,
+                                                         batch=64)),
     ),
 }
 
@@ -209,14 +222,15 @@ def step_fn(model: RSSM):
     return f
 
 
-def make_learner(model: RSSM, p: FrankaPreset, seed: int) -> ValueLearner:
+def make_learner(model: RSSM, p: FrankaPreset, seed: int, **ood: Any) -> ValueLearner:
+    """The safety value's learner; `ood` (ood_fn, ood_threshold, ood_penalty) makes UNISafe's."""
     cfg = model.cfg
     for prm in model.parameters():
         prm.requires_grad_(False)
     return ValueLearner(
         feat_size=cfg.deter + cfg.stoch, deter=cfg.deter, actions=candidate_actions(),
         step_fn=step_fn(model), margin_fn=lambda z: model.margin_head(z).squeeze(-1),
-        action_low=-1.0, action_high=1.0, cfg=replace(p.value, seed=seed))
+        action_low=-1.0, action_high=1.0, cfg=replace(p.value, seed=seed), **ood)
 
 
 def stage_value(job: FrankaJob, p: FrankaPreset, model: RSSM, train: FrankaData) -> ValueLearner:
@@ -299,6 +313,56 @@ def stage_quality(p: FrankaPreset, model: RSSM, learner: ValueLearner,
     return res
 
 
+def stage_baselines(job: FrankaJob, p: FrankaPreset, model: RSSM, learner: ValueLearner,
+                    data: dict[str, FrankaData]) -> dict[str, Any]:
+    """ACoFi (the value's own backup as critic, its q cap calibrated) and UNISafe (dynamics
+    ensemble, JRD threshold, its own value and actor trained with the OOD margin)."""
+    assert p.baselines is not None
+    c, b = model.cfg, p.baselines
+
+    def feats(d: FrankaData) -> list[tuple[Tensor, Tensor, Tensor]]:
+        out = []
+        for sl in episodes(d):
+            h, post, _ = filtered(model, d, sl)
+            out.append((h, post, to_tensor(d.action[sl][:-1].astype(np.float32))))
+        return out
+
+    train = feats(data["train"])
+    trans = tuple(torch.cat(x) for x in zip(*[(h[:-1], s[:-1], a, h[1:]) for h, s, a in train],
+                                            strict=True))
+    ens = fit_ensemble_stage(job.work, (c.deter, c.stoch, ACTION), trans,
+                             replace(b.ensemble, seed=job.seed), job.progress)
+    ood = OODScore(ens)
+    calib = feats(data["calib"])
+    cal = [torch.cat(x) for x in zip(*[(h[:-1], s[:-1], a) for h, s, a in calib], strict=True)]
+    ood_cal = scores(ood, *cal)
+    ood_threshold = conformal_quantile(ood_cal.tolist(), b.ood_alpha)
+    log(f"unisafe: JRD threshold {ood_threshold:.4f} from {len(ood_cal)} transitions")
+    uni = make_learner(model, p, job.seed, ood_fn=ood, ood_threshold=ood_threshold,
+                       ood_penalty=b.ood_penalty)
+    ckpt = job.work / "value_unisafe.pt"
+    if ckpt.is_file():
+        uni.load_state_dict(torch.load(ckpt, weights_only=False))
+    if uni.step < p.value.steps:
+        uni = train_value(uni, torch.load(job.work / "bank.pt"), job.work,
+                          progress=job.progress, name="value_unisafe")
+    uni.value.eval()
+    uni.policy.eval()
+    critic = CompositeCritic(_Dynamics(model), model.margin_head, learner.value, c.deter,
+                             p.value.gamma_end)
+    acofi = [acofi_scores(critic, learner.value, model.margin_head, torch.cat([h, s], -1), a,
+                          p.value.gamma_end) for h, s, a in calib]
+    q_i = [conformal_quantile(e.tolist(), p.alpha_traj) for e in acofi if len(e)]
+    acofi_q_max = conformal_quantile(q_i, p.alpha_cal)
+    log(f"acofi: q cap {acofi_q_max:.4f} from {len(q_i)} trajectories")
+    return {"critic": critic, "ood": ood, "unisafe": uni, "acofi_q_max": acofi_q_max,
+            "ood_threshold": ood_threshold, "ood_penalty": b.ood_penalty,
+            "record": {"acofi_q_max": acofi_q_max, "acofi_trajectory_quantiles": q_i,
+                       "ood_threshold": ood_threshold, "ood_alpha": b.ood_alpha,
+                       "ood_calibration_transitions": len(ood_cal),
+                       "ensemble_members": b.ensemble.members}}
+
+
 # ---------------------------------------------------------------------------------------------
 # export
 
@@ -361,7 +425,8 @@ class _Decoder(nn.Module):
 
 
 def export_bundle(job: FrankaJob, p: FrankaPreset, model: RSSM, learner: ValueLearner,
-                  calibration: dict, quality: dict, data: dict[str, FrankaData]) -> Manifest:
+                  calibration: dict, quality: dict, data: dict[str, FrankaData],
+                  baselines: dict[str, Any] | None = None) -> Manifest:
     c = model.cfg
     F_ = c.deter + c.stoch
     B = 2
@@ -383,6 +448,14 @@ def export_bundle(job: FrankaJob, p: FrankaPreset, model: RSSM, learner: ValueLe
         "margin": (_Margin(model), (feat,)),
         "decoder": (_Decoder(model), (feat,)),
     }
+    extra: dict[str, Any] = {}
+    calibration = dict(calibration)
+    if baselines is not None:
+        networks["critic"] = (baselines["critic"], (feat, act))
+        networks["ood"] = (baselines["ood"], (h, s, act))
+        networks["unisafe_value"] = (ValueAndGrad(baselines["unisafe"].value), (feat,))
+        extra = {k: baselines[k] for k in ("acofi_q_max", "ood_threshold", "ood_penalty")}
+        calibration["method"] += "; baselines: " + json.dumps(baselines["record"])
     q_max = calibration.pop("q_max")
     counts = {k: {o: int((v.outcome == o).sum()) for o in franka_data.OUTCOMES}
               for k, v in data.items()}
@@ -407,7 +480,8 @@ def export_bundle(job: FrankaJob, p: FrankaPreset, model: RSSM, learner: ValueLe
         latent={"deter_size": c.deter, "stoch_size": c.stoch, "stoch_kind": "gaussian",
                 "embed_size": c.embed},
         filter={"delta": p.delta, "gamma": p.value.gamma_end, "aci_alpha": 0.2,
-                "aci_lambda": 0.05, "q_max": q_max, "pgd_steps": 20, "pgd_restarts": 4},
+                "aci_lambda": 0.05, "q_max": q_max, "pgd_steps": 20, "pgd_restarts": 4,
+                **extra},
         networks=networks,
         calibration=calibration,
         training={
@@ -432,4 +506,10 @@ def run(job: FrankaJob) -> Manifest:
     (job.work / "quality.json").write_text(json.dumps(quality, indent=2))
     manifest = export_bundle(job, p, model, learner, calibration, quality, data)
     log(f"bundle written to {job.out}")
+    if p.baselines is not None:  # the method's bundle is usable while the baselines train
+        baselines = stage_baselines(job, p, model, learner, data)
+        quality["baselines"] = baselines["record"]
+        (job.work / "quality.json").write_text(json.dumps(quality, indent=2))
+        manifest = export_bundle(job, p, model, learner, calibration, quality, data, baselines)
+        log(f"bundle with the baselines written to {job.out}")
     return manifest
