@@ -33,7 +33,7 @@ from training.baselines import (
     scores,
 )
 from training.export import ValueAndGrad, write_bundle
-from training.margin import MarginFitConfig, fit_margin, graded_target
+from training.margin import MarginFitConfig, graded_target, margin_stage
 from training.quality import (
     auroc,
     binary_scores,
@@ -151,37 +151,26 @@ def stage_margin(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, model: RSSM
     """Refit model.margin_head to the graded target on frozen posterior and prior features."""
     if p.margin_scale is None:
         return None
-    ckpt = job.work / "margin.pt"
-    if ckpt.is_file():
-        state = torch.load(ckpt, weights_only=False)
-        if state["scale"] == p.margin_scale:
-            model.margin_head.load_state_dict(state["head"])
-            return state["stats"]
-    feats, targets = [], []
-    with torch.no_grad():
+    scale = p.margin_scale
+
+    @torch.no_grad()
+    def samples() -> tuple[Tensor, Tensor]:
+        feats, targets = [], []
         for i, L in enumerate(data_lengths(train)):
             st = train["states"][i, : L + 1]
             obs = dubins_data.observation(st, env)
             h, post, prior = filter_means(
                 model, to_tensor(obs["image"]), to_tensor(obs["heading"]),
                 to_tensor(train["actions"][i, :L].reshape(-1, 1)))
-            y = torch.from_numpy(graded_target(obstacle_margin(st, env), p.margin_scale))
+            y = torch.from_numpy(graded_target(obstacle_margin(st, env), scale))
             feats += [torch.cat([h, post], -1), torch.cat([h[1:], prior[1:]], -1)]
             targets += [y, y[1:]]
-    stale = job.work / "value.pt"
-    if stale.is_file():  # a value trained on another margin is not this margin's value
-        log(f"margin: new margin head, so the old safety value {stale} is discarded")
-        stale.unlink()
-    torch.manual_seed(job.seed)
-    stats = fit_margin(model.margin_head, torch.cat(feats), torch.cat(targets),
-                       replace(p.margin_fit, seed=job.seed), job.work / "margin.jsonl",
-                       progress=job.progress)
-    for prm in model.margin_head.parameters():
-        prm.requires_grad_(False)
-    stats["scale"] = p.margin_scale
-    log(f"margin: graded target clip(d / {p.margin_scale}, -1, 1): {stats}")
-    torch.save({"head": model.margin_head.state_dict(), "scale": p.margin_scale,
-                "stats": stats}, ckpt)
+        return torch.cat(feats), torch.cat(targets)
+
+    stats, fitted = margin_stage(job.work, model.margin_head, scale, samples,
+                                 replace(p.margin_fit, seed=job.seed), job.progress)
+    if fitted:
+        log(f"margin: graded target clip(d / {scale}, -1, 1): {stats}")
     return stats
 
 

@@ -8,7 +8,11 @@ collect -> world model -> safety value -> calibrate -> quality -> export, as for
   so one encoder sees both views; the centroid branch finds the globe, vase and gripper in either.
 - Privileged training targets (never exported): globe and vase positions (decimetres, so that they
   weigh like the Dubins arena's units) and the vase's tilt, read from the recorded env states.
-- The margin is the co-trained hinge on the failure labels (vase tilted past the limit).
+- The margin is graded like Dubins's (training/margin.py): the world model's hinge head is
+  refitted on frozen features to l* = clip(d / 0.1 m, -1, 1), d the clearance between the vase
+  and what can hit it (the globe, the fingers) where they overlap in height, and -1 once
+  the vase is tilted past the failure limit: "do not touch the vase", graded over the 10 cm
+  (two to three steps of carrying motion) in which a stop is still possible.
 - The safety policy is continuous (7-D pd_ee_delta_pose actions): actor-critic in imagination
   (training/value.py, actor = "ddpg") with a few fixed candidate motions in the backup's max.
 - The quality gate is the AUROC of e_t between nominal transitions and transitions under the
@@ -43,6 +47,7 @@ from training.baselines import (
 )
 from training.export import ValueAndGrad, write_bundle
 from training.franka_data import CollectConfig, FrankaData
+from training.margin import MarginFitConfig, graded_target, margin_stage
 from training.quality import auroc, filter_means, to_tensor
 from training.rssm import RSSM, RSSMConfig
 from training.value import ValueLearner, ValueTrainConfig, train_value
@@ -53,6 +58,23 @@ ACTION = 7
 IMAGE = 64
 PRIV_SCALE = np.array([10, 10, 10, 10, 10, 10, 1], dtype=np.float32)
 """globe xyz, vase xyz in decimetres; tilt in radians."""
+ROBOT_BASE = np.array([-0.615, 0.0, 0.0], dtype=np.float32)
+VASE_RADIUS, VASE_HEIGHT, GLOBE_RADIUS, FINGER_RADIUS = 0.018, 0.11, 0.03, 0.03
+"""FINGER_RADIUS: the fingers around the TCP when closed on the globe (its radius)."""
+FAIL_TILT = np.radians(25.0)
+
+
+def vase_clearance(d: FrankaData) -> np.ndarray:
+    """Signed clearance (m) of the vase per frame: the smaller horizontal gap to the globe and to
+    the fingers where they reach below the vase's top (else 1 m); -1 once the vase has failed."""
+    globe, vase, tilt = d.privileged[:, 0:3], d.privileged[:, 3:6], d.privileged[:, 6]
+    tcp = d.proprio[:, 8:11] + ROBOT_BASE
+    far = np.float32(1.0)
+    g = np.hypot(*(globe[:, :2] - vase[:, :2]).T) - (GLOBE_RADIUS + VASE_RADIUS)
+    g = np.where(globe[:, 2] - GLOBE_RADIUS < VASE_HEIGHT, g, far)
+    f = np.hypot(*(tcp[:, :2] - vase[:, :2]).T) - (FINGER_RADIUS + VASE_RADIUS)
+    f = np.where(tcp[:, 2] - 0.01 < VASE_HEIGHT, f, far)
+    return np.where(tilt > FAIL_TILT, -1.0, np.minimum(g, f)).astype(np.float32)
 
 
 def candidate_actions() -> np.ndarray:
@@ -91,6 +113,9 @@ class FrankaPreset:
     shift_dts: tuple[float, ...] = (0.05, 0.2)
     fail_horizon: int = 10
     """V's score: does V(feat) <= 0 flag the steps within this many steps of a failure?"""
+    margin_scale: float | None = 0.1
+    """Graded margin clip(clearance / scale, -1, 1) in metres; None keeps the hinge head."""
+    margin_fit: MarginFitConfig = field(default_factory=MarginFitConfig)
     baselines: BaselineConfig | None = field(default_factory=BaselineConfig)
     """ACoFi's and UNISafe's networks (None: the bundle ships the paper's method only)."""
 
@@ -112,6 +137,7 @@ PRESETS: dict[str, FrankaPreset] = {
                                warmup_steps=10, log_every=20, ckpt_every=20, actor="ddpg"),
         alpha_cal=0.5,
         alpha_traj=0.5,
+        margin_fit=MarginFitConfig(steps=30, batch=64),
         baselines=BaselineConfig(ensemble=EnsembleConfig(members=5, hidden=32, steps=20,
                                                          batch=64)),
     ),
@@ -212,6 +238,29 @@ def feature_bank(model: RSSM, d: FrankaData) -> Tensor:
         h, post, _ = filtered(model, d, sl)
         feats.append(torch.cat([h, post], -1))
     return torch.cat(feats)
+
+
+def stage_margin(job: FrankaJob, p: FrankaPreset, model: RSSM,
+                 train: FrankaData) -> dict[str, float] | None:
+    if p.margin_scale is None:
+        return None
+    scale = p.margin_scale
+
+    def samples() -> tuple[Tensor, Tensor]:
+        y_all = torch.from_numpy(graded_target(vase_clearance(train), scale))
+        feats, targets = [], []
+        for sl in episodes(train):
+            h, post, prior = filtered(model, train, sl)
+            y = y_all[sl]
+            feats += [torch.cat([h, post], -1), torch.cat([h[1:], prior[1:]], -1)]
+            targets += [y, y[1:]]
+        return torch.cat(feats), torch.cat(targets)
+
+    stats, fitted = margin_stage(job.work, model.margin_head, scale, samples,
+                                 replace(p.margin_fit, seed=job.seed), job.progress)
+    if fitted:
+        log(f"margin: graded clearance clip(d / {scale} m, -1, 1): {stats}")
+    return stats
 
 
 def step_fn(model: RSSM):
@@ -500,9 +549,11 @@ def run(job: FrankaJob) -> Manifest:
     data = stage_collect(job, p)
     model = stage_world_model(job, p, data["train"])
     model.eval()
+    margin_stats = stage_margin(job, p, model, data["train"])
     learner = stage_value(job, p, model, data["train"])
     calibration = stage_calibrate(p, model, data["calib"])
     quality = stage_quality(p, model, learner, data)
+    quality["margin_fit"] = margin_stats
     (job.work / "quality.json").write_text(json.dumps(quality, indent=2))
     manifest = export_bundle(job, p, model, learner, calibration, quality, data)
     log(f"bundle written to {job.out}")

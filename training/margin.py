@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,3 +87,34 @@ def fit_margin(
     sign_ok = ((pred < 0) == (targets < 0)).float().mean()
     return {"mae": float(err.mean()), "rmse": float(err.pow(2).mean().sqrt()),
             "sign_accuracy": float(sign_ok), "samples": int(feats.shape[0])}
+
+
+def margin_stage(
+    work: Path,
+    head: nn.Module,
+    scale: float,
+    samples: Callable[[], tuple[Tensor, Tensor]],
+    cfg: MarginFitConfig,
+    progress: bool = True,
+) -> tuple[dict[str, float], bool]:
+    """The resumable refit stage shared by the bundles: load work/margin.pt when it was fitted
+    at this scale, else fit `head` on `samples()` (features, targets), save it, and discard a
+    safety value trained on the old margin (work/value.pt). Returns (stats, fitted_now)."""
+    ckpt = work / "margin.pt"
+    if ckpt.is_file():
+        state = torch.load(ckpt, weights_only=False)
+        if state["scale"] == scale:
+            head.load_state_dict(state["head"])
+            for prm in head.parameters():
+                prm.requires_grad_(False)
+            return state["stats"], False
+    feats, targets = samples()
+    for name in ("value.pt", "value_unisafe.pt"):
+        (work / name).unlink(missing_ok=True)  # a value of another margin is not this one's
+    torch.manual_seed(cfg.seed)
+    stats = fit_margin(head, feats, targets, cfg, work / "margin.jsonl", progress=progress)
+    for prm in head.parameters():
+        prm.requires_grad_(False)
+    stats["scale"] = scale
+    torch.save({"head": head.state_dict(), "scale": scale, "stats": stats}, ckpt)
+    return stats, True
