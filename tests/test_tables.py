@@ -1,0 +1,44 @@
+"""clients.tables: joining study halves and replay results into one table."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from clients.tables import load_runs, replay_table, study_table
+from tests.conftest import ROOT
+
+
+def _run(cond: str, filt: str, fail: int) -> dict:
+    return {"env": "franka", "condition": cond, "filter": filt, "episodes": 10,
+            "success": 10 - fail, "failure": fail, "incompletion": 0, "steps": 300,
+            "interventions": 5, "seed": 0}
+
+
+def test_rows_follow_the_given_order(tmp_path: Path) -> None:
+    a = tmp_path / "a.json"
+    b = tmp_path / "b.json"
+    a.write_text(json.dumps({"runs": [_run("dt0.2", "pessimistic", 1), _run("dt0.2", "none", 4)]}))
+    b.write_text(json.dumps({"runs": [_run("nominal", "none", 2)]}))
+    table = study_table(load_runs([a, b]), ["nominal", "dt0.2"])
+    rows = [line for line in table.splitlines() if line.startswith("| ") and "---" not in line]
+    assert [r.split(" | ")[:2] for r in rows[1:]] == [
+        ["| nominal", "none"], ["| dt0.2", "none"], ["| dt0.2", "pessimistic"]]
+    assert "| 4 (40%) |" in rows[2] and "0.50 |" in rows[2]
+
+
+def test_replay_table_and_cli(tmp_path: Path) -> None:
+    r = {"condition": "forceful", "filter": "latentsafe", "rescued": 3, "failures": 9,
+         "preserved": 7, "successes": 11, "lead": 3}
+    assert "| forceful | latentsafe | 3 / 9 | 7 / 11 |" in replay_table([r])
+    f = tmp_path / "r.json"
+    f.write_text(json.dumps(r))
+    out = tmp_path / "t.md"
+    p = subprocess.run([sys.executable, "-m", "clients.tables", "--replays", str(f), "--out",
+                        str(out)], capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 0 and "3 / 9" in out.read_text()
+    p = subprocess.run([sys.executable, "-m", "clients.tables", str(tmp_path / "nope.json"),
+                        "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 2 and "no such file" in p.stderr
