@@ -19,8 +19,9 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -202,3 +203,72 @@ def fit_ensemble_stage(work: Path, model_dims: tuple[int, int, int],
     stats = train_ensemble(ens, *transitions, work, progress=progress)
     torch.save({"ensemble": ens.state_dict(), "stats": stats}, ckpt)
     return ens
+
+
+Episodes = list[tuple[Tensor, Tensor, Tensor]]
+"""Per episode: h [T, D], posterior means [T, S], executed actions [T - 1, A]."""
+
+
+@dataclass
+class BaselineParts:
+    """What the baselines stage hands the bundle export."""
+
+    critic: CompositeCritic
+    ood: OODScore
+    unisafe: Any
+    """UNISafe's ValueLearner (its value ships as `unisafe_value`)."""
+    acofi_q_max: float
+    ood_threshold: float
+    ood_penalty: float
+    record: dict[str, Any]
+
+    def filter_defaults(self) -> dict[str, float]:
+        return {"acofi_q_max": self.acofi_q_max, "ood_threshold": self.ood_threshold,
+                "ood_penalty": self.ood_penalty}
+
+
+def baselines_stage(
+    work: Path, cfg: BaselineConfig, *, dims: tuple[int, int, int], train: Episodes,
+    calib: Episodes, step: nn.Module, margin: nn.Module, value: nn.Module, gamma: float,
+    alpha_traj: float, alpha_cal: float, make_unisafe: Callable[..., Any], value_steps: int,
+    seed: int, progress: bool, log: Callable[[str], None],
+) -> BaselineParts:
+    """Resumable: the ensemble (work/ensemble.pt), the JRD threshold on the calibration
+    transitions, UNISafe's value (work/value_unisafe.pt, trained on work/bank.pt with the OOD
+    margin), and ACoFi's q cap from its scores along the calibration episodes (trajectory-level
+    conformal, as q_max)."""
+    from service.aci import conformal_quantile
+    from training.value import train_value
+
+    def cat(eps: Episodes, nxt: bool) -> tuple[Tensor, ...]:
+        parts = [(h[:-1], s[:-1], a, h[1:]) if nxt else (h[:-1], s[:-1], a) for h, s, a in eps]
+        return tuple(torch.cat(x) for x in zip(*parts, strict=True))
+
+    trans = cat(train, nxt=True)
+    ens = fit_ensemble_stage(work, dims, trans, replace(cfg.ensemble, seed=seed), progress)
+    ood = OODScore(ens)
+    ood_cal = scores(ood, *cat(calib, nxt=False))
+    ood_threshold = conformal_quantile(ood_cal.tolist(), cfg.ood_alpha)
+    log(f"unisafe: JRD threshold {ood_threshold:.4f} (1 - {cfg.ood_alpha} quantile of "
+        f"{len(ood_cal)} calibration transitions; training median "
+        f"{float(np.median(scores(ood, *trans[:3]))):.4f})")
+    uni = make_unisafe(ood_fn=ood, ood_threshold=ood_threshold, ood_penalty=cfg.ood_penalty)
+    ckpt = work / "value_unisafe.pt"
+    if ckpt.is_file():
+        uni.load_state_dict(torch.load(ckpt, weights_only=False))
+    if uni.step < value_steps:
+        uni = train_value(uni, torch.load(work / "bank.pt"), work, progress=progress,
+                          name="value_unisafe")
+    uni.value.eval()
+    uni.policy.eval()
+    critic = CompositeCritic(step, margin, value, dims[0], gamma)
+    acofi = [acofi_scores(critic, value, margin, torch.cat([h, s], -1), a, gamma)
+             for h, s, a in calib]
+    q_i = [conformal_quantile(e.tolist(), alpha_traj) for e in acofi if len(e)]
+    acofi_q_max = conformal_quantile(q_i, alpha_cal)
+    log(f"acofi: q cap {acofi_q_max:.4f} from {len(q_i)} trajectories")
+    record = {"acofi_q_max": acofi_q_max, "acofi_trajectory_quantiles": q_i,
+              "ood_threshold": ood_threshold, "ood_alpha": cfg.ood_alpha,
+              "ood_calibration_transitions": len(ood_cal),
+              "ensemble_members": cfg.ensemble.members}
+    return BaselineParts(critic, ood, uni, acofi_q_max, ood_threshold, cfg.ood_penalty, record)

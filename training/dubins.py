@@ -23,15 +23,7 @@ from envs.dubins import DubinsConfig, obstacle_margin, render_batch, step_dynami
 from service.aci import conformal_quantile
 from service.bundle import Manifest
 from training import dubins_data
-from training.baselines import (
-    BaselineConfig,
-    CompositeCritic,
-    EnsembleConfig,
-    OODScore,
-    acofi_scores,
-    fit_ensemble_stage,
-    scores,
-)
+from training.baselines import BaselineConfig, BaselineParts, EnsembleConfig, baselines_stage
 from training.export import ValueAndGrad, write_bundle
 from training.margin import MarginFitConfig, graded_target, margin_stage
 from training.quality import (
@@ -42,7 +34,7 @@ from training.quality import (
     one_step_errors,
     to_tensor,
 )
-from training.rssm import RSSM, RSSMConfig
+from training.rssm import RSSM, DynamicsRole, MarginRole, PosteriorRole, RSSMConfig
 from training.value import ValueLearner, ValueTrainConfig, train_value
 from training.world_model import WMTrainConfig, load_world_model, train_world_model
 
@@ -276,45 +268,18 @@ def episode_features(model: RSSM, data: dict, env: DubinsConfig) -> list[tuple[T
 
 
 def stage_baselines(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, model: RSSM,
-                    learner: ValueLearner, data: dict) -> dict[str, Any]:
+                    learner: ValueLearner, data: dict) -> BaselineParts:
     """ACoFi (critic = the value's own backup, q cap calibrated on its scores) and UNISafe
     (dynamics ensemble, JRD threshold, a value trained with the OOD margin)."""
-    c, b = model.cfg, p.baselines
-    train = episode_features(model, data["train"], env)
-    trans = tuple(torch.cat(x) for x in zip(*[(h[:-1], s[:-1], a, h[1:]) for h, s, a in train],
-                                            strict=True))
-    ens = fit_ensemble_stage(job.work, (c.deter, c.stoch, 1), trans,
-                             replace(b.ensemble, seed=job.seed), job.progress)
-    ood = OODScore(ens)
-    calib = episode_features(model, data["calib"], env)
-    cal = [torch.cat(x) for x in zip(*[(h[:-1], s[:-1], a) for h, s, a in calib], strict=True)]
-    ood_cal = scores(ood, *cal)
-    ood_threshold = conformal_quantile(ood_cal.tolist(), b.ood_alpha)
-    log(f"unisafe: JRD threshold {ood_threshold:.4f} (1 - {b.ood_alpha} quantile of "
-        f"{len(ood_cal)} calibration transitions; training median "
-        f"{float(np.median(scores(ood, *trans[:3]))):.4f})")
-    uni = make_learner(model, p, job.seed, ood_fn=ood, ood_threshold=ood_threshold,
-                       ood_penalty=b.ood_penalty)
-    ckpt = job.work / "value_unisafe.pt"
-    if ckpt.is_file():
-        uni.load_state_dict(torch.load(ckpt, weights_only=False))
-    if uni.step < p.value.steps:
-        uni = train_value(uni, torch.load(job.work / "bank.pt"), job.work,
-                          progress=job.progress, name="value_unisafe")
-    uni.value.eval()
-    critic = CompositeCritic(_Dynamics(model), model.margin_head, learner.value, c.deter,
-                             p.value.gamma_end)
-    acofi = [acofi_scores(critic, learner.value, model.margin_head, torch.cat([h, s], -1), a,
-                          p.value.gamma_end) for h, s, a in calib]
-    q_i = [conformal_quantile(e.tolist(), p.alpha_traj) for e in acofi if len(e)]
-    acofi_q_max = conformal_quantile(q_i, p.alpha_cal)
-    log(f"acofi: q cap {acofi_q_max:.4f} from {len(q_i)} trajectories")
-    return {"critic": critic, "ood": ood, "unisafe": uni, "acofi_q_max": acofi_q_max,
-            "ood_threshold": ood_threshold, "ood_penalty": b.ood_penalty,
-            "record": {"acofi_q_max": acofi_q_max, "acofi_trajectory_quantiles": q_i,
-                       "ood_threshold": ood_threshold, "ood_alpha": b.ood_alpha,
-                       "ood_calibration_transitions": len(ood_cal),
-                       "ensemble_members": b.ensemble.members}}
+    c = model.cfg
+    return baselines_stage(
+        job.work, p.baselines, dims=(c.deter, c.stoch, 1),
+        train=episode_features(model, data["train"], env),
+        calib=episode_features(model, data["calib"], env), step=DynamicsRole(model),
+        margin=model.margin_head, value=learner.value, gamma=p.value.gamma_end,
+        alpha_traj=p.alpha_traj, alpha_cal=p.alpha_cal,
+        make_unisafe=lambda **ood: make_learner(model, p, job.seed, **ood),
+        value_steps=p.value.steps, seed=job.seed, progress=job.progress, log=log)
 
 
 def _shifted_next(states: np.ndarray, actions: np.ndarray, env: DubinsConfig,
@@ -442,25 +407,6 @@ class _Encoder(nn.Module):
         return self.m.encoder(image, heading)
 
 
-class _Dynamics(nn.Module):
-    def __init__(self, m: RSSM) -> None:
-        super().__init__()
-        self.m = m
-
-    def forward(self, h: Tensor, s: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
-        h2, pm, _ = self.m.step(h, s, action)
-        return h2, pm
-
-
-class _Posterior(nn.Module):
-    def __init__(self, m: RSSM) -> None:
-        super().__init__()
-        self.m = m
-
-    def forward(self, h: Tensor, embed: Tensor) -> Tensor:
-        return self.m.posterior(h, embed)[0]
-
-
 class GreedyPolicy(nn.Module):
     """pi_safe(feat) = argmax_a V(prior feature after a), over the discrete backup actions.
 
@@ -488,15 +434,6 @@ class GreedyPolicy(nn.Module):
         return self.actions[v.argmax(dim=1)]
 
 
-class _Margin(nn.Module):
-    def __init__(self, m: RSSM) -> None:
-        super().__init__()
-        self.m = m
-
-    def forward(self, feat: Tensor) -> Tensor:
-        return self.m.margin_head(feat).squeeze(-1)
-
-
 class _Decoder(nn.Module):
     def __init__(self, m: RSSM) -> None:
         super().__init__()
@@ -508,7 +445,7 @@ class _Decoder(nn.Module):
 
 def export_bundle(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, model: RSSM,
                   learner: ValueLearner, calibration: dict, quality: dict,
-                  data_summary: dict, baselines: dict[str, Any] | None = None) -> Manifest:
+                  data_summary: dict, baselines: BaselineParts | None = None) -> Manifest:
     c = model.cfg
     F_ = c.deter + c.stoch
     B = 2
@@ -521,21 +458,21 @@ def export_bundle(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, model: RSS
     policy = GreedyPolicy(model, learner.value, ACTIONS)
     networks = {
         "encoder": (_Encoder(model), (img, head)),
-        "dynamics": (_Dynamics(model), (h, s, torch.tensor([[0.5], [-1.0]]))),
-        "posterior": (_Posterior(model), (h, embed)),
+        "dynamics": (DynamicsRole(model), (h, s, torch.tensor([[0.5], [-1.0]]))),
+        "posterior": (PosteriorRole(model), (h, embed)),
         "value": (ValueAndGrad(learner.value), (feat,)),
         "policy": (policy, (feat,)),
-        "margin": (_Margin(model), (feat,)),
+        "margin": (MarginRole(model), (feat,)),
         "decoder": (_Decoder(model), (feat,)),
     }
     extra: dict[str, Any] = {}
     if baselines is not None:
-        networks["critic"] = (baselines["critic"], (feat, torch.tensor([[0.5], [-1.0]])))
-        networks["ood"] = (baselines["ood"], (h, s, torch.tensor([[0.5], [-1.0]])))
-        networks["unisafe_value"] = (ValueAndGrad(baselines["unisafe"].value), (feat,))
-        extra = {k: baselines[k] for k in ("acofi_q_max", "ood_threshold", "ood_penalty")}
+        networks["critic"] = (baselines.critic, (feat, torch.tensor([[0.5], [-1.0]])))
+        networks["ood"] = (baselines.ood, (h, s, torch.tensor([[0.5], [-1.0]])))
+        networks["unisafe_value"] = (ValueAndGrad(baselines.unisafe.value), (feat,))
+        extra = baselines.filter_defaults()
         calibration = {**calibration, "method": calibration["method"]
-                       + "; baselines: " + json.dumps(baselines["record"])}
+                       + "; baselines: " + json.dumps(baselines.record)}
     q_max = calibration.pop("q_max")
     return write_bundle(
         job.out,
@@ -585,7 +522,7 @@ def run(job: DubinsJob) -> Manifest:
     quality = stage_quality(job, p, env, model, learner, data["test"])
     quality["margin_fit"] = margin_stats
     baselines = stage_baselines(job, p, env, model, learner, data)
-    quality["baselines"] = baselines["record"]
+    quality["baselines"] = baselines.record
     (job.work / "quality.json").write_text(json.dumps(quality, indent=2))
     manifest = export_bundle(job, p, env, model, learner, calibration, quality,
                              dubins_data.summary(data["train"]), baselines)

@@ -36,20 +36,12 @@ from torch import Tensor, nn
 from service.aci import conformal_quantile
 from service.bundle import Manifest
 from training import franka_data
-from training.baselines import (
-    BaselineConfig,
-    CompositeCritic,
-    EnsembleConfig,
-    OODScore,
-    acofi_scores,
-    fit_ensemble_stage,
-    scores,
-)
+from training.baselines import BaselineConfig, BaselineParts, EnsembleConfig, baselines_stage
 from training.export import ValueAndGrad, write_bundle
 from training.franka_data import CollectConfig, FrankaData
 from training.margin import MarginFitConfig, graded_target, margin_stage
 from training.quality import auroc, filter_means, to_tensor
-from training.rssm import RSSM, RSSMConfig
+from training.rssm import RSSM, DynamicsRole, MarginRole, PosteriorRole, RSSMConfig
 from training.value import ValueLearner, ValueTrainConfig, train_value
 from training.world_model import Stream, WMTrainConfig, load_world_model, train_world_model
 
@@ -363,11 +355,11 @@ def stage_quality(p: FrankaPreset, model: RSSM, learner: ValueLearner,
 
 
 def stage_baselines(job: FrankaJob, p: FrankaPreset, model: RSSM, learner: ValueLearner,
-                    data: dict[str, FrankaData]) -> dict[str, Any]:
+                    data: dict[str, FrankaData]) -> BaselineParts:
     """ACoFi (the value's own backup as critic, its q cap calibrated) and UNISafe (dynamics
     ensemble, JRD threshold, its own value and actor trained with the OOD margin)."""
     assert p.baselines is not None
-    c, b = model.cfg, p.baselines
+    c = model.cfg
 
     def feats(d: FrankaData) -> list[tuple[Tensor, Tensor, Tensor]]:
         out = []
@@ -376,40 +368,12 @@ def stage_baselines(job: FrankaJob, p: FrankaPreset, model: RSSM, learner: Value
             out.append((h, post, to_tensor(d.action[sl][:-1].astype(np.float32))))
         return out
 
-    train = feats(data["train"])
-    trans = tuple(torch.cat(x) for x in zip(*[(h[:-1], s[:-1], a, h[1:]) for h, s, a in train],
-                                            strict=True))
-    ens = fit_ensemble_stage(job.work, (c.deter, c.stoch, ACTION), trans,
-                             replace(b.ensemble, seed=job.seed), job.progress)
-    ood = OODScore(ens)
-    calib = feats(data["calib"])
-    cal = [torch.cat(x) for x in zip(*[(h[:-1], s[:-1], a) for h, s, a in calib], strict=True)]
-    ood_cal = scores(ood, *cal)
-    ood_threshold = conformal_quantile(ood_cal.tolist(), b.ood_alpha)
-    log(f"unisafe: JRD threshold {ood_threshold:.4f} from {len(ood_cal)} transitions")
-    uni = make_learner(model, p, job.seed, ood_fn=ood, ood_threshold=ood_threshold,
-                       ood_penalty=b.ood_penalty)
-    ckpt = job.work / "value_unisafe.pt"
-    if ckpt.is_file():
-        uni.load_state_dict(torch.load(ckpt, weights_only=False))
-    if uni.step < p.value.steps:
-        uni = train_value(uni, torch.load(job.work / "bank.pt"), job.work,
-                          progress=job.progress, name="value_unisafe")
-    uni.value.eval()
-    uni.policy.eval()
-    critic = CompositeCritic(_Dynamics(model), model.margin_head, learner.value, c.deter,
-                             p.value.gamma_end)
-    acofi = [acofi_scores(critic, learner.value, model.margin_head, torch.cat([h, s], -1), a,
-                          p.value.gamma_end) for h, s, a in calib]
-    q_i = [conformal_quantile(e.tolist(), p.alpha_traj) for e in acofi if len(e)]
-    acofi_q_max = conformal_quantile(q_i, p.alpha_cal)
-    log(f"acofi: q cap {acofi_q_max:.4f} from {len(q_i)} trajectories")
-    return {"critic": critic, "ood": ood, "unisafe": uni, "acofi_q_max": acofi_q_max,
-            "ood_threshold": ood_threshold, "ood_penalty": b.ood_penalty,
-            "record": {"acofi_q_max": acofi_q_max, "acofi_trajectory_quantiles": q_i,
-                       "ood_threshold": ood_threshold, "ood_alpha": b.ood_alpha,
-                       "ood_calibration_transitions": len(ood_cal),
-                       "ensemble_members": b.ensemble.members}}
+    return baselines_stage(
+        job.work, p.baselines, dims=(c.deter, c.stoch, ACTION), train=feats(data["train"]),
+        calib=feats(data["calib"]), step=DynamicsRole(model), margin=model.margin_head,
+        value=learner.value, gamma=p.value.gamma_end, alpha_traj=p.alpha_traj,
+        alpha_cal=p.alpha_cal, make_unisafe=lambda **ood: make_learner(model, p, job.seed, **ood),
+        value_steps=p.value.steps, seed=job.seed, progress=job.progress, log=log)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -425,25 +389,6 @@ class _Encoder(nn.Module):
         return self.m.encoder(torch.cat([wrist_rgb, top_rgb], dim=-1), proprio)
 
 
-class _Dynamics(nn.Module):
-    def __init__(self, m: RSSM) -> None:
-        super().__init__()
-        self.m = m
-
-    def forward(self, h: Tensor, s: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
-        h2, pm, _ = self.m.step(h, s, action)
-        return h2, pm
-
-
-class _Posterior(nn.Module):
-    def __init__(self, m: RSSM) -> None:
-        super().__init__()
-        self.m = m
-
-    def forward(self, h: Tensor, embed: Tensor) -> Tensor:
-        return self.m.posterior(h, embed)[0]
-
-
 class _Policy(nn.Module):
     def __init__(self, learner: ValueLearner) -> None:
         super().__init__()
@@ -452,15 +397,6 @@ class _Policy(nn.Module):
 
     def forward(self, feat: Tensor) -> Tensor:
         return self.policy(feat) * self.scale + self.offset
-
-
-class _Margin(nn.Module):
-    def __init__(self, m: RSSM) -> None:
-        super().__init__()
-        self.m = m
-
-    def forward(self, feat: Tensor) -> Tensor:
-        return self.m.margin_head(feat).squeeze(-1)
 
 
 class _Decoder(nn.Module):
@@ -475,7 +411,7 @@ class _Decoder(nn.Module):
 
 def export_bundle(job: FrankaJob, p: FrankaPreset, model: RSSM, learner: ValueLearner,
                   calibration: dict, quality: dict, data: dict[str, FrankaData],
-                  baselines: dict[str, Any] | None = None) -> Manifest:
+                  baselines: BaselineParts | None = None) -> Manifest:
     c = model.cfg
     F_ = c.deter + c.stoch
     B = 2
@@ -490,21 +426,21 @@ def export_bundle(job: FrankaJob, p: FrankaPreset, model: RSSM, learner: ValueLe
     act = torch.from_numpy(candidate_actions()[1:3].copy())
     networks = {
         "encoder": (_Encoder(model), (wrist, top, prop)),
-        "dynamics": (_Dynamics(model), (h, s, act)),
-        "posterior": (_Posterior(model), (h, embed)),
+        "dynamics": (DynamicsRole(model), (h, s, act)),
+        "posterior": (PosteriorRole(model), (h, embed)),
         "value": (ValueAndGrad(learner.value), (feat,)),
         "policy": (_Policy(learner), (feat,)),
-        "margin": (_Margin(model), (feat,)),
+        "margin": (MarginRole(model), (feat,)),
         "decoder": (_Decoder(model), (feat,)),
     }
     extra: dict[str, Any] = {}
     calibration = dict(calibration)
     if baselines is not None:
-        networks["critic"] = (baselines["critic"], (feat, act))
-        networks["ood"] = (baselines["ood"], (h, s, act))
-        networks["unisafe_value"] = (ValueAndGrad(baselines["unisafe"].value), (feat,))
-        extra = {k: baselines[k] for k in ("acofi_q_max", "ood_threshold", "ood_penalty")}
-        calibration["method"] += "; baselines: " + json.dumps(baselines["record"])
+        networks["critic"] = (baselines.critic, (feat, act))
+        networks["ood"] = (baselines.ood, (h, s, act))
+        networks["unisafe_value"] = (ValueAndGrad(baselines.unisafe.value), (feat,))
+        extra = baselines.filter_defaults()
+        calibration["method"] += "; baselines: " + json.dumps(baselines.record)
     q_max = calibration.pop("q_max")
     counts = {k: {o: int((v.outcome == o).sum()) for o in franka_data.OUTCOMES}
               for k, v in data.items()}
@@ -559,7 +495,7 @@ def run(job: FrankaJob) -> Manifest:
     log(f"bundle written to {job.out}")
     if p.baselines is not None:  # the method's bundle is usable while the baselines train
         baselines = stage_baselines(job, p, model, learner, data)
-        quality["baselines"] = baselines["record"]
+        quality["baselines"] = baselines.record
         (job.work / "quality.json").write_text(json.dumps(quality, indent=2))
         manifest = export_bundle(job, p, model, learner, calibration, quality, data, baselines)
         log(f"bundle with the baselines written to {job.out}")

@@ -219,3 +219,41 @@ class RSSM(nn.Module):
 def gaussian_kl(m1: Tensor, s1: Tensor, m2: Tensor, s2: Tensor) -> Tensor:
     """KL(N(m1, s1) || N(m2, s2)) summed over the last axis."""
     return (torch.log(s2 / s1) + (s1**2 + (m1 - m2) ** 2) / (2 * s2**2) - 0.5).sum(-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# The bundle's roles as modules over one RSSM (what training/*.py export; one graph each)
+
+
+class DynamicsRole(nn.Module):
+    """(h, s, action) -> (h_next, prior mean): the `dynamics` role."""
+
+    def __init__(self, m: RSSM) -> None:
+        super().__init__()
+        self.m = m
+
+    def forward(self, h: Tensor, s: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+        h2, pm, _ = self.m.step(h, s, action)
+        return h2, pm
+
+
+class PosteriorRole(nn.Module):
+    """(h, embed) -> posterior mean: the `posterior` role."""
+
+    def __init__(self, m: RSSM) -> None:
+        super().__init__()
+        self.m = m
+
+    def forward(self, h: Tensor, embed: Tensor) -> Tensor:
+        return self.m.posterior(h, embed)[0]
+
+
+class MarginRole(nn.Module):
+    """feat -> l(feat): the `margin` role."""
+
+    def __init__(self, m: RSSM) -> None:
+        super().__init__()
+        self.m = m
+
+    def forward(self, feat: Tensor) -> Tensor:
+        return self.m.margin_head(feat).squeeze(-1)
