@@ -92,4 +92,4 @@ def test_radius_shrinks_when_the_model_is_right(toy_filter: SafetyFilter) -> Non
 
 def test_unknown_mode_is_refused(toy_filter: SafetyFilter) -> None:
     with pytest.raises(ValueError):
-        toy_filter.step(None, obs(-2, 0), A, "acofi", anchor=True)
+        toy_filter.step(None, obs(-2, 0), A, "nosuch", anchor=True)
