@@ -99,7 +99,7 @@ services:
       skeptic:
         condition: service_healthy
 
-  # ---- profile franka: ready for when exported_models/franka exists (and envs has franka) ----
+  # ---- profile franka: the GlobeShelf simulator (envs/globe_shelf.py) on exported_models/franka ----
 
   skeptic-franka:
     profiles: [franka]
