@@ -170,14 +170,6 @@ def data_lengths(data: dict) -> list[int]:
     return [int(L) for L in data["lengths"]]
 
 
-def step_fn(model: RSSM):
-    def f(h: Tensor, s: Tensor, a: Tensor) -> tuple[Tensor, Tensor]:
-        h2, pm, _ = model.step(h, s, a)
-        return h2, pm
-
-    return f
-
-
 @torch.no_grad()
 def feature_bank(model: RSSM, data: dict, env: DubinsConfig) -> Tensor:
     """Posterior features along every training episode, filtered with means like the service."""
@@ -197,8 +189,9 @@ def make_learner(model: RSSM, p: DubinsPreset, seed: int, **ood: Any) -> ValueLe
     for prm in model.parameters():
         prm.requires_grad_(False)
     return ValueLearner(
-        feat_size=cfg.deter + cfg.stoch, deter=cfg.deter, actions=ACTIONS, step_fn=step_fn(model),
-        margin_fn=lambda z: model.margin_head(z).squeeze(-1), action_low=-1.25, action_high=1.25,
+        feat_size=cfg.deter + cfg.stoch, deter=cfg.deter, actions=ACTIONS,
+        step_fn=DynamicsRole(model), margin_fn=lambda z: model.margin_head(z).squeeze(-1),
+        action_low=-1.25, action_high=1.25,
         cfg=replace(p.value, seed=seed), **ood,
     )
 

@@ -255,14 +255,6 @@ def stage_margin(job: FrankaJob, p: FrankaPreset, model: RSSM,
     return stats
 
 
-def step_fn(model: RSSM):
-    def f(h: Tensor, s: Tensor, a: Tensor) -> tuple[Tensor, Tensor]:
-        h2, pm, _ = model.step(h, s, a)
-        return h2, pm
-
-    return f
-
-
 def make_learner(model: RSSM, p: FrankaPreset, seed: int, **ood: Any) -> ValueLearner:
     """The safety value's learner; `ood` (ood_fn, ood_threshold, ood_penalty) makes UNISafe's."""
     cfg = model.cfg
@@ -270,7 +262,7 @@ def make_learner(model: RSSM, p: FrankaPreset, seed: int, **ood: Any) -> ValueLe
         prm.requires_grad_(False)
     return ValueLearner(
         feat_size=cfg.deter + cfg.stoch, deter=cfg.deter, actions=candidate_actions(),
-        step_fn=step_fn(model), margin_fn=lambda z: model.margin_head(z).squeeze(-1),
+        step_fn=DynamicsRole(model), margin_fn=lambda z: model.margin_head(z).squeeze(-1),
         action_low=-1.0, action_high=1.0, cfg=replace(p.value, seed=seed), **ood)
 
 
