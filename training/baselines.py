@@ -238,6 +238,7 @@ def baselines_stage(
     margin), and ACoFi's q cap from its scores along the calibration episodes (trajectory-level
     conformal, as q_max)."""
     from service.aci import conformal_quantile
+    from training.quality import trajectory_q_max
     from training.value import train_value
 
     def cat(eps: Episodes, nxt: bool) -> tuple[Tensor, ...]:
@@ -264,8 +265,7 @@ def baselines_stage(
     critic = CompositeCritic(step, margin, value, dims[0], gamma)
     acofi = [acofi_scores(critic, value, margin, torch.cat([h, s], -1), a, gamma)
              for h, s, a in calib]
-    q_i = [conformal_quantile(e.tolist(), alpha_traj) for e in acofi if len(e)]
-    acofi_q_max = conformal_quantile(q_i, alpha_cal)
+    acofi_q_max, q_i = trajectory_q_max(acofi, alpha_traj, alpha_cal)
     log(f"acofi: q cap {acofi_q_max:.4f} from {len(q_i)} trajectories")
     record = {"acofi_q_max": acofi_q_max, "acofi_trajectory_quantiles": q_i,
               "ood_threshold": ood_threshold, "ood_alpha": cfg.ood_alpha,

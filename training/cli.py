@@ -68,6 +68,17 @@ def _add_bundle(
     return p
 
 
+def _add_pipeline_options(p: argparse.ArgumentParser, name: str) -> None:
+    """What every trained bundle's pipeline takes (training/dubins.py, training/franka.py)."""
+    p.add_argument("--preset", default="full", choices=["full", "tiny"],
+                   help="full: the case study; tiny: minutes, for tests")
+    p.add_argument("--work", type=Path, default=None,
+                   help=f"work folder for data, checkpoints, logs (default runs/{name}[-PRESET])")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m training", description="Build Skeptic bundles (manifest + ONNX files)."
@@ -76,24 +87,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bundle(sub, "toy", "the analytic toy bundle (DESIGN section 3)", _toy)
     d = _add_bundle(sub, "dubins", "the Dubins car bundle: collect, world model, value, "
                     "calibrate, quality, export (each stage resumable)", _dubins)
-    d.add_argument("--preset", default="full", choices=["full", "tiny"],
-                   help="full: the case study; tiny: minutes, for tests")
-    d.add_argument("--work", type=Path, default=None,
-                   help="work folder for data, checkpoints and logs (default runs/dubins[-PRESET])")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--threads", type=int, default=2, help="torch CPU threads")
-    d.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
+    _add_pipeline_options(d, "dubins")
     d.add_argument("--margin-clip", type=float, default=None,
                    help="clip of the margin in the value backups (0: none; default: preset's)")
     f = _add_bundle(sub, "franka", "the Franka GlobeShelf bundle (ManiSkill3): collect, world "
                     "model, value, calibrate, quality, export (each stage resumable)", _franka)
-    f.add_argument("--preset", default="full", choices=["full", "tiny"],
-                   help="full: the case study; tiny: minutes, for tests")
-    f.add_argument("--work", type=Path, default=None,
-                   help="work folder for data, checkpoints and logs (default runs/franka[-PRESET])")
-    f.add_argument("--seed", type=int, default=0)
-    f.add_argument("--threads", type=int, default=2, help="torch CPU threads")
-    f.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
+    _add_pipeline_options(f, "franka")
     return parser
 
 

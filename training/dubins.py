@@ -20,7 +20,6 @@ import torch
 from torch import Tensor, nn
 
 from envs.dubins import DubinsConfig, obstacle_margin, render_batch, step_dynamics
-from service.aci import conformal_quantile
 from service.bundle import Manifest
 from training import dubins_data
 from training.baselines import BaselineConfig, BaselineParts, EnsembleConfig, baselines_stage
@@ -33,6 +32,7 @@ from training.quality import (
     history_feats,
     one_step_errors,
     to_tensor,
+    trajectory_q_max,
 )
 from training.rssm import RSSM, DynamicsRole, MarginRole, PosteriorRole, RSSMConfig
 from training.value import ValueLearner, ValueTrainConfig, train_value
@@ -232,8 +232,7 @@ def trajectory_errors(model: RSSM, data: dict, env: DubinsConfig) -> list[np.nda
 def stage_calibrate(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, model: RSSM,
                     calib: dict) -> dict[str, Any]:
     errs = trajectory_errors(model, calib, env)
-    q_i = [conformal_quantile(e.tolist(), p.alpha_traj) for e in errs if len(e)]
-    q_max = conformal_quantile(q_i, p.alpha_cal)
+    q_max, q_i = trajectory_q_max(errs, p.alpha_traj, p.alpha_cal)
     if not math.isfinite(q_max):
         raise ValueError(
             f"q_max is infinite: {len(q_i)} trajectories are too few for alpha_cal {p.alpha_cal}"

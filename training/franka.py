@@ -33,14 +33,13 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from service.aci import conformal_quantile
 from service.bundle import Manifest
 from training import franka_data
 from training.baselines import BaselineConfig, BaselineParts, EnsembleConfig, baselines_stage
 from training.export import ValueAndGrad, write_bundle
 from training.franka_data import CollectConfig, FrankaData
 from training.margin import MarginFitConfig, graded_target, margin_stage
-from training.quality import auroc, filter_means, to_tensor
+from training.quality import auroc, filter_means, to_tensor, trajectory_q_max
 from training.rssm import RSSM, DynamicsRole, MarginRole, PosteriorRole, RSSMConfig
 from training.value import ValueLearner, ValueTrainConfig, train_value
 from training.world_model import Stream, WMTrainConfig, load_world_model, train_world_model
@@ -295,8 +294,7 @@ def episode_errors(model: RSSM, d: FrankaData, staleness: int = 0) -> list[np.nd
 
 def stage_calibrate(p: FrankaPreset, model: RSSM, calib: FrankaData) -> dict[str, Any]:
     errs = episode_errors(model, calib)
-    q_i = [conformal_quantile(e.tolist(), p.alpha_traj) for e in errs if len(e)]
-    q_max = conformal_quantile(q_i, p.alpha_cal)
+    q_max, q_i = trajectory_q_max(errs, p.alpha_traj, p.alpha_cal)
     if not math.isfinite(q_max):
         raise ValueError(
             f"q_max is infinite: {len(q_i)} trajectories are too few for alpha_cal {p.alpha_cal}"
