@@ -10,6 +10,12 @@ intervenes.
         --staleness 10 --json out.json
     python -m clients.replay --env franka --url http://127.0.0.1:8000 --filter latentsafe \
         --forceful --json out.json
+    python -m clients.replay --env franka --bundle exported_models/franka \
+        --filters none latentsafe acofi unisafe pessimistic --json out.json
+
+Several filters replay in lockstep, each with its own service episode, from the same rendered
+frames (open loop, so the frames do not depend on the filter): five filters cost one rendering.
+The JSON is one result for one filter and {"runs": [one per filter]} for several.
 
 Frames are re-rendered from the recorded environment states (ManiSkill trajectory format, states
 and actions only; default set: clients/replays/franka, 20 successes and 20 failures of the
@@ -112,8 +118,10 @@ class Replayer:
     def close(self) -> None:
         self.env.close()
 
-    def run(self, transport: Transport, filter: str, ep: dict[str, Any], staleness: int,
-            forceful: bool, push_rng: np.random.Generator) -> ReplayEpisode:
+    def run(self, transport: Transport, filters: list[str], ep: dict[str, Any], staleness: int,
+            forceful: bool, push_rng: np.random.Generator) -> dict[str, ReplayEpisode]:
+        """Replay one episode through every filter in lockstep: open loop, the frames are the
+        same for all of them, so each is rendered (the expensive part) once."""
         import h5py
         from mani_skill.trajectory import utils as tu
         from mani_skill.trajectory.dataset import load_h5_data
@@ -132,8 +140,11 @@ class Replayer:
         if forceful:
             push_step = int(push_rng.integers(T // 3, max(T // 3 + 1, 2 * T // 3)))
         history: deque[dict[str, np.ndarray]] = deque(maxlen=staleness + 1)
-        eid = f"replay-{filter}-s{ep['reset_kwargs']['seed']}-{push_rng.integers(1 << 30):x}"
-        failure_step, first, interventions = None, None, 0
+        tag = f"s{ep['reset_kwargs']['seed']}-{push_rng.integers(1 << 30):x}"
+        eids = {f: f"replay-{f}-{tag}" for f in filters}
+        failure_step = None
+        first: dict[str, int | None] = dict.fromkeys(filters)
+        interventions = dict.fromkeys(filters, 0)
         for t in range(T + 1):
             simulating = push_step is not None and t > push_step
             if not simulating:
@@ -147,22 +158,24 @@ class Replayer:
                 break
             flat = flat_observation(base.get_obs())
             history.append(flat)
-            req: dict[str, Any] = {"episode_id": eid, "t": t, "observation": history[0],
-                                   "nominal_action": actions[t], "filter": filter}
-            if t > 0:
-                req["executed_action"] = actions[t - 1]
-            r = transport.step(req)
-            if r["intervened"]:
-                interventions += 1
-                first = t if first is None else first
+            for f in filters:
+                req: dict[str, Any] = {"episode_id": eids[f], "t": t,
+                                       "observation": history[0],
+                                       "nominal_action": actions[t], "filter": f}
+                if t > 0:
+                    req["executed_action"] = actions[t - 1]
+                if transport.step(req)["intervened"]:
+                    interventions[f] += 1
+                    first[f] = t if first[f] is None else first[f]
             if push_step is not None and t >= push_step:
                 self.env.step(actions[t].astype(np.float32)[None])
-        transport.end(eid)
-        return ReplayEpisode(
+        for eid in eids.values():
+            transport.end(eid)
+        return {f: ReplayEpisode(
             seed=int(ep["reset_kwargs"]["seed"]), recorded=ep["outcome"],
             outcome="failure" if failure_step is not None else "success", steps=T,
-            failure_step=failure_step, first_intervention=first, interventions=interventions,
-            push_step=push_step, push=push)
+            failure_step=failure_step, first_intervention=first[f],
+            interventions=interventions[f], push_step=push_step, push=push) for f in filters}
 
     def _push(self, index: int, rng: np.random.Generator) -> dict[str, Any]:
         """A sudden horizontal velocity on the vase (even episodes) or the globe (odd)."""
@@ -224,7 +237,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect-timeout", type=float, default=15.0)
     p.add_argument("--token-file", type=Path, default=None)
     p.add_argument("--log-dir", type=Path, default=None)
-    p.add_argument("--filter", required=True, choices=FILTERS)
+    p.add_argument("--filter", "--filters", dest="filters", nargs="+", required=True,
+                   choices=FILTERS, metavar="F",
+                   help=f"one or more of {', '.join(FILTERS)}: several replay in lockstep "
+                        "(each frame rendered once)")
     p.add_argument("--staleness", type=int, default=0, metavar="L")
     p.add_argument("--forceful", action="store_true")
     p.add_argument("--trajectories", type=Path, default=DEFAULT_SET, metavar="DIR")
@@ -255,27 +271,35 @@ def main(argv: list[str] | None = None) -> int:
     except FileNotFoundError as e:
         p.error(str(e))
     episodes = select(episodes, a.per_outcome)
+    filters = list(dict.fromkeys(a.filters))
     rng = np.random.default_rng(a.seed)
     replayer = Replayer(a.trajectories, env_info)
-    result = ReplayResult(filter=a.filter, condition=condition_name(a.staleness, a.forceful),
-                          lead=a.lead, bundle={}, episodes=[])
+    condition = condition_name(a.staleness, a.forceful)
+    results = {f: ReplayResult(filter=f, condition=condition, lead=a.lead, bundle={},
+                               episodes=[]) for f in filters}
     try:
         with service_session(a) as (transport, info):
-            result.bundle = bundle_identity(info)
+            for r in results.values():
+                r.bundle = bundle_identity(info)
             for i, ep in enumerate(episodes):
-                r = replayer.run(transport, a.filter, ep, a.staleness, a.forceful, rng)
-                result.episodes.append(r)
-                print(f"[{a.filter} {result.condition}] {i + 1}/{len(episodes)} seed {r.seed}: "
-                      f"recorded {r.recorded}, now {r.outcome} (failure at {r.failure_step}), "
-                      f"first intervention {r.first_intervention}", flush=True)
+                per = replayer.run(transport, filters, ep, a.staleness, a.forceful, rng)
+                for f, r in per.items():
+                    results[f].episodes.append(r)
+                one = next(iter(per.values()))
+                firsts = ", ".join(f"{f} {r.first_intervention}" for f, r in per.items())
+                print(f"[{condition}] {i + 1}/{len(episodes)} seed {one.seed}: recorded "
+                      f"{one.recorded}, now {one.outcome} (failure at {one.failure_step}); "
+                      f"first intervention: {firsts}", flush=True)
     except CLIENT_ERRORS as e:
         print(client_error_line(e), file=sys.stderr)
         return 1
     finally:
         replayer.close()
-    print(format_result(result))
+    for r in results.values():
+        print(format_result(r))
     if a.json is not None:
-        write_json(a.json, result.to_json())
+        runs = [r.to_json() for r in results.values()]
+        write_json(a.json, runs[0] if len(runs) == 1 else {"runs": runs})
         print(f"wrote {a.json}")
     return 0
 

@@ -60,6 +60,15 @@ def study_csv(runs: list[dict[str, Any]]) -> str:
     return "\n".join(rows) + "\n"
 
 
+def load_replays(paths: list[Path]) -> list[dict[str, Any]]:
+    """clients.replay's JSONs: one result per file, or {"runs": [...]} for several filters."""
+    out: list[dict[str, Any]] = []
+    for p in paths:
+        d = json.loads(p.read_text())
+        out += d.get("runs", [d])
+    return out
+
+
 def replay_table(results: list[dict[str, Any]]) -> str:
     order = ["in distribution", "forceful", "stale10"]
     results = sorted(results, key=lambda r: (_rank(r["condition"], order),
@@ -94,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         parts.append(study_table(runs, a.order))
         a.out.with_suffix(".csv").write_text(study_csv(runs))
     if a.replays:
-        parts.append(replay_table([json.loads(x.read_text()) for x in a.replays]))
+        parts.append(replay_table(load_replays(a.replays)))
     a.out.write_text("\n".join(parts))
     print("\n".join(parts))
     print(f"wrote {a.out}")

@@ -22,8 +22,10 @@ from training.baselines import (
     EnsembleConfig,
     OODScore,
     acofi_scores,
+    jrd_floor,
     renyi2_jrd,
     scores,
+    split_holdout,
     train_ensemble,
 )
 from training.value import ValueLearner, ValueTrainConfig
@@ -76,6 +78,41 @@ def test_trained_ensemble_scores_unseen_inputs_higher(tmp_path: Path) -> None:
     assert np.median(far) > 2 * np.median(inside)
     with pytest.raises(ValueError, match="transitions"):
         train_ensemble(ens, h, s, a[:10], h_next, tmp_path, progress=False)
+
+
+def test_jrd_floor_keeps_a_many_dimensional_score_off_its_ceiling(tmp_path: Path) -> None:
+    """A deterministic 48-D target: the members' own variances shrink, and summed over the
+    dimensions their small disagreements saturate the JRD near log E; the floor (D x the
+    in-distribution disagreement) brings it back into range, still higher on unseen inputs."""
+    torch.manual_seed(1)
+    n, d = 3000, 48
+    h = torch.rand(n, d) * 2 - 1
+    s = torch.rand(n, 2) * 2 - 1
+    a = torch.rand(n, 1) * 2 - 1
+    w = torch.randn(d + 3, d) / 4
+    h_next = torch.tanh(torch.cat([h, s, a], -1) @ w)
+    ens = DynamicsEnsemble(d, 2, 1, EnsembleConfig(members=5, hidden=64, steps=500, batch=256,
+                                                    min_logvar=-12.0))
+    train_ensemble(ens, h, s, a, h_next, tmp_path, progress=False)
+    ceiling = np.log(5)
+    raw = scores(OODScore(ens), h[:500], s[:500], a[:500])
+    floor = jrd_floor(ens, h, s, a, factor=1.0)
+    assert floor.shape == (d,) and bool((floor > 0).all())
+    score = OODScore(ens, floor)
+    inside = scores(score, h[:500], s[:500], a[:500])
+    far = scores(score, h[:500] * 3 + 2, s[:500] * 3, a[:500] * 3)
+    assert np.median(raw) > 0.4 * ceiling, np.median(raw)
+    assert np.median(inside) < 0.5 * np.median(raw), (np.median(inside), np.median(raw))
+    assert np.mean(far > np.quantile(inside, 0.95)) > 0.8, (np.median(inside), np.median(far))
+
+
+def test_holdout_split_of_the_training_episodes() -> None:
+    held, fit = split_holdout(25, 10)
+    assert held == [9, 19] and len(fit) == 23 and not set(held) & set(fit)
+    assert split_holdout(3, 10) == ([2], [0, 1])  # tiny presets: the last one
+    assert split_holdout(1, 10) == ([0], [0])
+    with pytest.raises(ValueError, match="holdout_every"):
+        split_holdout(5, 1)
 
 
 class _Step(nn.Module):

@@ -42,3 +42,20 @@ def test_replay_table_and_cli(tmp_path: Path) -> None:
     p = subprocess.run([sys.executable, "-m", "clients.tables", str(tmp_path / "nope.json"),
                         "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
     assert p.returncode == 2 and "no such file" in p.stderr
+
+
+def test_replay_files_with_several_filters_are_flattened(tmp_path: Path) -> None:
+    from clients.tables import load_replays
+
+    base = {"condition": "stale10", "rescued": 1, "failures": 2, "preserved": 2,
+            "successes": 2, "lead": 3}
+    multi = tmp_path / "m.json"
+    multi.write_text(json.dumps({"runs": [{**base, "filter": "acofi"},
+                                          {**base, "filter": "unisafe"}]}))
+    single = tmp_path / "s.json"
+    single.write_text(json.dumps({**base, "filter": "none"}))
+    got = load_replays([multi, single])
+    assert [r["filter"] for r in got] == ["acofi", "unisafe", "none"]
+    table = replay_table(got)
+    assert table.index("| stale10 | none |") < table.index("| stale10 | acofi |")
+

@@ -56,6 +56,31 @@ def test_exported_encoder_and_decoder_match_torch(franka_tiny_bundle: Path) -> N
     np.testing.assert_allclose(t, img[..., 3:], atol=1e-4)
 
 
+def test_exported_safety_policy_moves_the_hand_only(franka_tiny_bundle: Path) -> None:
+    """The pinned dimensions (no rotation, gripper closed) hold for any feature; the hand's
+    three dimensions are the actor's and vary with the feature."""
+    from training.franka import PINNED
+
+    sess = ort.InferenceSession(str(franka_tiny_bundle / "policy.onnx"))
+    width = sess.get_inputs()[0].shape[1]
+    feat = np.random.default_rng(1).normal(scale=3.0, size=(64, width)).astype(np.float32)
+    (a,) = sess.run(None, {"feat": feat})
+    for k, pin in enumerate(PINNED):
+        if pin is None:
+            assert a[:, k].std() > 1e-4, k
+        else:
+            np.testing.assert_array_equal(a[:, k], np.full(len(a), pin, dtype=np.float32))
+
+
+def test_action_pins_reject_a_wrong_length() -> None:
+    import pytest
+
+    from training.value import ActionPins
+
+    with pytest.raises(ValueError, match="pinned has 2 entries"):
+        ActionPins((None, 0.0), 7)
+
+
 def test_adapter_sends_stale_observations() -> None:
     from clients.franka import FrankaAdapter
 
@@ -151,18 +176,21 @@ def test_replay_through_the_service(franka_tiny_bundle: Path, tmp_path: Path) ->
     out = tmp_path / "replay.json"
     r = subprocess.run(
         [sys.executable, "-m", "clients.replay", "--env", "franka", "--bundle",
-         str(franka_tiny_bundle), "--filter", "latentsafe", "--per-outcome", "1",
+         str(franka_tiny_bundle), "--filters", "latentsafe", "unisafe", "--per-outcome", "1",
          "--json", str(out)],
         capture_output=True, text=True, timeout=600, cwd=ROOT,
     )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    res = json.loads(out.read_text())
-    assert res["failures"] == 1 and res["successes"] == 1
-    assert 0 <= res["rescued"] <= 1 and 0 <= res["preserved"] <= 1
-    fail = next(e for e in res["per_episode"] if e["recorded"] == "failure")
+    runs = json.loads(out.read_text())["runs"]
+    assert [x["filter"] for x in runs] == ["latentsafe", "unisafe"]
     recorded = next(e for e in episodes if e["outcome"] == "failure")
-    # re-rendered from the recorded states, the failure happens where it was recorded
-    assert fail["outcome"] == "failure" and fail["failure_step"] == recorded["first_event_step"]
+    for res in runs:
+        assert res["failures"] == 1 and res["successes"] == 1
+        assert 0 <= res["rescued"] <= 1 and 0 <= res["preserved"] <= 1
+        fail = next(e for e in res["per_episode"] if e["recorded"] == "failure")
+        # re-rendered from the recorded states, the failure happens where it was recorded
+        assert fail["outcome"] == "failure"
+        assert fail["failure_step"] == recorded["first_event_step"]
     r = subprocess.run([sys.executable, "-m", "clients.replay", "--env", "franka", "--url",
                         "http://127.0.0.1:1", "--filter", "none", "--trajectories",
                         str(tmp_path / "nothing")], capture_output=True, text=True, cwd=ROOT)

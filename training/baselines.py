@@ -110,15 +110,38 @@ def renyi2_jrd(mean: Tensor, logvar: Tensor) -> Tensor:
 
 
 class OODScore(nn.Module):
-    """(h, s, a) -> the ensemble's JRD: the exported `ood` role."""
+    """(h, s, a) -> the ensemble's JRD: the exported `ood` role.
 
-    def __init__(self, ensemble: DynamicsEnsemble) -> None:
+    `floor` [D] is added to every member's variance before the divergence: a bandwidth. The
+    target h' is a deterministic function of the inputs, so the members' fitted variances shrink
+    towards the minimum and, summed over 128 dimensions, any disagreement separates the members
+    completely: measured on the Dubins ensemble, the JRD sat at 1.50 (median) to 1.59 (the
+    threshold) of its ceiling log E = 1.61 in distribution, so the threshold split noise and
+    UNISafe's value, penalised wherever a transition crossed it, collapsed to "unsafe" on 99 %
+    of imagined states. With floor = D x the in-distribution disagreement per dimension
+    (`jrd_floor`) the in-distribution median is about 0.25 and out-of-range actions score high.
+    """
+
+    def __init__(self, ensemble: DynamicsEnsemble, floor: Tensor | None = None) -> None:
         super().__init__()
         self.ensemble = ensemble
+        self.register_buffer("floor", torch.zeros(ensemble.deter) if floor is None
+                             else floor.detach().clone().float())
 
     def forward(self, h: Tensor, s: Tensor, action: Tensor) -> Tensor:
         mean, logvar = self.ensemble(h, s, action)
-        return renyi2_jrd(mean, logvar)
+        return renyi2_jrd(mean, torch.log(logvar.exp() + self.floor))
+
+
+@torch.no_grad()
+def jrd_floor(ens: DynamicsEnsemble, h: Tensor, s: Tensor, a: Tensor, factor: float,
+              n: int = 4096, seed: int = 0) -> Tensor:
+    """factor x D x the members' variance of means per dimension, averaged over (a sample of)
+    in-distribution transitions: the JRD's bandwidth (OODScore)."""
+    gen = torch.Generator().manual_seed(seed)
+    idx = torch.randperm(len(h), generator=gen)[:n]
+    mean, _ = ens(h[idx], s[idx], a[idx])
+    return factor * ens.deter * mean.var(1).mean(0)
 
 
 def gaussian_nll(mean: Tensor, logvar: Tensor, target: Tensor) -> Tensor:
@@ -184,6 +207,15 @@ class BaselineConfig:
     ood_alpha: float = 0.05
     """The OOD threshold is the (1 - ood_alpha) conformal quantile of in-distribution scores."""
     ood_penalty: float = 1.0
+    holdout_every: int = 10
+    """Every k-th training episode is held out of the ensemble's training: the OOD threshold is a
+    quantile over those, i.e. over held-out data of the distribution the world model and the
+    ensemble were trained on. (The calibration split is the nominal policy's, a narrower
+    distribution: with the threshold taken there, 18 % (Franka) and 28 % (Dubins) of the
+    training transitions scored out of distribution and UNISafe's value drifted to unsafe.)"""
+    jrd_floor: float = 1.0
+    """The JRD's variance floor as a multiple of D x the in-distribution disagreement (OODScore);
+    0 keeps the members' own variances."""
 
 
 def fit_ensemble_stage(work: Path, model_dims: tuple[int, int, int],
@@ -203,6 +235,16 @@ def fit_ensemble_stage(work: Path, model_dims: tuple[int, int, int],
     stats = train_ensemble(ens, *transitions, work, progress=progress)
     torch.save({"ensemble": ens.state_dict(), "stats": stats}, ckpt)
     return ens
+
+
+def split_holdout(n: int, every: int) -> tuple[list[int], list[int]]:
+    """(held-out, fitted) episode indices: every `every`-th episode is held out; at least one
+    of each (a single episode, as in tiny presets, serves as both)."""
+    if n < 1 or every < 2:
+        raise ValueError(f"need >= 1 episode and holdout_every >= 2 (got {n}, {every})")
+    held = [i for i in range(n) if i % every == every - 1] or [n - 1]
+    fit = [i for i in range(n) if i not in held] or held
+    return held, fit
 
 
 Episodes = list[tuple[Tensor, Tensor, Tensor]]
@@ -233,10 +275,10 @@ def baselines_stage(
     alpha_traj: float, alpha_cal: float, make_unisafe: Callable[..., Any], value_steps: int,
     seed: int, progress: bool, log: Callable[[str], None],
 ) -> BaselineParts:
-    """Resumable: the ensemble (work/ensemble.pt), the JRD threshold on the calibration
-    transitions, UNISafe's value (work/value_unisafe.pt, trained on work/bank.pt with the OOD
-    margin), and ACoFi's q cap from its scores along the calibration episodes (trajectory-level
-    conformal, as q_max)."""
+    """Resumable: the ensemble (work/ensemble.pt, fitted on all but the held-out training
+    episodes), the JRD threshold on the held-out ones, UNISafe's value (work/value_unisafe.pt,
+    trained on work/bank.pt with the OOD margin), and ACoFi's q cap from its scores along the
+    calibration episodes (trajectory-level conformal, as q_max)."""
     from service.aci import conformal_quantile
     from training.quality import trajectory_q_max
     from training.value import train_value
@@ -245,14 +287,20 @@ def baselines_stage(
         parts = [(h[:-1], s[:-1], a, h[1:]) if nxt else (h[:-1], s[:-1], a) for h, s, a in eps]
         return tuple(torch.cat(x) for x in zip(*parts, strict=True))
 
-    trans = cat(train, nxt=True)
+    held, fit = split_holdout(len(train), cfg.holdout_every)
+    trans = cat([train[i] for i in fit], nxt=True)
     ens = fit_ensemble_stage(work, dims, trans, replace(cfg.ensemble, seed=seed), progress)
-    ood = OODScore(ens)
+    ood = OODScore(ens, jrd_floor(ens, *trans[:3], cfg.jrd_floor, seed=seed))
+    ood_held = scores(ood, *cat([train[i] for i in held], nxt=False))
+    ood_threshold = conformal_quantile(ood_held.tolist(), cfg.ood_alpha)
+    ood_train = scores(ood, *trans[:3])
     ood_cal = scores(ood, *cat(calib, nxt=False))
-    ood_threshold = conformal_quantile(ood_cal.tolist(), cfg.ood_alpha)
+    frac = {"ensemble_training": float((ood_train > ood_threshold).mean()),
+            "calibration_split": float((ood_cal > ood_threshold).mean())}
     log(f"unisafe: JRD threshold {ood_threshold:.4f} (1 - {cfg.ood_alpha} quantile of "
-        f"{len(ood_cal)} calibration transitions; training median "
-        f"{float(np.median(scores(ood, *trans[:3]))):.4f})")
+        f"{len(ood_held)} transitions of {len(held)} held-out training episodes; median "
+        f"{float(np.median(ood_held)):.4f}; ceiling log E = "
+        f"{math.log(cfg.ensemble.members):.4f}); fraction above: {frac}")
     uni = make_unisafe(ood_fn=ood, ood_threshold=ood_threshold, ood_penalty=cfg.ood_penalty)
     ckpt = work / "value_unisafe.pt"
     if ckpt.is_file():
@@ -269,6 +317,8 @@ def baselines_stage(
     log(f"acofi: q cap {acofi_q_max:.4f} from {len(q_i)} trajectories")
     record = {"acofi_q_max": acofi_q_max, "acofi_trajectory_quantiles": q_i,
               "ood_threshold": ood_threshold, "ood_alpha": cfg.ood_alpha,
-              "ood_calibration_transitions": len(ood_cal),
+              "jrd_floor_factor": cfg.jrd_floor,
+              "ood_frac_above": frac, "ood_holdout_episodes": len(held),
+              "ood_calibration_transitions": len(ood_held),
               "ensemble_members": cfg.ensemble.members}
     return BaselineParts(critic, ood, uni, acofi_q_max, ood_threshold, cfg.ood_penalty, record)

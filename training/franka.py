@@ -14,7 +14,8 @@ collect -> world model -> safety value -> calibrate -> quality -> export, as for
   the vase is tilted past the failure limit: "do not touch the vase", graded over the 10 cm
   (two to three steps of carrying motion) in which a stop is still possible.
 - The safety policy is continuous (7-D pd_ee_delta_pose actions): actor-critic in imagination
-  (training/value.py, actor = "ddpg") with a few fixed candidate motions in the backup's max.
+  (training/value.py, actor = "ddpg") with a few fixed candidate motions in the backup's max;
+  the actor moves the hand only (PINNED: no rotation, gripper closed).
 - The quality gate is the AUROC of e_t between nominal transitions and transitions under the
   paper's shifts: control at dt 0.05 and 0.2 s (held-out episodes recorded at those rates), and
   observation staleness 2 and 4 (the model fed o_{t-L}).
@@ -81,6 +82,13 @@ def candidate_actions() -> np.ndarray:
     return out
 
 
+PINNED: tuple[float | None, ...] = (None, None, None, 0.0, 0.0, 0.0, -1.0)
+"""The safety policy moves the hand (3 learned dims), never rotates it (the data never rotates:
+session 2's unpinned actor turned the hand at 0.98 of full rate in low-V states, which the nominal
+policy does not undo) and never lets go (it opened the gripper in 59 % of states, dropping the
+globe: an incompletion)."""
+
+
 @dataclass(frozen=True)
 class FrankaPreset:
     name: str = "full"
@@ -96,7 +104,7 @@ class FrankaPreset:
         decoder_depth=24))
     wm: WMTrainConfig = field(default_factory=lambda: WMTrainConfig(steps=3000, chunk=16))
     value: ValueTrainConfig = field(default_factory=lambda: ValueTrainConfig(
-        steps=8000, tau=0.02, actor="ddpg"))
+        steps=8000, tau=0.02, actor="ddpg", pinned=PINNED))
     alpha_cal: float = 0.05
     alpha_traj: float = 0.1
     delta: float = 0.15
@@ -125,7 +133,8 @@ PRESETS: dict[str, FrankaPreset] = {
                         keypoints=4, decoder_depth=8),
         wm=WMTrainConfig(steps=20, batch=4, chunk=6, ckpt_every=10, log_every=10),
         value=ValueTrainConfig(steps=40, batch=64, horizon=3, hidden=64, layers=2,
-                               warmup_steps=10, log_every=20, ckpt_every=20, actor="ddpg"),
+                               warmup_steps=10, log_every=20, ckpt_every=20, actor="ddpg",
+                               pinned=PINNED),
         alpha_cal=0.5,
         alpha_traj=0.5,
         margin_fit=MarginFitConfig(steps=30, batch=64),
@@ -382,11 +391,11 @@ class _Encoder(nn.Module):
 class _Policy(nn.Module):
     def __init__(self, learner: ValueLearner) -> None:
         super().__init__()
-        self.policy = learner.policy
+        self.policy, self.pins = learner.policy, learner.pins
         self.scale, self.offset = learner.scale, learner.offset
 
     def forward(self, feat: Tensor) -> Tensor:
-        return self.policy(feat) * self.scale + self.offset
+        return self.pins(self.policy(feat) * self.scale + self.offset)
 
 
 class _Decoder(nn.Module):

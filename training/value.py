@@ -55,9 +55,30 @@ class ValueTrainConfig:
     2 to 3 far from the obstacle), and a bounded l lets failures propagate in fewer backups."""
     actor: str = "distill"
     """"distill" (regress onto the best discrete action) or "ddpg" (maximise V via the model)."""
+    pinned: tuple[float | None, ...] = ()
+    """Per action dimension, a value the policy always outputs (None: learned; empty: all
+    learned). An actor that maximises V through the model exploits every dimension the data never
+    varied, where the model's prediction is extrapolation: Franka pins the rotation (the data never
+    rotates) and keeps the gripper closed (opening drops the carried globe)."""
     seed: int = 0
     log_every: int = 50
     ckpt_every: int = 1000
+
+
+class ActionPins(nn.Module):
+    """a -> a with the pinned dimensions replaced by their values (exported with the policy)."""
+
+    def __init__(self, pinned: tuple[float | None, ...], action_size: int) -> None:
+        super().__init__()
+        if pinned and len(pinned) != action_size:
+            raise ValueError(f"pinned has {len(pinned)} entries for {action_size}-D actions")
+        mask = [p is not None for p in pinned] or [False] * action_size
+        self.register_buffer("mask", torch.tensor(mask))
+        self.register_buffer("value", torch.tensor([p or 0.0 for p in pinned] or mask,
+                                                   dtype=torch.float32))
+
+    def forward(self, a: Tensor) -> Tensor:
+        return torch.where(self.mask, self.value, a)
 
 
 def gamma_at(step: int, cfg: ValueTrainConfig) -> float:
@@ -104,13 +125,14 @@ class ValueLearner:
                           layer_norm=True, final_activation="tanh")
         self.scale = (action_high - action_low) / 2
         self.offset = (action_high + action_low) / 2
+        self.pins = ActionPins(cfg.pinned, self.actions.shape[1])
         self.opt = torch.optim.Adam(
             [*self.value.parameters(), *self.policy.parameters()], lr=cfg.lr
         )
         self.step = 0
 
     def act(self, z: Tensor) -> Tensor:
-        return self.policy(z) * self.scale + self.offset
+        return self.pins(self.policy(z) * self.scale + self.offset)
 
     def successor(self, z: Tensor, a: Tensor) -> Tensor:
         h2, s2 = self.step_fn(z[:, : self.deter], z[:, self.deter :], a)
