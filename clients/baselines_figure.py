@@ -329,27 +329,41 @@ def grid_actions(states: np.ndarray, config: DubinsConfig, action: str) -> np.nd
 
 
 def jrd_grid(transport: Transport, config: DubinsConfig, headings_deg: Sequence[float], n: int,
-             action: str = "nominal", progress: bool = True) -> dict[str, np.ndarray]:
-    """UNISafe's JRD for every grid state: rendered like the env renders it, sent as t = 0 of
-    a fresh episode with the unisafe filter, the episode ended at once (the service caps live
-    episodes). Images are rendered a heading at a time in one batch."""
+             action: str = "nominal", history: int = 4,
+             progress: bool = True) -> dict[str, np.ndarray]:
+    """UNISafe's JRD for every grid state, each in a fresh episode that reaches it after
+    `history` straight (u = 0) steps from its predecessors, rendered like the env renders them,
+    the episode ended at once (the service caps live episodes). The JRD at the last step is
+    the map's value. Without a history (0) every state is the service's t = 0 latent (the
+    initial deterministic state with one frame's posterior), which the data only show at the
+    episodes' starts: the ensemble then calls almost every position novel, a map of the
+    initial state rather than of the arena."""
     tag = uuid.uuid4().hex[:6]
     jrd = np.full((len(headings_deg), n, n), np.nan)
     act = np.full((len(headings_deg), n, n), np.nan)
+    step_len = config.speed * config.dt
     for h, deg in enumerate(headings_deg):
         t0 = time.perf_counter()
         th = math.radians(deg)
         states = grid_states(config, n, th)
-        images = render_batch(states, config)
+        back = np.array([-math.cos(th), -math.sin(th), 0.0]) * step_len
+        frames = [render_batch(states + (history - j) * back, config)
+                  for j in range(history + 1)]
         heading = np.array([math.cos(th), math.sin(th)], dtype=np.float32)
         u = grid_actions(states, config, action)
         act[h] = u.reshape(n, n)
         flat = jrd[h].reshape(-1)
         for k in range(len(states)):
             eid = f"jrd-{tag}-h{h}-{k}"
-            r = transport.step({"episode_id": eid, "t": 0,
-                                "observation": {"image": images[k], "heading": heading},
-                                "nominal_action": np.array([u[k]]), "filter": "unisafe"})
+            for j in range(history + 1):
+                last = j == history
+                req: dict[str, Any] = {
+                    "episode_id": eid, "t": j,
+                    "observation": {"image": frames[j][k], "heading": heading},
+                    "nominal_action": np.array([u[k] if last else 0.0]), "filter": "unisafe"}
+                if j > 0:  # the car went straight, whatever the filter answered
+                    req["executed_action"] = np.array([0.0])
+                r = transport.step(req)
             transport.end(eid)
             score = r["diagnostics"].get("ood_score")
             if score is None:
@@ -361,7 +375,7 @@ def jrd_grid(transport: Transport, config: DubinsConfig, headings_deg: Sequence[
                   f" JRD {np.nanmin(flat):.3g}..{np.nanmax(flat):.3g}", flush=True)
     xs = grid_axis(config, n)
     return {"x": xs, "y": xs, "headings_deg": np.asarray(headings_deg, dtype=np.float64),
-            "jrd": jrd, "nominal_action": act}
+            "jrd": jrd, "nominal_action": act, "history": np.int64(history)}
 
 
 def plot_heatmap(grid: dict[str, np.ndarray], config: DubinsConfig, threshold: float,
@@ -422,7 +436,7 @@ def run_heatmap(a: Namespace) -> int:
         check_bundle_fits(adapter, model, adapter.reset(a.seed))
         print(f"service: bundle {model.get('name')} {model.get('version')}; {a.grid}x{a.grid} "
               f"states x {len(a.headings)} headings, {a.action} action; JRD threshold {thr:.4g}")
-        grid = jrd_grid(transport, config, a.headings, a.grid, a.action)
+        grid = jrd_grid(transport, config, a.headings, a.grid, a.action, a.history)
     out: Path = a.out
     npz = out.with_suffix(".npz")
     npz.parent.mkdir(parents=True, exist_ok=True)
@@ -431,8 +445,9 @@ def run_heatmap(a: Namespace) -> int:
              in_obstacle=obstacle_margin(np.stack([X, Y], axis=-1), config) < 0,
              bundle=np.str_(f"{model.get('name')} {model.get('version')}"))
     plot_heatmap(grid, config, thr, out,
-                 f"UNISafe ensemble JRD at t = 0 over the car's position (bundle "
-                 f"{model.get('name')}; {a.action} action; white: calibrated threshold)")
+                 f"UNISafe ensemble JRD over the car's position after {a.history} straight "
+                 f"steps (bundle {model.get('name')}; {a.action} action; white: calibrated "
+                 "threshold)")
     print(f"wrote {out} and {npz}")
     return 0
 
@@ -565,6 +580,9 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--headings", type=float, nargs="+", default=[0.0, 90.0, 180.0, 270.0],
                    metavar="DEG", help="car headings in degrees (default: 0 90 180 270)")
     h.add_argument("--grid", type=int, default=41, help="cells per side (default %(default)s)")
+    h.add_argument("--history", type=int, default=4,
+                   help="straight steps into each state before its JRD is read (default "
+                        "%(default)s; 0: the t = 0 latent)")
     h.add_argument("--action", choices=("nominal", "straight"), default="nominal",
                    help="a_nom: the nominal policy's turn rate there, or 0 (default nominal)")
     h.set_defaults(run=run_heatmap, parser=h)
@@ -596,6 +614,8 @@ def check_args(p: argparse.ArgumentParser, a: Namespace) -> None:
     if a.figure == "heatmap":
         if a.grid < 2:
             p.error(f"--grid must be >= 2 (got {a.grid})")
+        if a.history < 0:
+            p.error(f"--history must be >= 0 (got {a.history})")
         if not all(math.isfinite(d) for d in a.headings):
             p.error("--headings must be finite")
     if a.figure == "stall":

@@ -361,6 +361,12 @@ def _batches(example_inputs: Sequence[Tensor], sizes: Sequence[int]) -> list[tup
     return out
 
 
+PARITY_ATOL: dict[str, float] = {"ood": 1e-4}
+"""Per-role absolute tolerance where float32 cannot do 1e-5: the JRD is a difference of two
+entropies of several hundred nats each (128 dimensions), so its float32 rounding is about 2e-5
+on a score of order 1; its threshold sits at 0.75 to 1.0."""
+
+
 def parity_check(
     module: nn.Module,
     onnx_path: Path | str,
@@ -504,7 +510,7 @@ def write_bundle(
                 [s.name for s in outs],
             )
             try:
-                parity_check(module, path, example)
+                parity_check(module, path, example, atol=PARITY_ATOL.get(role, 1e-5))
             except ParityError as e:
                 raise ParityError(f"{role}: {e}") from e
             files[role] = NetworkFile(
