@@ -594,6 +594,9 @@ def render_markdown(res: dict[str, Any]) -> str:
     out.append("| --- | --- | --- | --- |")
     for mode in res["filters"]:
         meas = res["filters"][mode]["in_process"]["p50"]
+        if mode not in pred:  # the baselines' calls are not in the method's call model
+            out.append(f"| {mode} | - | {meas:.2f} | - |")
+            continue
         out.append(f"| {mode} | {pred[mode]:.2f} | {meas:.2f} | {meas - pred[mode]:+.2f} |")
     return "\n".join(out)
 

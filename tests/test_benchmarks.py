@@ -79,3 +79,23 @@ def test_pgd_gap_never_reports_a_value_above_v(small_bundle: Path) -> None:
             assert 0.0 <= row["decision_differs"] <= 1.0
             assert all(math.isfinite(x) for x in row["gap"].values())
     assert "reference" in render_markdown(res)
+
+
+def test_step_latency_report_covers_every_filter_of_the_toy_bundle(tmp_path: Path) -> None:
+    """The markdown report and JSON for a bundle with the baselines (toy has all five)."""
+    import json
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    out = tmp_path / "lat.json"
+    r = subprocess.run([sys.executable, "-m", "benchmarks.step_latency", "--bundle",
+                        str(ROOT / "exported_models" / "toy"), "--steps", "5", "--warmup", "1",
+                        "--no-http", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert set(res["filters"]) == {"none", "latentsafe", "pessimistic", "acofi", "unisafe"}
+    for mode in res["filters"]:
+        assert f"| {mode} |" in r.stdout
