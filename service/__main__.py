@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import re
 import signal
 import sys
@@ -58,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warm-start", action="store_true",
                    help="start one PGD restart at the previous step's worst-case offset")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the PGD random starts")
+    p.add_argument("--start-radius", type=float, default=None, metavar="R",
+                   help="radius while ACI has no finite quantile yet (an episode's first "
+                        "steps; default: the bundle's q_max, as DESIGN section 2)")
     p.add_argument("--threads", type=int, default=d.intra_op_threads,
                    help="onnxruntime intra-op threads per network")
     p.add_argument("--fsync", action="store_true", help="fsync the audit log after every step")
@@ -87,6 +91,9 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         p.error("--max-episodes must be >= 1")
     if a.ttl <= 0:
         p.error("--ttl must be > 0")
+    if a.start_radius is not None and not (math.isfinite(a.start_radius)
+                                           and a.start_radius >= 0):
+        p.error(f"--start-radius must be a finite number >= 0 (got {a.start_radius})")
     if a.token_file is not None and not a.token_file.is_file():
         p.error(f"--token-file {a.token_file} does not exist")
     if not re.fullmatch(ROBOT_PATTERN, a.robot):
@@ -102,7 +109,8 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         bundle=a.bundle, host=a.host, port=a.port, log_dir=a.log_dir, filter=a.filter,
         token_file=a.token_file, ttl_seconds=a.ttl, max_episodes=a.max_episodes, delta=a.delta,
         pgd_steps=a.pgd_steps, pgd_restarts=a.pgd_restarts, warm_start=a.warm_start,
-        seed=a.seed, intra_op_threads=a.threads, fsync=a.fsync, http=a.http,
+        seed=a.seed, start_radius=a.start_radius, intra_op_threads=a.threads, fsync=a.fsync,
+        http=a.http,
         zenoh_listen=tuple(a.zenoh_listen), zenoh_connect=tuple(a.zenoh_connect),
         zenoh_mode=a.zenoh_mode, zenoh_multicast=a.zenoh_multicast, robot=a.robot,
     )

@@ -64,6 +64,8 @@ class ServiceConfig:
     pgd_restarts: int | None = None
     warm_start: bool = False
     seed: int = 0
+    start_radius: float | None = None
+    """Radius before ACI's quantile is finite (None: q_max, as DESIGN says)."""
     intra_op_threads: int = 1
     fsync: bool = False
     http: bool = True
@@ -98,6 +100,7 @@ class Runtime:
             pgd_restarts=config.pgd_restarts,
             warm_start=config.warm_start,
             seed=config.seed,
+            start_radius=config.start_radius,
         )
         self.filter = SafetyFilter(LatentModel(self.bundle), settings)
         default = config.filter or m.filter.default_filter
@@ -168,6 +171,7 @@ class Runtime:
                 "pgd_steps": self.filter.settings.pgd.steps,
                 "pgd_restarts": self.filter.settings.pgd.restarts,
                 "warm_start": self.filter.settings.pgd.warm_start,
+                "start_radius": self.filter.settings.start_radius,
             },
             "networks": sorted(m.networks),
             "calibration": m.calibration.model_dump(),

@@ -32,6 +32,9 @@ class FilterSettings:
     """ACoFi's own ACI on its Bellman-residual scores (None: the bundle has no ACoFi cap)."""
     ood_threshold: float | None = None
     ood_penalty: float = 1.0
+    start_radius: float | None = None
+    """Radius while ACI's quantile is still +inf (an episode's first steps): None is DESIGN's
+    q_max. An operator override, for measuring the conservative start (docs/results/franka.md)."""
 
     @classmethod
     def from_defaults(
@@ -43,7 +46,10 @@ class FilterSettings:
         pgd_restarts: int | None = None,
         warm_start: bool = False,
         seed: int = 0,
+        start_radius: float | None = None,
     ) -> FilterSettings:
+        if start_radius is not None and not (math.isfinite(start_radius) and start_radius >= 0):
+            raise ValueError(f"start_radius must be a finite number >= 0, got {start_radius!r}")
         acofi = (None if d.acofi_q_max is None else
                  ACIConfig(alpha=d.aci_alpha, lam=d.aci_lambda, window=d.window,
                            q_max=d.acofi_q_max))
@@ -54,6 +60,7 @@ class FilterSettings:
             acofi_aci=acofi,
             ood_threshold=d.ood_threshold,
             ood_penalty=d.ood_penalty,
+            start_radius=start_radius,
             pgd=PGDConfig(
                 steps=d.pgd_steps if pgd_steps is None else pgd_steps,
                 restarts=d.pgd_restarts if pgd_restarts is None else pgd_restarts,
@@ -180,6 +187,8 @@ class SafetyFilter:
         if e is not None:
             err = aci.update(e).err
         radius = aci.radius
+        if self.settings.start_radius is not None and aci.quantile == math.inf:
+            radius = min(radius, self.settings.start_radius)
         warm = state.warm_offset if state is not None else None
 
         v_bar: float | None = None

@@ -38,6 +38,25 @@ def test_first_step_has_no_error_and_full_radius(toy_filter: SafetyFilter) -> No
     assert state.aci.steps == 0
 
 
+def test_start_radius_override_applies_only_while_the_quantile_is_infinite(
+    toy_bundle: Path,
+) -> None:
+    b = Bundle.load(toy_bundle)
+    f = SafetyFilter(LatentModel(b), FilterSettings.from_defaults(b.manifest.filter,
+                                                                  start_radius=0.2))
+    d, state = f.step(None, obs(-2.0, 0.0), A, "pessimistic", anchor=True)
+    assert d.radius == pytest.approx(0.2) and d.quantile == np.inf
+    assert d.pessimistic_value == pytest.approx(0.9 - 0.2, abs=1e-5)
+    x = -2.0
+    while d.quantile == np.inf:  # the model is exact: scores are 0, then the quantile is 0
+        x += 0.1
+        d, state = f.step(state, obs(x, 0.0), A, "pessimistic", anchor=False)
+        assert d.radius == pytest.approx(0.2 if d.quantile == np.inf else 0.0, abs=1e-6)
+    assert state.aci.steps >= 1
+    with pytest.raises(ValueError, match="start_radius"):
+        FilterSettings.from_defaults(b.manifest.filter, start_radius=-1.0)
+
+
 def test_prediction_error_is_the_unmodelled_displacement(toy_filter: SafetyFilter) -> None:
     _, st = toy_filter.step(None, obs(-2.0, 0.0), A, "pessimistic", anchor=True)
     # the model predicts (-1.9, 0); the world put the robot at (-1.9, 0.03)
