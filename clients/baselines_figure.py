@@ -83,6 +83,18 @@ class MissingBaselinesError(DriveError):
 # The service side
 
 
+def save_figure(fig: Any, path: Path, title: str, *, fontsize: int, dpi: int) -> Path:
+    """Title, save (making the folder) and close: the end of every figure here."""
+    import matplotlib.pyplot as plt
+
+    if title:
+        fig.suptitle(title, fontsize=fontsize)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def require_filters(model: dict[str, Any], need: Sequence[str]) -> None:
     """Refuse, in one line, a bundle whose GET /model does not list every filter in `need`."""
     have = [str(f) for f in model.get("filters") or []]
@@ -265,12 +277,7 @@ def plot_rollout(runs: dict[str, EpisodeResult], config: DubinsConfig, threshold
     zone = any(r.in_zone for ep in runs.values() for r in ep.records)
     bottom.legend(handles=_shade_handles(zone), loc="outside lower center", ncol=2, fontsize=8,
                   frameon=False)
-    if title:
-        fig.suptitle(title, fontsize=11)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, title, fontsize=11, dpi=100)
 
 
 def run_rollout(a: Namespace) -> int:
@@ -417,12 +424,7 @@ def plot_heatmap(grid: dict[str, np.ndarray], config: DubinsConfig, threshold: f
     cb = fig.colorbar(im, ax=axes[0].tolist(), shrink=0.9)
     cb.set_label("ensemble JRD")
     cb.ax.axhline(threshold, color="white", lw=1.5)
-    if title:
-        fig.suptitle(title, fontsize=10)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, title, fontsize=10, dpi=110)
 
 
 def run_heatmap(a: Namespace) -> int:
@@ -494,12 +496,7 @@ def plot_stall(ep: EpisodeResult, threshold: float, path: Path, title: str = "")
     ax_j.set_title(_title("unisafe", ep), fontsize=9)
     ax_j.legend(handles=[*ax_j.get_legend_handles_labels()[0], *_shade_handles(False)],
                 fontsize=6.5, loc="best", framealpha=0.85)
-    if title:
-        fig.suptitle(title, fontsize=11)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, title, fontsize=11, dpi=110)
 
 
 def run_stall(a: Namespace) -> int:
