@@ -59,7 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=10, help="dubins: episodes per filter and world")
     p.add_argument("--out", type=Path, default=Path("runs/demo"), help="dubins: table and figure")
     p.add_argument("--url", default=None, help="use a running service instead of starting one")
-    p.add_argument("--filters", nargs="+", default=["none", "latentsafe", "pessimistic"])
+    p.add_argument("--filters", nargs="+", default=None,
+                   help="default: dubins, every filter the bundle supports; toy: none "
+                        "latentsafe pessimistic")
     p.add_argument("--drift", nargs=2, type=float, default=[0.02, -0.02], metavar=("DX", "DY"),
                    help="the shifted world's unmodelled drift per step (the model's is 0)")
     a = p.parse_args(argv)
@@ -68,8 +70,9 @@ def main(argv: list[str] | None = None) -> int:
         from clients import study
 
         where = ["--url", a.url] if a.url else ["--bundle", str(a.bundle)]
+        chosen = ["--filters", *a.filters] if a.filters else []
         return study.main(["--env", "dubins", *where, "--episodes", str(a.episodes),
-                           "--out", str(a.out), "--quiet"])
+                           "--out", str(a.out), "--quiet", *chosen])
     if a.url is None and not (a.bundle / "manifest.json").is_file():
         p.error(f"{a.bundle} is not a bundle folder (no manifest.json)")
     outcomes = {}
@@ -80,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
                 info = client.model()
                 print(f"service: bundle {info['name']} {info['version']}")
                 for world, drift in (("model right", (0.0, 0.0)), ("model wrong", tuple(a.drift))):
-                    for f in a.filters:
+                    for f in a.filters or ["none", "latentsafe", "pessimistic"]:
                         eid = f"demo-{f}-{'shift' if any(drift) else 'nominal'}"
                         outcomes[(world, f)] = run_toy_episode(client, f, eid, drift)
         finally:

@@ -25,3 +25,14 @@ def test_demo_refuses_a_missing_bundle(tmp_path) -> None:
     r = subprocess.run([sys.executable, "-m", "clients.demo", "--env", "toy", "--bundle",
                         str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "not a bundle folder" in r.stderr
+
+
+def test_dubins_demo_runs_the_filters_it_is_given(tmp_path) -> None:
+    r = subprocess.run([sys.executable, "-m", "clients.demo", "--episodes", "1", "--filters",
+                        "none", "acofi", "--out", str(tmp_path)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = [line.split("|")[1].strip() for line in
+            (tmp_path / "dubins_table.md").read_text().splitlines()
+            if line.startswith("| ") and "---" not in line and "filter" not in line]
+    assert sorted(set(rows)) == ["acofi", "none"] and len(rows) == 4
