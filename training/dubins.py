@@ -24,7 +24,7 @@ from service.bundle import Manifest
 from training import dubins_data
 from training.baselines import BaselineConfig, BaselineParts, EnsembleConfig, baselines_stage
 from training.export import ValueAndGrad, write_bundle
-from training.margin import MarginFitConfig, graded_target, margin_stage
+from training.margin import MarginFitConfig, episode_samples, graded_target, margin_stage
 from training.quality import (
     auroc,
     binary_scores,
@@ -155,8 +155,9 @@ def stage_margin(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, model: RSSM
                 model, to_tensor(obs["image"]), to_tensor(obs["heading"]),
                 to_tensor(train["actions"][i, :L].reshape(-1, 1)))
             y = torch.from_numpy(graded_target(obstacle_margin(st, env), scale))
-            feats += [torch.cat([h, post], -1), torch.cat([h[1:], prior[1:]], -1)]
-            targets += [y, y[1:]]
+            f, ys = episode_samples(h, post, prior, y)
+            feats += f
+            targets += ys
         return torch.cat(feats), torch.cat(targets)
 
     stats, fitted = margin_stage(job.work, model.margin_head, scale, samples,

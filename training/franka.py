@@ -39,7 +39,7 @@ from training import franka_data
 from training.baselines import BaselineConfig, BaselineParts, EnsembleConfig, baselines_stage
 from training.export import ValueAndGrad, write_bundle
 from training.franka_data import CollectConfig, FrankaData
-from training.margin import MarginFitConfig, graded_target, margin_stage
+from training.margin import MarginFitConfig, episode_samples, graded_target, margin_stage
 from training.quality import auroc, filter_means, to_tensor, trajectory_q_max
 from training.rssm import RSSM, DynamicsRole, MarginRole, PosteriorRole, RSSMConfig
 from training.value import ValueLearner, ValueTrainConfig, train_value
@@ -251,9 +251,9 @@ def stage_margin(job: FrankaJob, p: FrankaPreset, model: RSSM,
         feats, targets = [], []
         for sl in episodes(train):
             h, post, prior = filtered(model, train, sl)
-            y = y_all[sl]
-            feats += [torch.cat([h, post], -1), torch.cat([h[1:], prior[1:]], -1)]
-            targets += [y, y[1:]]
+            f, y = episode_samples(h, post, prior, y_all[sl])
+            feats += f
+            targets += y
         return torch.cat(feats), torch.cat(targets)
 
     stats, fitted = margin_stage(job.work, model.margin_head, scale, samples,

@@ -47,6 +47,13 @@ def graded_target(signed_distance: np.ndarray, scale: float) -> np.ndarray:
     )
 
 
+def episode_samples(h: Tensor, post: Tensor, prior: Tensor,
+                    y: Tensor) -> tuple[list[Tensor], list[Tensor]]:
+    """One filtered episode's margin samples: posterior features at every step and prior
+    features from step 1 (the kind the service evaluates V and l on), each with its target."""
+    return ([torch.cat([h, post], -1), torch.cat([h[1:], prior[1:]], -1)], [y, y[1:]])
+
+
 def fit_margin(
     head: nn.Module,
     feats: Tensor,
