@@ -1,6 +1,7 @@
 """How far the service's PGD settings fall short of a much longer solve of the same minimum.
 
 `python -m benchmarks.pgd_gap --bundle PATH [--steps 200] [--radius-scale 1.0] [--episodes-len 50]
+[--centres NPZ] [--settings 20x4 5x4 ...]
 [--seed 0] [--json OUT]`
 
 PGD only ever finds an upper bound of min V over the ball, so a cheap setting is safe only as far
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from collections.abc import Callable
@@ -31,8 +33,8 @@ from benchmarks.step_latency import load_filter, random_action, random_observati
 from service.filters import SafetyFilter
 from service.pgd import PessimisticValue, PGDConfig
 
-__all__ = ["REFERENCE", "Setting", "main", "record_steps", "render_markdown", "run_pgd_gap",
-           "settings_for"]
+__all__ = ["REFERENCE", "Setting", "load_centres", "main", "parse_setting", "record_steps",
+           "render_markdown", "run_pgd_gap", "settings_for"]
 
 REF_SEED = 1
 """The reference draws its own random starts, independent of the service's (seed 0)."""
@@ -93,6 +95,33 @@ def record_steps(
     return out
 
 
+def load_centres(path: Path | str, limit: int | None = None, seed: int = 0) -> list[Record]:
+    """(feat', r) pairs recorded from real episodes: an npz with `center` [N, F], optional
+    `radius` [N] (else q_max is used by the caller) and `episode_start` [N]; `limit` keeps a
+    seeded random subset (episode starts then mean nothing and are dropped)."""
+    with np.load(path) as z:
+        c = z["center"].astype(np.float32)
+        r = z["radius"].astype(np.float64) if "radius" in z else np.full(len(c), np.nan)
+        st = z["episode_start"].astype(bool) if "episode_start" in z else np.zeros(len(c), bool)
+    idx = np.arange(len(c))
+    if limit is not None and limit < len(c):
+        idx = np.sort(np.random.default_rng(seed).permutation(len(c))[:limit])
+        st = np.ones(len(c), bool)
+    return [Record(c[i], float(r[i]), bool(st[i])) for i in idx]
+
+
+def parse_setting(text: str) -> Setting:
+    """'5x4' = 5 steps, 4 restarts; a trailing 'w' adds the warm start."""
+    warm = text.endswith("w")
+    k, _, r = text.rstrip("w").partition("x")
+    try:
+        steps, restarts = int(k), int(r)
+    except ValueError:
+        raise ValueError(f"setting {text!r}: expected STEPSxRESTARTS[w], e.g. 5x4") from None
+    name = f"{steps} steps, {restarts} restarts" + (" + warm start" if warm else "")
+    return Setting(name, steps, restarts, warm)
+
+
 def _toy_exact(center: np.ndarray, r: float) -> float | None:
     """The toy's closed form V_bar = ||s'|| - r - 1 (valid for r < ||s'||)."""
     n = float(np.linalg.norm(center))
@@ -113,6 +142,7 @@ def run_pgd_gap(
     settings: list[Setting] | None = None,
     reference: Setting = REFERENCE,
     progress: bool = False,
+    centres: list[Record] | None = None,
 ) -> dict[str, Any]:
     """Every setting and the reference on the same (feat', r) pairs; per-pair values kept."""
     bundle, safety = load_filter(bundle_dir)
@@ -129,10 +159,15 @@ def run_pgd_gap(
         )
         for c in all_cfgs
     }
-    records = record_steps(safety, man, steps=steps, episode_len=episode_len, seed=seed)
+    if centres is None:
+        records = record_steps(safety, man, steps=steps, episode_len=episode_len, seed=seed)
+    else:
+        records = [Record(r.center, r.radius if math.isfinite(r.radius) else fd.q_max,
+                          r.episode_start) for r in centres]
     rng = np.random.default_rng(seed + 3)
     radius_sets: dict[str, list[float]] = {
-        "aci": [radius_scale * rec.radius for rec in records],
+        ("aci" if centres is None else "recorded"): [radius_scale * rec.radius
+                                                     for rec in records],
         "uniform": [radius_scale * fd.q_max * (1.0 - rng.random()) for _ in records],
     }
     delta = fd.delta
@@ -143,7 +178,8 @@ def run_pgd_gap(
         "bundle": {"path": str(bundle_dir), "name": man.name, "delta": delta, "q_max": fd.q_max,
                    "pgd_steps": fd.pgd_steps, "pgd_restarts": fd.pgd_restarts,
                    "pgd_step_scale": fd.pgd_step_scale},
-        "config": {"steps": steps, "radius_scale": radius_scale, "episode_len": episode_len,
+        "config": {"steps": len(records), "radius_scale": radius_scale,
+                   "episode_len": episode_len, "centres": "recorded" if centres else "random",
                    "seed": seed, "reference": reference.__dict__,
                    "settings": [c.__dict__ for c in cfgs]},
         "sets": {},
@@ -247,13 +283,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None,
                     help="write the summary and the per-step values here")
+    ap.add_argument("--centres", type=Path, default=None,
+                    help="npz of feat' centres from real episodes (python -m training.pgd_states)"
+                         " instead of random observations; --steps then subsamples them")
+    ap.add_argument("--settings", nargs="+", default=None, metavar="KxR[w]",
+                    help="settings to compare, e.g. 20x4 5x4 5x4w (default: the bundle's and "
+                         "a few alternatives)")
     a = ap.parse_args(argv)
     if not (a.bundle / "manifest.json").is_file():
         ap.error(f"{a.bundle} is not a bundle folder (no manifest.json)")
     if a.steps < 1 or a.episode_len < 1 or not a.radius_scale > 0:
         ap.error("--steps and --episodes-len must be >= 1, --radius-scale > 0")
+    try:
+        settings = [parse_setting(t) for t in a.settings] if a.settings else None
+    except ValueError as e:
+        ap.error(str(e))
+    centres = None
+    if a.centres is not None:
+        if not a.centres.is_file():
+            ap.error(f"{a.centres} does not exist")
+        centres = load_centres(a.centres, limit=a.steps, seed=a.seed)
     res = run_pgd_gap(a.bundle, steps=a.steps, radius_scale=a.radius_scale,
-                      episode_len=a.episode_len, seed=a.seed, progress=True)
+                      episode_len=a.episode_len, seed=a.seed, progress=True,
+                      settings=settings, centres=centres)
     print(render_markdown(res))
     if a.json is not None:
         a.json.parent.mkdir(parents=True, exist_ok=True)

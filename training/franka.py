@@ -15,7 +15,9 @@ collect -> world model -> safety value -> calibrate -> quality -> export, as for
   (two to three steps of carrying motion) in which a stop is still possible.
 - The safety policy is continuous (7-D pd_ee_delta_pose actions): actor-critic in imagination
   (training/value.py, actor = "ddpg") with a few fixed candidate motions in the backup's max;
-  the actor moves the hand only (PINNED: no rotation, gripper closed).
+  the actor moves the hand only (PINNED: no rotation, gripper closed). After calibration it is
+  fine-tuned against the pessimistic value of its successor at radii up to q_max
+  (training/robust_actor.py), since the pessimistic filter calls it where V is flat.
 - The quality gate is the AUROC of e_t between nominal transitions and transitions under the
   paper's shifts: control at dt 0.05 and 0.2 s (held-out episodes recorded at those rates), and
   observation staleness 2 and 4 (the model fed o_{t-L}).
@@ -41,6 +43,7 @@ from training.export import ValueAndGrad, write_bundle
 from training.franka_data import CollectConfig, FrankaData
 from training.margin import MarginFitConfig, episode_samples, graded_target, margin_stage
 from training.quality import auroc, filter_means, to_tensor, trajectory_q_max
+from training.robust_actor import RobustActorConfig, train_robust_actor
 from training.rssm import RSSM, DynamicsRole, MarginRole, PosteriorRole, RSSMConfig
 from training.value import ValueLearner, ValueTrainConfig, train_value
 from training.world_model import Stream, WMTrainConfig, load_world_model, train_world_model
@@ -117,6 +120,14 @@ class FrankaPreset:
     margin_fit: MarginFitConfig = field(default_factory=MarginFitConfig)
     baselines: BaselineConfig | None = field(default_factory=BaselineConfig)
     """ACoFi's and UNISafe's networks (None: the bundle ships the paper's method only)."""
+    pgd_steps: int = 5
+    """The bundle's PGD default. On 400 calibration states (r uniform in (0, q_max]) 5 steps x 4
+    restarts changed the intervention decision of a 100-step x 16-restart solve in 2.8 % of
+    states against 1.2 % for 20 steps, at a quarter of the cost (docs/results/latency.md)."""
+    pgd_restarts: int = 4
+    robust_actor: RobustActorConfig | None = field(default_factory=RobustActorConfig)
+    """Fine-tune the safety policy against the pessimistic successor value at q_max-scale
+    radii (training/robust_actor.py); None exports the DDPG actor as trained."""
 
 
 PRESETS: dict[str, FrankaPreset] = {
@@ -140,6 +151,8 @@ PRESETS: dict[str, FrankaPreset] = {
         margin_fit=MarginFitConfig(steps=30, batch=64),
         baselines=BaselineConfig(ensemble=EnsembleConfig(members=5, hidden=32, steps=20,
                                                          batch=64)),
+        robust_actor=RobustActorConfig(steps=10, batch=64, pgd_steps=2, log_every=5,
+                                       ckpt_every=5),
     ),
 }
 
@@ -283,14 +296,30 @@ def stage_value(job: FrankaJob, p: FrankaPreset, model: RSSM, train: FrankaData)
             learner.value.eval()
             learner.policy.eval()
             return learner
-    bank_path = job.work / "bank.pt"
-    if bank_path.is_file():
-        bank = torch.load(bank_path)
-    else:
-        bank = feature_bank(model, train)
-        torch.save(bank, bank_path)
+    bank = load_bank(job, model, train)
     log(f"safety value: bank of {len(bank)} posterior features")
     return train_value(learner, bank, job.work, progress=job.progress)
+
+
+def load_bank(job: FrankaJob, model: RSSM, train: FrankaData) -> Tensor:
+    """The training episodes' posterior features, cached in the work folder."""
+    path = job.work / "bank.pt"
+    if path.is_file():
+        return torch.load(path)
+    bank = feature_bank(model, train)
+    torch.save(bank, path)
+    return bank
+
+
+def stage_robust_actor(job: FrankaJob, p: FrankaPreset, model: RSSM, learner: ValueLearner,
+                       train: FrankaData, q_max: float) -> dict[str, Any] | None:
+    if p.robust_actor is None:
+        return None
+    stats = train_robust_actor(learner, load_bank(job, model, train), q_max,
+                               replace(p.robust_actor, seed=job.seed), job.work,
+                               progress=job.progress)
+    log("robust safety policy (before -> after): " + json.dumps(stats))
+    return stats
 
 
 def episode_errors(model: RSSM, d: FrankaData, staleness: int = 0) -> list[np.ndarray]:
@@ -464,7 +493,8 @@ def export_bundle(job: FrankaJob, p: FrankaPreset, model: RSSM, learner: ValueLe
         latent={"deter_size": c.deter, "stoch_size": c.stoch, "stoch_kind": "gaussian",
                 "embed_size": c.embed},
         filter={"delta": p.delta, "gamma": p.value.gamma_end, "aci_alpha": 0.2,
-                "aci_lambda": 0.05, "q_max": q_max, "pgd_steps": 20, "pgd_restarts": 4,
+                "aci_lambda": 0.05, "q_max": q_max, "pgd_steps": p.pgd_steps,
+                "pgd_restarts": p.pgd_restarts,
                 **extra},
         networks=networks,
         calibration=calibration,
@@ -487,8 +517,10 @@ def run(job: FrankaJob) -> Manifest:
     margin_stats = stage_margin(job, p, model, data["train"])
     learner = stage_value(job, p, model, data["train"])
     calibration = stage_calibrate(p, model, data["calib"])
+    robust = stage_robust_actor(job, p, model, learner, data["train"], calibration["q_max"])
     quality = stage_quality(p, model, learner, data)
     quality["margin_fit"] = margin_stats
+    quality["robust_actor"] = robust
     (job.work / "quality.json").write_text(json.dumps(quality, indent=2))
     manifest = export_bundle(job, p, model, learner, calibration, quality, data)
     log(f"bundle written to {job.out}")
