@@ -8,11 +8,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmarks.pgd_gap import REFERENCE, render_markdown, run_pgd_gap
+from benchmarks.pgd_gap import (
+    REFERENCE,
+    load_centres,
+    parse_setting,
+    render_markdown,
+    run_pgd_gap,
+)
 from benchmarks.step_latency import MODES, measure_in_process, random_action, random_observation
 from benchmarks.synthetic_bundle import PRESETS, build_synthetic
 from service.bundle import Bundle
 from service.validation import check_step
+from tests.conftest import ROOT
 
 
 @pytest.fixture(scope="module")
@@ -81,13 +88,40 @@ def test_pgd_gap_never_reports_a_value_above_v(small_bundle: Path) -> None:
     assert "reference" in render_markdown(res)
 
 
+def test_pgd_gap_on_recorded_centres_matches_the_toy_closed_form(tmp_path: Path) -> None:
+    # the toy's V_bar = ||s'|| - r - 1: recorded centres and radii must be used as given
+    rng = np.random.default_rng(0)
+    centres = rng.uniform(-3, 3, (12, 2)).astype(np.float32)
+    centres *= (2.0 / np.linalg.norm(centres, axis=1, keepdims=True)).astype(np.float32)
+    radii = np.linspace(0.05, 0.5, 12)
+    np.savez(tmp_path / "c.npz", center=centres, radius=radii,
+             episode_start=np.arange(12) % 4 == 0)
+    recs = load_centres(tmp_path / "c.npz")
+    assert [r.episode_start for r in recs][:5] == [True, False, False, False, True]
+    res = run_pgd_gap(ROOT / "exported_models" / "toy", centres=recs,
+                      settings=[parse_setting("5x4"), parse_setting("5x4w")])
+    rec = res["sets"]["recorded"]
+    np.testing.assert_allclose(rec["per_step"]["radius"], radii)
+    assert rec["reference_vs_exact_max_abs"] < 1e-3
+    vb = np.asarray(rec["per_step"]["pessimistic"]["5 steps, 4 restarts"])
+    np.testing.assert_allclose(vb, 2.0 - radii - 1.0, atol=2e-3)
+    assert res["config"]["centres"] == "recorded"
+    assert len(load_centres(tmp_path / "c.npz", limit=5)) == 5
+
+
+def test_pgd_gap_settings_parse_and_reject() -> None:
+    s = parse_setting("10x2w")
+    assert (s.steps, s.restarts, s.warm_start, s.value_calls) == (10, 2, True, 11)
+    with pytest.raises(ValueError, match="STEPSxRESTARTS"):
+        parse_setting("ten")
+
+
 def test_step_latency_report_covers_every_filter_of_the_toy_bundle(tmp_path: Path) -> None:
     """The markdown report and JSON for a bundle with the baselines (toy has all five)."""
     import json
     import subprocess
     import sys
 
-    from tests.conftest import ROOT
 
     out = tmp_path / "lat.json"
     r = subprocess.run([sys.executable, "-m", "benchmarks.step_latency", "--bundle",

@@ -12,9 +12,11 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
+from benchmarks.pgd_gap import load_centres, parse_setting, run_pgd_gap
 from service.bundle import Bundle
 from tests.conftest import ROOT
 from training.franka_data import load_split
+from training.pgd_states import main as pgd_states
 from training.world_model import load_world_model
 
 
@@ -195,3 +197,24 @@ def test_replay_through_the_service(franka_tiny_bundle: Path, tmp_path: Path) ->
                         "http://127.0.0.1:1", "--filter", "none", "--trajectories",
                         str(tmp_path / "nothing")], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 2 and "trajectories.json" in r.stderr
+
+
+def test_pgd_states_follow_the_filter_along_calibration_episodes(
+    franka_tiny_bundle: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "states.npz"
+    assert pgd_states(["--work", str(franka_tiny_bundle.parent), "--bundle",
+                       str(franka_tiny_bundle), "--out", str(out)]) == 0
+    man = json.loads((franka_tiny_bundle / "manifest.json").read_text())
+    lat, q_max = man["latent"], man["filter"]["q_max"]
+    with np.load(out) as z:
+        c, r, start = z["center"], z["radius"], z["episode_start"]
+    assert c.shape[1] == lat["deter_size"] + lat["stoch_size"]
+    assert len(c) == len(r) == len(start) and int(start.sum()) == 3  # the tiny preset's calib
+    assert np.all(r[start] == q_max)  # an anchor: ACI has no score yet
+    assert np.all((r >= 0) & (r <= q_max))
+    res = run_pgd_gap(franka_tiny_bundle, centres=load_centres(out),
+                      settings=[parse_setting("2x2")])
+    per = res["sets"]["recorded"]["per_step"]
+    assert np.all(np.asarray(per["pessimistic"]["2 steps, 2 restarts"])
+                  <= np.asarray(per["value"]) + 1e-5)
