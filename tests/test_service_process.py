@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 import venv
 from pathlib import Path
 
@@ -43,6 +44,36 @@ def test_audit_log_survives_sigkill(tmp_path: Path) -> None:
             c.step("killed-episode", 3, {"state": [-0.5, 0.9]}, [1.0, 0.0])
         assert e.value.status == 409
     assert [x["t"] for x in read_audit(logs / "killed-episode.jsonl")][-1] == 25
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+    return "\nState:\tZ" not in state  # a zombie has exited
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_service_child_dies_with_a_killed_parent() -> None:
+    parent = subprocess.Popen(
+        [sys.executable, "-c",
+         "import time; from clients.launch import ServiceProcess; "
+         f"s = ServiceProcess({str(TOY)!r}).start(); print(s.proc.pid, flush=True); "
+         "time.sleep(120)"],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        assert parent.stdout is not None
+        child = int(parent.stdout.readline())
+        assert _alive(child)
+        parent.kill()  # SIGKILL: no __exit__, no atexit
+        parent.wait(10)
+        deadline = time.monotonic() + 15
+        while _alive(child) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _alive(child)
+    finally:
+        parent.kill()
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
