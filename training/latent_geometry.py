@@ -1,0 +1,92 @@
+"""`python -m training.latent_geometry`: how far failure is from each state in the ball's metric.
+
+The pessimistic filter asks whether any point within the ACI radius of feat' has V <= delta, on
+the perturbed (stochastic) coordinates. Whether that is caution or paranoia depends on where the
+data's failed states lie in those coordinates: if the nearest recorded failure of a state 15 cm
+from the vase is closer than q_max, the ball reaches real failures and intervening is what the
+method should do; if it is much farther, V_bar is falling off the data's manifold. This measures
+it on a Franka work folder's training bank, by clearance band (the graded margin's metres).
+
+    python -m training.latent_geometry --work runs/franka --json docs/results/franka_geometry.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from training import franka, franka_data
+
+BANDS: tuple[tuple[float, float], ...] = ((0.0, 0.03), (0.03, 0.1), (0.1, 0.2), (0.2, 10.0))
+"""Clearance bands in metres (the graded margin saturates at 0.1 m)."""
+
+
+def nearest(queries: np.ndarray, refs: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """Euclidean distance from every query row to its nearest reference row."""
+    out = np.empty(len(queries))
+    r2 = (refs * refs).sum(1)
+    for i in range(0, len(queries), chunk):
+        q = queries[i:i + chunk]
+        d2 = (q * q).sum(1)[:, None] - 2 * q @ refs.T + r2[None, :]
+        out[i:i + chunk] = np.sqrt(np.maximum(d2.min(1), 0.0))
+    return out
+
+
+def geometry(work: Path, per_band: int = 500, seed: int = 0) -> dict[str, Any]:
+    train = franka_data.load_split(work / "data", "train")
+    bank = torch.load(work / "bank.pt").numpy()
+    if len(bank) != len(train.proprio):
+        raise ValueError(f"bank.pt has {len(bank)} rows for {len(train.proprio)} frames")
+    deter = int(torch.load(work / "world_model.pt", weights_only=False)["model_cfg"]["deter"])
+    s = bank[:, deter:].astype(np.float64)
+    clr = franka.vase_clearance(train)
+    failed = s[clr < 0]
+    if len(failed) == 0:
+        raise ValueError(f"{work}: the training data hold no failed state to measure against")
+    rng = np.random.default_rng(seed)
+    rows = []
+    for lo, hi in BANDS:
+        idx = np.flatnonzero((clr >= lo) & (clr < hi))
+        if len(idx) == 0:
+            continue
+        idx = rng.choice(idx, min(per_band, len(idx)), replace=False)
+        d = nearest(s[idx], failed)
+        pct = {f"p{q}": float(np.percentile(d, q)) for q in (10, 50, 90)}
+        rows.append({"clearance_m": [lo, hi], "states": len(idx), "nearest_failure": pct})
+    return {"work": str(work), "perturbed_dims": int(s.shape[1]), "failed_states": len(failed),
+            "norm_p50": float(np.median(np.linalg.norm(s, axis=1))), "bands": rows}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m training.latent_geometry", description=__doc__)
+    ap.add_argument("--work", type=Path, default=Path("runs/franka"))
+    ap.add_argument("--per-band", type=int, default=500)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args(argv)
+    for f in ("bank.pt", "world_model.pt"):
+        if not (a.work / f).is_file():
+            ap.error(f"{a.work / f} does not exist (run python -m training franka first)")
+    res = geometry(a.work, a.per_band, a.seed)
+    print(f"{res['failed_states']} failed states; perturbed coordinates: {res['perturbed_dims']}, "
+          f"median norm {res['norm_p50']:.2f}")
+    print("| clearance (m) | states | nearest recorded failure p10 / p50 / p90 |")
+    print("| --- | ---: | --- |")
+    for r in res["bands"]:
+        n = r["nearest_failure"]
+        print(f"| {r['clearance_m'][0]:g} to {r['clearance_m'][1]:g} | {r['states']} | "
+              f"{n['p10']:.2f} / {n['p50']:.2f} / {n['p90']:.2f} |")
+    if a.json is not None:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps(res, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
