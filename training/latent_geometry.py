@@ -60,7 +60,33 @@ def geometry(work: Path, per_band: int = 500, seed: int = 0) -> dict[str, Any]:
         pct = {f"p{q}": float(np.percentile(d, q)) for q in (10, 50, 90)}
         rows.append({"clearance_m": [lo, hi], "states": len(idx), "nearest_failure": pct})
     return {"work": str(work), "perturbed_dims": int(s.shape[1]), "failed_states": len(failed),
-            "norm_p50": float(np.median(np.linalg.norm(s, axis=1))), "bands": rows}
+            "norm_p50": float(np.median(np.linalg.norm(s, axis=1))), "bands": rows,
+            "calibration_errors": errors_by_band(work)}
+
+
+def errors_by_band(work: Path) -> list[dict[str, Any]]:
+    """The one-step error e_t of the calibration episodes (what q_max is made of), by the
+    clearance of the frame it is measured at."""
+    from training.world_model import load_world_model
+
+    model = load_world_model(work / "world_model.pt")
+    model.eval()
+    d = franka_data.load_split(work / "data", "calib")
+    clr = franka.vase_clearance(d)
+    errs, where = [], []
+    with torch.no_grad():
+        for sl in franka.episodes(d):
+            _, post, prior = franka.filtered(model, d, sl)
+            errs.append((post - prior)[1:].norm(dim=-1).numpy())
+            where.append(clr[sl][1:])
+    e, c = np.concatenate(errs), np.concatenate(where)
+    out = []
+    for lo, hi in ((-10.0, 0.0), *BANDS):
+        m = (c >= lo) & (c < hi)
+        if m.any():
+            out.append({"clearance_m": [lo, hi], "transitions": int(m.sum()),
+                        "mean": float(e[m].mean()), "p90": float(np.quantile(e[m], 0.9))})
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -82,6 +108,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         n = r["nearest_failure"]
         print(f"| {r['clearance_m'][0]:g} to {r['clearance_m'][1]:g} | {r['states']} | "
               f"{n['p10']:.2f} / {n['p50']:.2f} / {n['p90']:.2f} |")
+    print("\none-step error e_t of the calibration episodes, by clearance (failed: below 0)")
+    print("| clearance (m) | transitions | mean e_t | p90 |")
+    print("| --- | ---: | ---: | ---: |")
+    for r in res["calibration_errors"]:
+        lo, hi = r["clearance_m"]
+        print(f"| {'failed' if hi <= 0 else f'{lo:g} to {hi:g}'} | {r['transitions']} | "
+              f"{r['mean']:.2f} | {r['p90']:.2f} |")
     if a.json is not None:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(res, indent=2) + "\n")
