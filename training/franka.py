@@ -121,9 +121,10 @@ class FrankaPreset:
     baselines: BaselineConfig | None = field(default_factory=BaselineConfig)
     """ACoFi's and UNISafe's networks (None: the bundle ships the paper's method only)."""
     pgd_steps: int = 5
-    """The bundle's PGD default. On 400 calibration states (r uniform in (0, q_max]) 5 steps x 4
-    restarts changed the intervention decision of a 100-step x 16-restart solve in 2.8 % of
-    states against 1.2 % for 20 steps, at a quarter of the cost (docs/results/latency.md)."""
+    """The bundle's PGD default. On 400 calibration states at their ACI radii
+    (`benchmarks.pgd_gap --centres`), 5 steps x 4 restarts changed the intervention decision of a
+    100-step x 16-restart solve in 3.0 % of states against 1.5 % for 20 steps, for 6 value calls
+    instead of 21 (docs/results/franka.md, latency.md)."""
     pgd_restarts: int = 4
     robust_actor: RobustActorConfig | None = field(default_factory=RobustActorConfig)
     """Fine-tune the safety policy against the pessimistic successor value at q_max-scale
