@@ -22,6 +22,8 @@ import numpy as np
 import torch
 
 from training import franka, franka_data
+from training.quality import auroc
+from training.world_model import load_world_model
 
 BANDS: tuple[tuple[float, float], ...] = ((0.0, 0.03), (0.03, 0.1), (0.1, 0.2), (0.2, 10.0))
 """Clearance bands in metres (the graded margin saturates at 0.1 m)."""
@@ -61,14 +63,47 @@ def geometry(work: Path, per_band: int = 500, seed: int = 0) -> dict[str, Any]:
         rows.append({"clearance_m": [lo, hi], "states": len(idx), "nearest_failure": pct})
     return {"work": str(work), "perturbed_dims": int(s.shape[1]), "failed_states": len(failed),
             "norm_p50": float(np.median(np.linalg.norm(s, axis=1))), "bands": rows,
-            "calibration_errors": errors_by_band(work)}
+            "calibration_errors": errors_by_band(work),
+            "staleness_visibility": staleness_visibility(work)}
+
+
+def staleness_visibility(work: Path, lags: tuple[int, ...] = (2, 4),
+                         changed: float = 0.1) -> list[dict[str, Any]]:
+    """Fed o_{t-L}, the prior predicts the stale state moved by a_{t-1}, the posterior sees it
+    moved by a_{t-1-L}: e_t can only grow where the hand's command changed in between. On the
+    nominal test episodes, the AUROC of e_t (stale against fresh) where
+    ||a_{t-1} - a_{t-1-L}|| (hand dims) is below `changed` and where it is not."""
+    d = franka_data.load_split(franka.test_dir(franka.FrankaJob(work=work), 0.1), "calib")
+    model = load_world_model(work / "world_model.pt")
+    model.eval()
+    fresh = franka.episode_errors(model, d)
+    out = []
+    for lag in lags:
+        stale = franka.episode_errors(model, d, staleness=lag)
+        groups: dict[bool, tuple[list[np.ndarray], list[np.ndarray]]] = {False: ([], []),
+                                                                           True: ([], [])}
+        for sl, e0, e1 in zip(franka.episodes(d), fresh, stale, strict=True):
+            a = d.action[sl][:, :3].astype(np.float64)
+            t = np.arange(1, len(e0) + 1)  # e[k] is the error at step t = k + 1
+            prev = a[t - 1]
+            older = a[np.maximum(t - 1 - lag, 0)]
+            moved = np.linalg.norm(prev - older, axis=1) >= changed
+            for flag in (False, True):
+                groups[flag][0].append(e0[moved == flag])
+                groups[flag][1].append(e1[moved == flag])
+        row: dict[str, Any] = {"staleness": lag}
+        for flag, name in ((False, "steady"), (True, "changed")):
+            e0 = np.concatenate(groups[flag][0])
+            e1 = np.concatenate(groups[flag][1])
+            row[name] = {"transitions": len(e0), "e_fresh": float(e0.mean()),
+                         "e_stale": float(e1.mean()), "auroc": auroc(e0, e1)}
+        out.append(row)
+    return out
 
 
 def errors_by_band(work: Path) -> list[dict[str, Any]]:
     """The one-step error e_t of the calibration episodes (what q_max is made of), by the
     clearance of the frame it is measured at."""
-    from training.world_model import load_world_model
-
     model = load_world_model(work / "world_model.pt")
     model.eval()
     d = franka_data.load_split(work / "data", "calib")
@@ -115,6 +150,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         lo, hi = r["clearance_m"]
         print(f"| {'failed' if hi <= 0 else f'{lo:g} to {hi:g}'} | {r['transitions']} | "
               f"{r['mean']:.2f} | {r['p90']:.2f} |")
+    print("\ne_t under staleness on the nominal test episodes, by whether the hand's command "
+          "changed between a_(t-1-L) and a_(t-1) (norm >= 0.1)")
+    print("| staleness | steps | transitions | mean e_t fresh / stale | AUROC |")
+    print("| --- | --- | ---: | --- | ---: |")
+    for r in res["staleness_visibility"]:
+        for name in ("steady", "changed"):
+            g = r[name]
+            print(f"| {r['staleness']} | {name} | {g['transitions']} | {g['e_fresh']:.2f} / "
+                  f"{g['e_stale']:.2f} | {g['auroc']:.3f} |")
     if a.json is not None:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(res, indent=2) + "\n")
