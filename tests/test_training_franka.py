@@ -15,7 +15,9 @@ import torch
 from benchmarks.pgd_gap import load_centres, parse_setting, run_pgd_gap
 from service.bundle import Bundle
 from tests.conftest import ROOT
+from training import franka
 from training.franka_data import load_split
+from training.latent_geometry import errors_by_band, staleness_visibility
 from training.pgd_states import main as pgd_states
 from training.world_model import load_world_model
 
@@ -218,3 +220,17 @@ def test_pgd_states_follow_the_filter_along_calibration_episodes(
     per = res["sets"]["recorded"]["per_step"]
     assert np.all(np.asarray(per["pessimistic"]["2 steps, 2 restarts"])
                   <= np.asarray(per["value"]) + 1e-5)
+
+
+def test_latent_geometry_diagnostics_on_the_tiny_work_folder(franka_tiny_bundle: Path) -> None:
+    work = franka_tiny_bundle.parent
+    test = load_split(franka.test_dir(franka.FrankaJob(work=work), 0.1), "calib")
+    transitions = int(sum(n - 1 for n in test.episode_frames))
+    for row in staleness_visibility(work, lags=(2,)):
+        assert row["steady"]["transitions"] + row["changed"]["transitions"] == transitions
+        for g in (row["steady"], row["changed"]):
+            assert g["transitions"] == 0 or np.isfinite(g["e_fresh"])
+    calib = load_split(work / "data", "calib")
+    bands = errors_by_band(work)
+    assert sum(b["transitions"] for b in bands) == int(sum(n - 1 for n in calib.episode_frames))
+    assert all(b["p90"] >= 0 for b in bands)
