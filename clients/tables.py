@@ -2,8 +2,11 @@ r"""`python -m clients.tables`: one table from several study runs (and replay re
 
 Studies split across processes (say two halves of the Franka conditions, run side by side on two
 cores) each write a `<env>_results.json`; this joins their runs into one markdown table and CSV,
-rows grouped by condition in the order given, filters in the order given. Replay JSONs
-(clients.replay) go into a second table of rescued failures and preserved successes.
+rows grouped by condition in the order given, filters in the order given. Every filter runs the
+same seeds, so outcomes pair up: a second table compares `--paired` (pessimistic) with each other
+filter seed by seed, with the exact sign test on the episodes where only one of the two failed
+(or succeeded). Replay JSONs (clients.replay) go into a table of rescued failures and preserved
+successes.
 
     python -m clients.tables runs/a/franka_results.json runs/b/franka_results.json \
         --order nominal dt0.05 dt0.2 stale2 stale4 --out docs/results/franka_table.md
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -50,6 +54,51 @@ def study_table(runs: list[dict[str, Any]], order: list[str]) -> str:
         lines.append(f"| {r['condition']} | {r['filter']} | {_cell(r['success'], n)} | "
                      f"{_cell(r['failure'], n)} | {_cell(r['incompletion'], n)} | "
                      f"{r['interventions'] / n:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def sign_test(b: int, c: int) -> float:
+    """Exact two-sided McNemar (sign) test on b and c discordant pairs: the chance of a split at
+    least this uneven if either filter were equally likely to be the one that fails."""
+    n = b + c
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(min(b, c) + 1)) / 2**n
+    return min(1.0, 2 * tail)
+
+
+def _outcomes(run: dict[str, Any]) -> dict[int, str]:
+    return {int(e["seed"]): e["outcome"] for e in run.get("per_episode", [])}
+
+
+def paired_table(runs: list[dict[str, Any]], order: list[str], reference: str) -> str:
+    """`reference` against every other filter, seed by seed (same seeds: paired outcomes)."""
+    lines = [f"Paired by seed, {reference} against each filter: episodes where only one of the two "
+             "failed (succeeded), and the exact two-sided sign test on that split.", "",
+             f"| condition | {reference} vs | failed: only {reference} / only other | p | "
+             f"succeeded: only {reference} / only other | p |",
+             "| --- | --- | --- | ---: | --- | ---: |"]
+    by = {(r["condition"], r["filter"]): r for r in runs}
+    conds = sorted({r["condition"] for r in runs}, key=lambda c: _rank(c, order))
+    for cond in conds:
+        ref = by.get((cond, reference))
+        if ref is None or not ref.get("per_episode"):
+            continue
+        mine = _outcomes(ref)
+        others = sorted((f for (c, f) in by if c == cond and f != reference),
+                        key=lambda f: _rank(f, FILTER_ORDER))
+        for f in others:
+            theirs = _outcomes(by[(cond, f)])
+            seeds = sorted(set(mine) & set(theirs))
+            if not seeds:
+                continue
+            cells = []
+            for outcome in ("failure", "success"):
+                b = sum(mine[s] == outcome and theirs[s] != outcome for s in seeds)
+                c = sum(theirs[s] == outcome and mine[s] != outcome for s in seeds)
+                pv = sign_test(b, c)
+                cells.append(f"{b} / {c} | {'< 0.001' if pv < 0.001 else f'{pv:.3f}'}")
+            lines.append(f"| {cond} | {f} | {cells[0]} | {cells[1]} |")
     return "\n".join(lines) + "\n"
 
 
@@ -90,6 +139,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--replays", nargs="*", type=Path, default=[], help="replay JSON files")
     p.add_argument("--order", nargs="*", default=[], help="condition order of the rows")
     p.add_argument("--out", type=Path, required=True, help="markdown file (a .csv beside it)")
+    p.add_argument("--paired", default="pessimistic", metavar="FILTER",
+                   help="compare this filter seed by seed with the others, when the runs have it"
+                        " (default pessimistic)")
     a = p.parse_args(argv)
     missing = [x for x in [*a.paths, *a.replays] if not x.is_file()]
     if missing:
@@ -101,6 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.paths:
         runs = load_runs(a.paths)
         parts.append(study_table(runs, a.order))
+        if any(r["filter"] == a.paired for r in runs):
+            parts.append(paired_table(runs, a.order, a.paired))
         a.out.with_suffix(".csv").write_text(study_csv(runs))
     if a.replays:
         parts.append(replay_table(load_replays(a.replays)))

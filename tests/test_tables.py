@@ -7,7 +7,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from clients.tables import load_runs, replay_table, study_table
+import pytest
+
+from clients.tables import load_runs, paired_table, replay_table, sign_test, study_table
 from tests.conftest import ROOT
 
 
@@ -59,3 +61,26 @@ def test_replay_files_with_several_filters_are_flattened(tmp_path: Path) -> None
     table = replay_table(got)
     assert table.index("| stale10 | none |") < table.index("| stale10 | acofi |")
 
+
+
+def test_sign_test_is_the_exact_binomial() -> None:
+    assert sign_test(0, 0) == 1.0
+    assert sign_test(0, 10) == pytest.approx(2 / 1024)
+    assert sign_test(10, 0) == sign_test(0, 10)
+    assert sign_test(1, 3) == pytest.approx(2 * (1 + 4) / 16)  # 0.625
+    assert sign_test(5, 5) == 1.0
+
+
+def test_paired_table_counts_discordant_seeds() -> None:
+    def run(filt: str, outcomes: list[str]) -> dict:
+        r = _run("stale2", filt, outcomes.count("failure"))
+        r["per_episode"] = [{"seed": i, "outcome": o} for i, o in enumerate(outcomes)]
+        return r
+
+    pess = run("pessimistic", ["success", "incompletion", "failure", "success"])
+    base = run("latentsafe", ["failure", "failure", "failure", "incompletion"])
+    table = paired_table([base, pess], ["stale2"], "pessimistic")
+    row = next(x for x in table.splitlines() if x.startswith("| stale2 | latentsafe"))
+    # failed: only pessimistic 0, only latentsafe 2 (seeds 0, 1); succeeded: 2 / 0 (seeds 0, 3)
+    assert row == "| stale2 | latentsafe | 0 / 2 | 0.500 | 2 / 0 | 0.500 |"
+    assert "| stale2 | pessimistic" not in table
