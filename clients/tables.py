@@ -73,22 +73,24 @@ def _outcomes(run: dict[str, Any]) -> dict[int, str]:
 
 def paired_table(runs: list[dict[str, Any]], order: list[str], reference: str) -> str:
     """`reference` against every other filter, seed by seed (same seeds: paired outcomes)."""
-    lines = [f"Paired by seed, {reference} against each filter: episodes where only one of the two "
-             "failed (succeeded), and the exact two-sided sign test on that split.", "",
+    lines = [f"Paired by seed, {reference} against each filter on the seeds both ran: episodes "
+             "where only one of the two failed (succeeded), and the exact two-sided sign test on "
+             "that split.", "",
              f"| condition | {reference} vs | failed: only {reference} / only other | p | "
              f"succeeded: only {reference} / only other | p |",
              "| --- | --- | --- | ---: | --- | ---: |"]
-    by = {(r["condition"], r["filter"]): r for r in runs}
+    by: dict[tuple[str, str], dict[int, str]] = {}
+    for r in runs:  # runs of one (condition, filter) on other seeds pool their episodes
+        by.setdefault((r["condition"], r["filter"]), {}).update(_outcomes(r))
     conds = sorted({r["condition"] for r in runs}, key=lambda c: _rank(c, order))
     for cond in conds:
-        ref = by.get((cond, reference))
-        if ref is None or not ref.get("per_episode"):
+        mine = by.get((cond, reference), {})
+        if not mine:
             continue
-        mine = _outcomes(ref)
         others = sorted((f for (c, f) in by if c == cond and f != reference),
                         key=lambda f: _rank(f, FILTER_ORDER))
         for f in others:
-            theirs = _outcomes(by[(cond, f)])
+            theirs = by[(cond, f)]
             seeds = sorted(set(mine) & set(theirs))
             if not seeds:
                 continue
@@ -98,7 +100,7 @@ def paired_table(runs: list[dict[str, Any]], order: list[str], reference: str) -
                 c = sum(theirs[s] == outcome and mine[s] != outcome for s in seeds)
                 pv = sign_test(b, c)
                 cells.append(f"{b} / {c} | {'< 0.001' if pv < 0.001 else f'{pv:.3f}'}")
-            lines.append(f"| {cond} | {f} | {cells[0]} | {cells[1]} |")
+            lines.append(f"| {cond} | {f} ({len(seeds)} seeds) | {cells[0]} | {cells[1]} |")
     return "\n".join(lines) + "\n"
 
 

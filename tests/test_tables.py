@@ -82,5 +82,13 @@ def test_paired_table_counts_discordant_seeds() -> None:
     table = paired_table([base, pess], ["stale2"], "pessimistic")
     row = next(x for x in table.splitlines() if x.startswith("| stale2 | latentsafe"))
     # failed: only pessimistic 0, only latentsafe 2 (seeds 0, 1); succeeded: 2 / 0 (seeds 0, 3)
-    assert row == "| stale2 | latentsafe | 0 / 2 | 0.500 | 2 / 0 | 0.500 |"
+    assert row == "| stale2 | latentsafe (4 seeds) | 0 / 2 | 0.500 | 2 / 0 | 0.500 |"
     assert "| stale2 | pessimistic" not in table
+    # a second run on other seeds pools with the first
+    more = run("pessimistic", ["success"] * 4)
+    more_base = run("latentsafe", ["failure"] * 4)
+    for r in (more, more_base):
+        r["per_episode"] = [{**e, "seed": e["seed"] + 10} for e in r["per_episode"]]
+    pooled = paired_table([base, pess, more, more_base], ["stale2"], "pessimistic")
+    row = next(x for x in pooled.splitlines() if x.startswith("| stale2 | latentsafe"))
+    assert row.startswith("| stale2 | latentsafe (8 seeds) | 0 / 6 | 0.031 | 6 / 0 | 0.031 |")
