@@ -31,10 +31,21 @@ def _die_with_parent() -> None:
         pass
 
 
+_HANDED_OUT: set[int] = set()
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A free TCP port on 127.0.0.1, never one this process was given before: the OS may hand a
+    just-closed port out again, and a zenoh endpoint and the service's HTTP port drawn one after
+    the other once got the same port that way (CI, test_zenoh)."""
+    for _ in range(100):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+        if port not in _HANDED_OUT:
+            _HANDED_OUT.add(port)
+            return port
+    raise RuntimeError("no free port this process has not already been given, after 100 tries")
 
 
 class ServiceProcess:

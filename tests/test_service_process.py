@@ -141,3 +141,27 @@ def test_service_extra_alone_installs_and_serves(tmp_path_factory: pytest.TempPa
     with ServiceProcess(TOY, python=py, env={"PYTHONPATH": ""}) as svc, HttpClient(svc.url) as c:
         r1 = c.step("solo", 0, {"state": [-1.3, 0.0]}, [1.0, 0.0], filter="pessimistic")
         assert r1["intervened"] and r1["bundle"] == "toy"
+
+
+def test_free_port_never_repeats_a_port(monkeypatch: pytest.MonkeyPatch) -> None:
+    import clients.launch as launch
+
+    handed = iter([45001, 45001, 45001, 45002])  # the OS offering a just-closed port again
+
+    class FakeSocket:
+        def __enter__(self) -> FakeSocket:
+            return self
+
+        def __exit__(self, *exc: object) -> None:
+            pass
+
+        def bind(self, addr: object) -> None:
+            pass
+
+        def getsockname(self) -> tuple[str, int]:
+            return ("127.0.0.1", next(handed))
+
+    monkeypatch.setattr(launch, "_HANDED_OUT", set())
+    monkeypatch.setattr(launch.socket, "socket", FakeSocket)
+    assert launch.free_port() == 45001
+    assert launch.free_port() == 45002
