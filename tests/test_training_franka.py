@@ -226,11 +226,12 @@ def test_latent_geometry_diagnostics_on_the_tiny_work_folder(franka_tiny_bundle:
     work = franka_tiny_bundle.parent
     test = load_split(franka.test_dir(franka.FrankaJob(work=work), 0.1), "calib")
     transitions = int(sum(n - 1 for n in test.episode_frames))
-    for row in staleness_visibility(work, lags=(2,)):
+    model = load_world_model(work / "world_model.pt")
+    for row in staleness_visibility(work, model, lags=(2,)):
         assert row["steady"]["transitions"] + row["changed"]["transitions"] == transitions
         for g in (row["steady"], row["changed"]):
             assert g["transitions"] == 0 or np.isfinite(g["e_fresh"])
     calib = load_split(work / "data", "calib")
-    bands = errors_by_band(work)
+    bands = errors_by_band(work, model)
     assert sum(b["transitions"] for b in bands) == int(sum(n - 1 for n in calib.episode_frames))
     assert all(b["p90"] >= 0 for b in bands)

@@ -23,6 +23,7 @@ import torch
 
 from training import franka, franka_data
 from training.quality import auroc
+from training.rssm import RSSM
 from training.world_model import load_world_model
 
 BANDS: tuple[tuple[float, float], ...] = ((0.0, 0.03), (0.03, 0.1), (0.1, 0.2), (0.2, 10.0))
@@ -45,8 +46,9 @@ def geometry(work: Path, per_band: int = 500, seed: int = 0) -> dict[str, Any]:
     bank = torch.load(work / "bank.pt").numpy()
     if len(bank) != len(train.proprio):
         raise ValueError(f"bank.pt has {len(bank)} rows for {len(train.proprio)} frames")
-    deter = int(torch.load(work / "world_model.pt", weights_only=False)["model_cfg"]["deter"])
-    s = bank[:, deter:].astype(np.float64)
+    model = load_world_model(work / "world_model.pt")
+    model.eval()
+    s = bank[:, model.cfg.deter:].astype(np.float64)
     clr = franka.vase_clearance(train)
     failed = s[clr < 0]
     if len(failed) == 0:
@@ -63,19 +65,17 @@ def geometry(work: Path, per_band: int = 500, seed: int = 0) -> dict[str, Any]:
         rows.append({"clearance_m": [lo, hi], "states": len(idx), "nearest_failure": pct})
     return {"work": str(work), "perturbed_dims": int(s.shape[1]), "failed_states": len(failed),
             "norm_p50": float(np.median(np.linalg.norm(s, axis=1))), "bands": rows,
-            "calibration_errors": errors_by_band(work),
-            "staleness_visibility": staleness_visibility(work)}
+            "calibration_errors": errors_by_band(work, model),
+            "staleness_visibility": staleness_visibility(work, model)}
 
 
-def staleness_visibility(work: Path, lags: tuple[int, ...] = (2, 4),
+def staleness_visibility(work: Path, model: RSSM, lags: tuple[int, ...] = (2, 4),
                          changed: float = 0.1) -> list[dict[str, Any]]:
     """Fed o_{t-L}, the prior predicts the stale state moved by a_{t-1}, the posterior sees it
-    moved by a_{t-1-L}: e_t can only grow where the hand's command changed in between. On the
+    moved by a_{t-1-L}: e_t grows mostly where the hand's command changed in between. On the
     nominal test episodes, the AUROC of e_t (stale against fresh) where
     ||a_{t-1} - a_{t-1-L}|| (hand dims) is below `changed` and where it is not."""
     d = franka_data.load_split(franka.test_dir(franka.FrankaJob(work=work), 0.1), "calib")
-    model = load_world_model(work / "world_model.pt")
-    model.eval()
     fresh = franka.episode_errors(model, d)
     out = []
     for lag in lags:
@@ -101,20 +101,13 @@ def staleness_visibility(work: Path, lags: tuple[int, ...] = (2, 4),
     return out
 
 
-def errors_by_band(work: Path) -> list[dict[str, Any]]:
+def errors_by_band(work: Path, model: RSSM) -> list[dict[str, Any]]:
     """The one-step error e_t of the calibration episodes (what q_max is made of), by the
     clearance of the frame it is measured at."""
-    model = load_world_model(work / "world_model.pt")
-    model.eval()
     d = franka_data.load_split(work / "data", "calib")
     clr = franka.vase_clearance(d)
-    errs, where = [], []
-    with torch.no_grad():
-        for sl in franka.episodes(d):
-            _, post, prior = franka.filtered(model, d, sl)
-            errs.append((post - prior)[1:].norm(dim=-1).numpy())
-            where.append(clr[sl][1:])
-    e, c = np.concatenate(errs), np.concatenate(where)
+    e = np.concatenate(franka.episode_errors(model, d))
+    c = np.concatenate([clr[sl][1:] for sl in franka.episodes(d)])
     out = []
     for lo, hi in ((-10.0, 0.0), *BANDS):
         m = (c >= lo) & (c < hi)
