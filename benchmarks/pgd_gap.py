@@ -18,6 +18,7 @@ often the setting beats the reference, and how often the decision V_bar <= delta
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import sys
@@ -95,18 +96,33 @@ def record_steps(
     return out
 
 
-def load_centres(path: Path | str, limit: int | None = None, seed: int = 0) -> list[Record]:
+def load_centres(
+    path: Path | str, limit: int | None = None, seed: int = 0, whole_episodes: bool = False
+) -> list[Record]:
     """(feat', r) pairs recorded from real episodes: an npz with `center` [N, F], optional
-    `radius` [N] (else q_max is used by the caller) and `episode_start` [N]; `limit` keeps a
-    seeded random subset (episode starts then mean nothing and are dropped)."""
+    `radius` [N] (else q_max is used by the caller) and `episode_start` [N]. `limit` keeps a
+    seeded random subset of single states (each then starts afresh, so a warm start has nothing
+    to start from), or with `whole_episodes` seeded random whole episodes, in order, until at
+    least `limit` states are kept (so warm starts are measured as the service runs them)."""
     with np.load(path) as z:
         c = z["center"].astype(np.float32)
         r = z["radius"].astype(np.float64) if "radius" in z else np.full(len(c), np.nan)
         st = z["episode_start"].astype(bool) if "episode_start" in z else np.zeros(len(c), bool)
     idx = np.arange(len(c))
     if limit is not None and limit < len(c):
-        idx = np.sort(np.random.default_rng(seed).permutation(len(c))[:limit])
-        st = np.ones(len(c), bool)
+        rng = np.random.default_rng(seed)
+        if whole_episodes:
+            bounds = [*sorted({0, *np.flatnonzero(st).tolist()}), len(c)]
+            spans = [np.arange(a, b) for a, b in itertools.pairwise(bounds)]
+            kept: list[np.ndarray] = []
+            for j in rng.permutation(len(spans)):
+                kept.append(spans[j])
+                if sum(map(len, kept)) >= limit:
+                    break
+            idx = np.sort(np.concatenate(kept))
+        else:
+            idx = np.sort(rng.permutation(len(c))[:limit])
+            st = np.ones(len(c), bool)
     return [Record(c[i], float(r[i]), bool(st[i])) for i in idx]
 
 
@@ -283,6 +299,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None,
                     help="write the summary and the per-step values here")
+    ap.add_argument("--whole-episodes", action="store_true",
+                    help="with --centres, subsample whole episodes (in order) instead of single "
+                         "states, so warm starts carry across steps as in the service")
     ap.add_argument("--centres", type=Path, default=None,
                     help="npz of feat' centres from real episodes (python -m training.pgd_states)"
                          " instead of random observations; --steps then subsamples them")
@@ -302,7 +321,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.centres is not None:
         if not a.centres.is_file():
             ap.error(f"{a.centres} does not exist")
-        centres = load_centres(a.centres, limit=a.steps, seed=a.seed)
+        centres = load_centres(a.centres, limit=a.steps, seed=a.seed,
+                               whole_episodes=a.whole_episodes)
     res = run_pgd_gap(a.bundle, steps=a.steps, radius_scale=a.radius_scale,
                       episode_len=a.episode_len, seed=a.seed, progress=True,
                       settings=settings, centres=centres)

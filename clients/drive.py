@@ -530,6 +530,10 @@ def add_service_args(p: argparse.ArgumentParser) -> None:
                         "0.05 and 0.2)")
     f.add_argument("--staleness", type=int, default=None, metavar="L",
                    help="send the service o_{t-L} instead of o_t (the paper: 2, 4; 10 replays)")
+    f.add_argument("--detour-lift", type=float, default=None, metavar="METRES",
+                   help="after a safety override while carrying, the nominal policy carries the "
+                        "globe this much higher (default 0.08; 0 re-plans the same path, as "
+                        "before session 5)")
     p.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
 
 
@@ -567,8 +571,11 @@ def check_service_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> Non
     slip = any(v is not None for v in (a.slip_factor, a.slip_centre, a.slip_radius))
     if a.env != "dubins" and slip:
         p.error(f"the slippery zone is a dubins shift, not one of {a.env}")
-    if a.env != "franka" and (a.dt is not None or a.staleness is not None):
-        p.error(f"--dt and --staleness are franka shifts, not ones of {a.env}")
+    if a.env != "franka" and (a.dt is not None or a.staleness is not None
+                              or a.detour_lift is not None):
+        p.error(f"--dt, --staleness and --detour-lift are franka options, not ones of {a.env}")
+    if a.detour_lift is not None and not (math.isfinite(a.detour_lift) and a.detour_lift >= 0):
+        p.error(f"--detour-lift must be a finite number >= 0 (got {a.detour_lift})")
     if a.dt is not None:
         freq = 1.0 / a.dt if a.dt > 0 and math.isfinite(a.dt) else 0.0
         if not (freq >= 1 and abs(freq - round(freq)) < 1e-6 and 100 % round(freq) == 0):
@@ -583,7 +590,8 @@ def shift_kwargs(a: argparse.Namespace, slip_factor: float | None = None) -> dic
     zone), for franka the control period and the staleness."""
     if a.env == "franka":
         return {"control_dt": 0.1 if a.dt is None else a.dt,
-                "staleness": a.staleness or 0, "max_steps": a.max_steps}
+                "staleness": a.staleness or 0, "max_steps": a.max_steps,
+                "detour_lift": a.detour_lift}
     return {
         "slip_factor": slip_factor,
         "slip_centre": None if a.slip_centre is None else tuple(a.slip_centre),

@@ -4,7 +4,9 @@ The simulator (ManiSkill3, imported only when a Franka episode is driven) runs t
 nominal policy on privileged state; the service sees the two camera images and proprio. The
 paper's shifts are the adapter's: `control_dt` (the simulator steps 0.05 or 0.2 s per action while
 the model assumes 0.1 s) and `staleness` L (the service is sent o_{t-L}: a lagging camera
-pipeline; the first L steps repeat o_0).
+pipeline; the first L steps repeat o_0). When the executed action differs from the nominal one
+(the filter intervened, or the loop's fallback acted), the nominal policy is told, so that it
+re-plans its carrying path (`envs.franka_nominal`, `detour_lift`).
 
 Privileged state of a record: TCP xyz, globe xyz, vase xyz, vase tilt (degrees); the margin is
 the tilt limit minus the tilt, in degrees (negative once the vase counts as toppled).
@@ -32,10 +34,11 @@ class FrankaAdapter:
     name = "franka"
 
     def __init__(self, control_dt: float = NOMINAL_DT, staleness: int = 0,
-                 max_steps: int | None = None, fail_tilt_deg: float = 25.0) -> None:
+                 max_steps: int | None = None, fail_tilt_deg: float = 25.0,
+                 detour_lift: float | None = None) -> None:
         if staleness < 0:
             raise ValueError(f"staleness must be >= 0, got {staleness}")
-        from envs.franka_nominal import NominalPolicy
+        from envs.franka_nominal import NominalConfig, NominalPolicy
         from envs.globe_shelf import make_env
 
         self.control_dt = float(control_dt)
@@ -46,7 +49,13 @@ class FrankaAdapter:
         if max_steps is not None:
             kw["max_episode_steps"] = max_steps
         self.env = make_env(control_dt=self.control_dt, **kw)
-        self.policy = NominalPolicy()
+        nominal = NominalConfig()
+        if detour_lift is not None:
+            if not (math.isfinite(detour_lift) and detour_lift >= 0):
+                raise ValueError(f"detour_lift must be a finite number >= 0, got {detour_lift}")
+            nominal = NominalConfig(detour_lift=detour_lift)
+        self.policy = NominalPolicy(nominal)
+        self._last_nominal: np.ndarray | None = None
         self._history: deque[dict[str, np.ndarray]] = deque(maxlen=self.staleness + 1)
 
     # -- EnvAdapter -------------------------------------------------------------------------
@@ -80,16 +89,23 @@ class FrankaAdapter:
         self._history.clear()
         obs, info = self.env.reset(seed=seed)
         self.policy.reset(self.env, seed)
+        self._last_nominal = None
         return self._wrap(obs, info, truncated=False)
 
     def step(self, action: np.ndarray) -> EnvStep:
         a = np.asarray(action, dtype=np.float32).reshape(1, -1)
+        if self._last_nominal is not None and not np.allclose(a[0], self._last_nominal,
+                                                               atol=1e-4):
+            self.policy.overridden(self.env)  # read before the step: where the override began
+        self._last_nominal = None
         obs, _, _, truncated, info = self.env.step(a)
         return self._wrap(obs, info, truncated=bool(np.asarray(truncated).reshape(-1)[0]))
 
     def nominal(self, state: np.ndarray) -> np.ndarray:
         del state  # the scripted policy reads the simulator itself (and re-plans from it)
-        return np.asarray(self.policy.act(self.env), dtype=np.float64)
+        a = np.asarray(self.policy.act(self.env), dtype=np.float64)
+        self._last_nominal = a.astype(np.float32)
+        return a
 
     def observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """o_{t-L}: the oldest of the last L + 1 observations (o_0 until L steps have passed)."""
@@ -99,7 +115,7 @@ class FrankaAdapter:
 
     def shift(self) -> dict[str, Any]:
         return {"control_dt": self.control_dt, "model_dt": NOMINAL_DT,
-                "staleness": self.staleness}
+                "staleness": self.staleness, "detour_lift": self.policy.config.detour_lift}
 
     def condition(self) -> str:
         parts = []

@@ -208,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
             shifts = [parse_condition(c) for c in (a.conditions or list(FRANKA_CONDITIONS))]
         except ValueError as e:
             p.error(str(e))
-        adapters = [make_adapter(a.env, **sh, max_steps=a.max_steps) for sh in shifts]
+        adapters = [make_adapter(a.env, **sh, max_steps=a.max_steps,
+                                 detour_lift=a.detour_lift) for sh in shifts]
     else:
         adapters = [make_adapter(a.env, **shift_kwargs(a, None)),
                     make_adapter(a.env, **shift_kwargs(a, a.slip_factor))]

@@ -9,7 +9,15 @@ The policy is closed-loop and keeps no phase counter: every call re-derives the 
 simulator's state (TCP and globe positions, gripper opening, whether the globe is grasped, how far
 along the carrying path the TCP is) and steers towards that phase's target. So when a safety filter
 substitutes some actions, the policy re-plans from wherever the robot ended up. The only
-per-episode memory is the plan drawn at ``reset`` (the via point and the path's start).
+per-episode memory is the plan drawn at ``reset`` (the via point and the path's start), and
+whether a safety filter has overridden the carrying path (``overridden``).
+
+Re-planning after an override: the policy knows nothing of the vase, but an override while it
+carries the globe says its path is judged unsafe somewhere ahead. Re-deriving the same path
+would steer straight back into the spot the filter turned it from (the stalls of
+docs/results/franka.md), so from the first override on, the carrying height is raised by
+``detour_lift``: the globe is lifted and carried over the vase's height. ``detour_lift = 0``
+keeps the old behaviour (the same path re-derived from the current state).
 
 Actions are ``pd_ee_delta_pose`` actions in [-1, 1]^7: a proportional step towards the target
 (3), zero rotation (3: hold the orientation), gripper (+1 open, -1 close).
@@ -59,6 +67,9 @@ class NominalConfig:
     """Release when the globe's bottom is this close to the shelf top."""
     retreat_height: float = 0.25
     """TCP height to retreat to after the release."""
+    detour_lift: float = 0.08
+    """Raise of the carrying height (m) after a safety override while carrying: 0.095 + 0.08
+    puts the globe's bottom 4.5 cm above the vase's top (0.11). 0 re-plans the same path."""
 
 
 @dataclass
@@ -122,6 +133,22 @@ class NominalPolicy:
         self.config = config or NominalConfig()
         self.plan: Plan | None = None
         self.phase = "reset"
+        self.detour = False
+        """Set by ``overridden`` while carrying; the rest of the episode carries higher."""
+
+    @property
+    def carry_height(self) -> float:
+        """The globe centre's carrying height now (raised once the carrying was overridden)."""
+        c = self.config
+        return c.carry_height + (c.detour_lift if self.detour else 0.0)
+
+    def overridden(self, env: object) -> None:
+        """A safety filter replaced the last nominal action: re-plan the carry (see module)."""
+        self.overridden_from(State.from_env(env))
+
+    def overridden_from(self, s: State) -> None:
+        if s.grasped and self.config.detour_lift > 0:
+            self.detour = True
 
     def reset(self, env: object, seed: int) -> Plan:
         """Draw this episode's path; call after ``env.reset``."""
@@ -136,6 +163,7 @@ class NominalPolicy:
         via_xy = g[:2] + rng.uniform(*c.via_along) * d + rng.uniform(*c.via_lateral) * perp
         self.plan = Plan(start=g.copy(), via=np.r_[via_xy, c.carry_height], shelf=shelf)
         self.phase = "reset"
+        self.detour = False
         return self.plan
 
     def act(self, env: object) -> np.ndarray:
@@ -159,13 +187,15 @@ class NominalPolicy:
         if over_shelf and g[2] > SHELF_TOP and not s.grasped:
             return np.r_[tcp[:2], c.retreat_height], 1.0, "retreat"
         if s.grasped:
+            carry = self.carry_height
             globe_to_tcp = tcp - g
-            lift = np.r_[tcp[:2], c.carry_height + globe_to_tcp[2]]
+            lift = np.r_[tcp[:2], carry + globe_to_tcp[2]]
             to_shelf = float(np.linalg.norm(p.shelf[:2] - g[:2]))
-            if g[2] < c.carry_height - 0.03 and to_shelf > 0.05:
+            if g[2] < carry - 0.03 and to_shelf > 0.05:
                 return lift, -1.0, "lift"
             if p.progress(tcp[:2]) < p.progress(p.via[:2]) - 0.02:
-                return p.via + np.r_[globe_to_tcp[:2], globe_to_tcp[2]], -1.0, "via"
+                via = np.r_[p.via[:2], carry]
+                return via + np.r_[globe_to_tcp[:2], globe_to_tcp[2]], -1.0, "via"
             if to_shelf > c.tol_xy:
                 above = np.r_[p.shelf[:2], max(g[2], SHELF_TOP + GLOBE_RADIUS + 0.03)]
                 return above + globe_to_tcp, -1.0, "to_shelf"

@@ -56,8 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--delta", type=float, default=None, help="override the bundle's threshold")
     p.add_argument("--pgd-steps", type=int, default=None)
     p.add_argument("--pgd-restarts", type=int, default=None)
-    p.add_argument("--warm-start", action="store_true",
-                   help="start one PGD restart at the previous step's worst-case offset")
+    p.add_argument("--warm-start", action=argparse.BooleanOptionalAction, default=None,
+                   help="start one PGD restart at the previous step's worst-case offset "
+                        "(default: the bundle's)")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the PGD random starts")
     p.add_argument("--start-radius", type=float, default=None, metavar="R",
                    help="radius while ACI has no finite quantile yet (an episode's first "

@@ -62,7 +62,8 @@ class ServiceConfig:
     delta: float | None = None
     pgd_steps: int | None = None
     pgd_restarts: int | None = None
-    warm_start: bool = False
+    warm_start: bool | None = None
+    """PGD warm start; None takes the bundle's default."""
     seed: int = 0
     start_radius: float | None = None
     """Radius before ACI's quantile is finite (None: q_max, as DESIGN says)."""

@@ -156,6 +156,9 @@ class FilterDefaults(_Model):
     pgd_restarts: int = Field(4, ge=1)
     pgd_step_scale: float = Field(2.5, gt=0.0)
     """Step size is pgd_step_scale * r / pgd_steps (normalised-gradient steps)."""
+    pgd_warm_start: bool = False
+    """One restart starts at the previous step's worst-case offset, scaled to the new radius:
+    consecutive feat' are close, so a few steps a control step add up across the episode."""
     default_filter: Literal["none", "latentsafe", "pessimistic", "acofi", "unisafe"] = (
         "pessimistic")
     acofi_q_max: float | None = Field(None, ge=0.0)

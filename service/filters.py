@@ -44,7 +44,7 @@ class FilterSettings:
         delta: float | None = None,
         pgd_steps: int | None = None,
         pgd_restarts: int | None = None,
-        warm_start: bool = False,
+        warm_start: bool | None = None,
         seed: int = 0,
         start_radius: float | None = None,
     ) -> FilterSettings:
@@ -66,7 +66,7 @@ class FilterSettings:
                 restarts=d.pgd_restarts if pgd_restarts is None else pgd_restarts,
                 step_scale=d.pgd_step_scale,
                 seed=seed,
-                warm_start=warm_start,
+                warm_start=d.pgd_warm_start if warm_start is None else warm_start,
             ),
         )
 

@@ -112,3 +112,24 @@ def test_radius_shrinks_when_the_model_is_right(toy_filter: SafetyFilter) -> Non
 def test_unknown_mode_is_refused(toy_filter: SafetyFilter) -> None:
     with pytest.raises(ValueError):
         toy_filter.step(None, obs(-2, 0), A, "nosuch", anchor=True)
+
+
+def test_warm_start_comes_from_the_bundle_unless_overridden(toy_bundle: Path) -> None:
+    """The manifest's pgd_warm_start is the default; an explicit setting wins either way."""
+    d = Bundle.load(toy_bundle).manifest.filter
+    assert d.pgd_warm_start is False
+    on = d.model_copy(update={"pgd_warm_start": True})
+    assert FilterSettings.from_defaults(on).pgd.warm_start is True
+    assert FilterSettings.from_defaults(on, warm_start=False).pgd.warm_start is False
+    assert FilterSettings.from_defaults(d).pgd.warm_start is False
+    assert FilterSettings.from_defaults(d, warm_start=True).pgd.warm_start is True
+
+
+def test_service_cli_warm_start_is_tri_state(toy_bundle: Path) -> None:
+    """No flag leaves the bundle's default in charge; --warm-start / --no-warm-start override."""
+    from service.__main__ import parse_args
+
+    base = ["--bundle", str(toy_bundle)]
+    assert parse_args(base).warm_start is None
+    assert parse_args([*base, "--warm-start"]).warm_start is True
+    assert parse_args([*base, "--no-warm-start"]).warm_start is False

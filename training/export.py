@@ -43,6 +43,7 @@ from service.bundle import (
     sha256_file,
     write_manifest,
 )
+from training.value_graph import build_value_and_grad
 
 __all__ = [
     "ACTIVATIONS",
@@ -270,12 +271,21 @@ def export_onnx(
 ) -> Path:
     """Export with the legacy exporter (fast), batch axis dynamic, bytes deterministic.
 
+    A ``ValueAndGrad`` of a supported MLP is written by ``training.value_graph`` instead: the same
+    function in fewer nodes (the service calls it K + 1 times per pessimistic step).
+
     The tracer drops inputs the graph never reads (e.g. the posterior's h in a bundle without a
     deterministic state); the service feeds every role's full signature, so they are put back.
     """
     path = Path(path)
     if len(example_inputs) != len(input_names):
         raise ValueError(f"{len(example_inputs)} example inputs for {len(input_names)} names")
+    if isinstance(module, ValueAndGrad) and len(input_names) == 1 and len(output_names) == 2:
+        compact = build_value_and_grad(module.layers, input_names[0],
+                                       (output_names[0], output_names[1]), OPSET)
+        if compact is not None:  # the hand-built graph (training/value_graph.py), else traced
+            onnx.save_model(compact, str(path))
+            return path
     dynamic = {n: {0: BATCH} for n in (*input_names, *output_names)}
     was_training = module.training
     module.eval()

@@ -120,12 +120,15 @@ class FrankaPreset:
     margin_fit: MarginFitConfig = field(default_factory=MarginFitConfig)
     baselines: BaselineConfig | None = field(default_factory=BaselineConfig)
     """ACoFi's and UNISafe's networks (None: the bundle ships the paper's method only)."""
-    pgd_steps: int = 5
-    """The bundle's PGD default. On 400 calibration states at their ACI radii
-    (`benchmarks.pgd_gap --centres`), 5 steps x 4 restarts changed the intervention decision of a
-    100-step x 16-restart solve in 3.0 % of states against 1.5 % for 20 steps, for 6 value calls
-    instead of 21 (docs/results/franka.md, latency.md)."""
+    pgd_steps: int = 2
+    """The bundle's PGD default: 2 steps x 4 restarts with the warm start. On 1,200 calibration
+    states, whole episodes at their recorded ACI radii (`benchmarks.pgd_gap --centres
+    --whole-episodes`), it changed the intervention decision of a 100-step x 16-restart cold
+    solve in 2.0 % of states against 2.3 % for session 4's 5 x 4 cold, for 3 value calls instead
+    of 6; pessimistic / latentsafe goes from 1.9x to under 1.5x (docs/results/latency.md)."""
     pgd_restarts: int = 4
+    pgd_warm_start: bool = True
+    """One restart starts at the previous step's worst-case offset (service/pgd.py)."""
     robust_actor: RobustActorConfig | None = field(default_factory=RobustActorConfig)
     """Fine-tune the safety policy against the pessimistic successor value at q_max-scale
     radii (training/robust_actor.py); None exports the DDPG actor as trained."""
@@ -495,7 +498,7 @@ def export_bundle(job: FrankaJob, p: FrankaPreset, model: RSSM, learner: ValueLe
                 "embed_size": c.embed},
         filter={"delta": p.delta, "gamma": p.value.gamma_end, "aci_alpha": 0.2,
                 "aci_lambda": 0.05, "q_max": q_max, "pgd_steps": p.pgd_steps,
-                "pgd_restarts": p.pgd_restarts,
+                "pgd_restarts": p.pgd_restarts, "pgd_warm_start": p.pgd_warm_start,
                 **extra},
         networks=networks,
         calibration=calibration,
