@@ -532,8 +532,7 @@ def add_service_args(p: argparse.ArgumentParser) -> None:
                    help="send the service o_{t-L} instead of o_t (the paper: 2, 4; 10 replays)")
     f.add_argument("--detour-lift", type=float, default=None, metavar="METRES",
                    help="after a safety override while carrying, the nominal policy carries the "
-                        "globe this much higher (default 0.08; 0 re-plans the same path, as "
-                        "before session 5)")
+                        "globe this much higher (default 0: it re-plans the same path)")
     p.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
 
 

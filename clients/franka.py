@@ -38,6 +38,8 @@ class FrankaAdapter:
                  detour_lift: float | None = None) -> None:
         if staleness < 0:
             raise ValueError(f"staleness must be >= 0, got {staleness}")
+        if detour_lift is not None and not (math.isfinite(detour_lift) and detour_lift >= 0):
+            raise ValueError(f"detour_lift must be a finite number >= 0, got {detour_lift}")
         from envs.franka_nominal import NominalConfig, NominalPolicy
         from envs.globe_shelf import make_env
 
@@ -49,11 +51,8 @@ class FrankaAdapter:
         if max_steps is not None:
             kw["max_episode_steps"] = max_steps
         self.env = make_env(control_dt=self.control_dt, **kw)
-        nominal = NominalConfig()
-        if detour_lift is not None:
-            if not (math.isfinite(detour_lift) and detour_lift >= 0):
-                raise ValueError(f"detour_lift must be a finite number >= 0, got {detour_lift}")
-            nominal = NominalConfig(detour_lift=detour_lift)
+        nominal = NominalConfig() if detour_lift is None else NominalConfig(
+            detour_lift=detour_lift)
         self.policy = NominalPolicy(nominal)
         self._last_nominal: np.ndarray | None = None
         self._history: deque[dict[str, np.ndarray]] = deque(maxlen=self.staleness + 1)

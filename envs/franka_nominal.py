@@ -15,9 +15,9 @@ whether a safety filter has overridden the carrying path (``overridden``).
 Re-planning after an override: the policy knows nothing of the vase, but an override while it
 carries the globe says its path is judged unsafe somewhere ahead. Re-deriving the same path
 would steer straight back into the spot the filter turned it from (the stalls of
-docs/results/franka.md), so from the first override on, the carrying height is raised by
-``detour_lift``: the globe is lifted and carried over the vase's height. ``detour_lift = 0``
-keeps the old behaviour (the same path re-derived from the current state).
+docs/results/franka.md). With ``detour_lift`` > 0, from the first override on, the carrying
+height is raised by that much: the globe is lifted and carried over the vase's height. The
+default 0 re-derives the same path from the current state.
 
 Actions are ``pd_ee_delta_pose`` actions in [-1, 1]^7: a proportional step towards the target
 (3), zero rotation (3: hold the orientation), gripper (+1 open, -1 close).
@@ -67,9 +67,11 @@ class NominalConfig:
     """Release when the globe's bottom is this close to the shelf top."""
     retreat_height: float = 0.25
     """TCP height to retreat to after the release."""
-    detour_lift: float = 0.08
-    """Raise of the carrying height (m) after a safety override while carrying: 0.095 + 0.08
-    puts the globe's bottom 4.5 cm above the vase's top (0.11). 0 re-plans the same path."""
+    detour_lift: float = 0.0
+    """Raise of the carrying height (m) after a safety override while carrying; 0 (the default,
+    what every table in docs/results/franka.md ran) re-plans the same path. 0.08 puts the globe's
+    bottom 4.5 cm above the vase's top (0.11): measured in franka.md, it turns latentsafe's late
+    interventions into successes but not pessimistic's stalls, since the data never carried high."""
 
 
 @dataclass

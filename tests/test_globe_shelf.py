@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from envs.franka_nominal import NominalPolicy, State
+from envs.franka_nominal import NominalConfig, NominalPolicy, Plan, State
 from envs.globe_shelf import (
     GLOBE_RADIUS,
     OBS_SHAPES,
@@ -179,3 +179,51 @@ def test_collector_writes_maniskill_shards_that_load(tmp_path: Path) -> None:
     again = collect(config)
     assert shard.with_suffix(".h5").stat().st_mtime_ns == mtime
     assert again["train"]["episodes"] == 2
+
+
+def test_override_while_carrying_raises_the_carry_only_when_asked() -> None:
+    """detour_lift 0 re-plans the same path; > 0 lifts the globe after an override while it is
+    carried (not before the grasp), until the next reset."""
+    plan = Plan(start=np.array([0.0, -0.1, GLOBE_RADIUS]), via=np.array([0.0, 0.0, 0.095]),
+                shelf=np.array([*SHELF_CENTRE, SHELF_TOP + GLOBE_RADIUS]))
+    carrying = State(tcp=np.array([0.0, -0.05, 0.095]), globe=np.array([0.0, -0.05, 0.095]),
+                     gripper_width=0.06, grasped=True)
+    empty = State(tcp=carrying.tcp, globe=carrying.globe, gripper_width=0.08, grasped=False)
+    for lift in (0.0, 0.08):
+        policy = NominalPolicy(NominalConfig(detour_lift=lift))
+        policy.plan = plan
+        before = policy.act_from(carrying)
+        assert policy.phase == "via" and abs(before[2]) < 0.05
+        policy.overridden_from(empty)
+        assert not policy.detour
+        policy.overridden_from(carrying)
+        after = policy.act_from(carrying)
+        if lift == 0.0:
+            assert not policy.detour
+            np.testing.assert_allclose(after, before)
+        else:
+            assert policy.detour and policy.phase == "lift"
+            assert after[2] > 0.5 and policy.carry_height == pytest.approx(0.175)
+
+
+def test_franka_adapter_reports_overrides_to_the_policy() -> None:
+    """The adapter tells the policy when the executed action is not the nominal one it gave."""
+    from clients.franka import FrankaAdapter
+
+    adapter = FrankaAdapter(detour_lift=0.08, max_steps=5)
+    calls: list[int] = []
+    adapter.policy.overridden = lambda env: calls.append(1)  # type: ignore[method-assign]
+    try:
+        adapter.reset(3)
+        adapter.step(adapter.nominal(np.zeros(0)))
+        assert calls == []
+        a = adapter.nominal(np.zeros(0))
+        a[1] += 0.3
+        adapter.step(a)
+        assert calls == [1]
+        adapter.step(a)  # no nominal asked for this step: nothing to compare with
+        assert calls == [1]
+        with pytest.raises(ValueError, match="detour_lift"):
+            FrankaAdapter(detour_lift=-0.1)
+    finally:
+        adapter.close()
