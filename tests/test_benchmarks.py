@@ -109,6 +109,26 @@ def test_pgd_gap_on_recorded_centres_matches_the_toy_closed_form(tmp_path: Path)
     assert len(load_centres(tmp_path / "c.npz", limit=5)) == 5
 
 
+def test_load_centres_whole_episodes_keeps_episodes_whole_and_in_order(tmp_path: Path) -> None:
+    """Subsampling by episode keeps each episode's steps contiguous with its start flag, so a
+    warm start carries across steps; single-state sampling marks every state a start."""
+    lengths = [3, 5, 2, 4, 6]
+    start = np.concatenate([np.eye(1, n, 0, dtype=bool)[0] for n in lengths])
+    n = len(start)
+    centres = np.arange(n, dtype=np.float32)[:, None] * np.ones((1, 2), np.float32)
+    np.savez(tmp_path / "c.npz", center=centres, radius=np.ones(n), episode_start=start)
+    recs = load_centres(tmp_path / "c.npz", limit=7, seed=3, whole_episodes=True)
+    idx = [int(r.center[0]) for r in recs]
+    assert len(idx) >= 7 and idx == sorted(idx)
+    bounds = np.r_[0, np.cumsum(lengths)]
+    episodes = {int(np.searchsorted(bounds, i, side="right")) - 1 for i in idx}
+    kept = sorted(i for e in episodes for i in range(bounds[e], bounds[e + 1]))
+    assert idx == kept  # whole episodes only
+    assert [r.episode_start for r in recs] == [bool(start[i]) for i in idx]
+    single = load_centres(tmp_path / "c.npz", limit=7, seed=3)
+    assert len(single) == 7 and all(r.episode_start for r in single)
+
+
 def test_pgd_gap_settings_parse_and_reject() -> None:
     s = parse_setting("10x2w")
     assert (s.steps, s.restarts, s.warm_start, s.value_calls) == (10, 2, True, 11)
