@@ -76,6 +76,10 @@ def dubins_tiny_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+FRANKA_TINY_WM_STEPS = 24
+"""Not the tiny preset's 20, so the tests see that --wm-steps reaches the world model."""
+
+
 @pytest.fixture(scope="session")
 def franka_tiny_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The tiny Franka pipeline (ManiSkill data, world model, value, export), once per session
@@ -87,7 +91,8 @@ def franka_tiny_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = work / "bundle"
     r = subprocess.run(
         [sys.executable, "-m", "training", "franka", "--preset", "tiny", "--no-progress",
-         "--threads", "1", "--work", str(work), "--out", str(out)],
+         "--threads", "1", "--work", str(work), "--out", str(out),
+         "--wm-steps", str(FRANKA_TINY_WM_STEPS)],
         capture_output=True, text=True, timeout=900, cwd=ROOT,
     )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]

@@ -14,7 +14,7 @@ import torch
 
 from benchmarks.pgd_gap import load_centres, parse_setting, run_pgd_gap
 from service.bundle import Bundle
-from tests.conftest import ROOT
+from tests.conftest import FRANKA_TINY_WM_STEPS, ROOT
 from training import franka
 from training.franka_data import load_split
 from training.latent_geometry import errors_by_band, staleness_visibility
@@ -33,6 +33,9 @@ def test_tiny_pipeline_makes_a_loadable_bundle(franka_tiny_bundle: Path) -> None
     assert [o.name for o in m.networks["decoder"].outputs] == ["wrist_rgb", "top_rgb"]
     assert m.filter.q_max > 0 and np.isfinite(m.filter.q_max)
     assert m.calibration.n_cal == 3
+    assert m.training.steps["world_model"] == FRANKA_TINY_WM_STEPS  # --wm-steps, not the preset
+    ckpt = torch.load(franka_tiny_bundle.parent / "world_model.pt", weights_only=False)
+    assert ckpt["step"] == FRANKA_TINY_WM_STEPS
     q = m.training.metrics["quality"]
     for key in ("auroc_dt_0.05", "auroc_dt_0.2", "auroc_staleness_2", "auroc_staleness_4",
                 "value_auroc_imminent_failure"):

@@ -48,7 +48,8 @@ def _franka(args: argparse.Namespace) -> Manifest:
     if args.preset != "full" and args.out == Path("exported_models") / "franka":
         args.out = work / "bundle"  # a test preset never overwrites the shipped bundle
     return run(FrankaJob(work=work, out=args.out, preset=args.preset, seed=args.seed,
-                         progress=not args.no_progress, threads=args.threads))
+                         progress=not args.no_progress, threads=args.threads,
+                         wm_steps=args.wm_steps))
 
 
 def _add_bundle(
@@ -93,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     f = _add_bundle(sub, "franka", "the Franka GlobeShelf bundle (ManiSkill3): collect, world "
                     "model, value, calibrate, quality, export (each stage resumable)", _franka)
     _add_pipeline_options(f, "franka")
+    f.add_argument("--wm-steps", type=int, default=None, metavar="N",
+                   help="world-model updates (default: the preset's); use a fresh --work and "
+                        "--out, since every later stage depends on the world model")
     return parser
 
 

@@ -169,6 +169,8 @@ class FrankaJob:
     seed: int = 0
     progress: bool = True
     threads: int = 2
+    wm_steps: int | None = None
+    """World-model updates instead of the preset's (a longer run in its own work folder)."""
 
 
 def log(msg: str) -> None:
@@ -514,6 +516,10 @@ def export_bundle(job: FrankaJob, p: FrankaPreset, model: RSSM, learner: ValueLe
 def run(job: FrankaJob) -> Manifest:
     torch.set_num_threads(job.threads)
     p = PRESETS[job.preset]
+    if job.wm_steps is not None:
+        if job.wm_steps < 1:
+            raise ValueError(f"wm_steps must be >= 1, got {job.wm_steps}")
+        p = replace(p, wm=replace(p.wm, steps=job.wm_steps))
     job.work.mkdir(parents=True, exist_ok=True)
     data = stage_collect(job, p)
     model = stage_world_model(job, p, data["train"])
