@@ -41,17 +41,33 @@ def _cell(k: int, n: int) -> str:
     return f"{k} ({100 * k / n:.0f}%)" if n else str(k)
 
 
-def study_table(runs: list[dict[str, Any]], order: list[str]) -> str:
-    runs = sorted(runs, key=lambda r: (_rank(r["condition"], order),
-                                       _rank(r["filter"], FILTER_ORDER)))
-    seeds = sorted({(r["seed"], r["episodes"]) for r in runs})
-    lines = [f"Episodes per row and seeds: {', '.join(f'{n} from seed {s}' for s, n in seeds)} "
-             "(the same for every filter).", "",
-             "| condition | filter | Success | Failure | Incompletion | mean interventions |",
-             "| --- | --- | ---: | ---: | ---: | ---: |"]
+def pool_runs(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (condition, filter): runs of it on other seed sets add up (a 60-seed row from
+    two 30-seed studies). Rows keep the order of their first run."""
+    pooled: dict[tuple[str, str], dict[str, Any]] = {}
     for r in runs:
+        key = (r["condition"], r["filter"])
+        row = pooled.setdefault(key, {"condition": key[0], "filter": key[1], "episodes": 0,
+                                      "success": 0, "failure": 0, "incompletion": 0,
+                                      "interventions": 0, "seeds": []})
+        for k in ("episodes", "success", "failure", "incompletion", "interventions"):
+            row[k] += r[k]
+        row["seeds"].append((r["seed"], r["episodes"]))
+    return list(pooled.values())
+
+
+def study_table(runs: list[dict[str, Any]], order: list[str]) -> str:
+    rows = sorted(pool_runs(runs), key=lambda r: (_rank(r["condition"], order),
+                                                  _rank(r["filter"], FILTER_ORDER)))
+    seeds = sorted({(r["seed"], r["episodes"]) for r in runs})
+    lines = [f"Seeds: {', '.join(f'{n} from seed {s}' for s, n in seeds)}; a row pools every "
+             "run of its filter and condition, and the filters of a condition share seeds.", "",
+             "| condition | filter | episodes | Success | Failure | Incompletion | "
+             "mean interventions |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    for r in rows:
         n = r["episodes"]
-        lines.append(f"| {r['condition']} | {r['filter']} | {_cell(r['success'], n)} | "
+        lines.append(f"| {r['condition']} | {r['filter']} | {n} | {_cell(r['success'], n)} | "
                      f"{_cell(r['failure'], n)} | {_cell(r['incompletion'], n)} | "
                      f"{r['interventions'] / n:.2f} |")
     return "\n".join(lines) + "\n"

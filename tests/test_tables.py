@@ -31,6 +31,20 @@ def test_rows_follow_the_given_order(tmp_path: Path) -> None:
     assert "| 4 (40%) |" in rows[2] and "0.50 |" in rows[2]
 
 
+def test_runs_of_one_filter_and_condition_on_other_seeds_pool_into_one_row() -> None:
+    first = _run("stale4", "pessimistic", 3)
+    second = {**_run("stale4", "pessimistic", 1), "seed": 10, "incompletion": 2, "success": 7,
+              "interventions": 15}
+    other = _run("stale4", "none", 4)
+    table = study_table([first, other, second], ["stale4"])
+    rows = [x for x in table.splitlines() if x.startswith("| stale4")]
+    assert rows == [
+        "| stale4 | none | 10 | 6 (60%) | 4 (40%) | 0 (0%) | 0.50 |",
+        "| stale4 | pessimistic | 20 | 14 (70%) | 4 (20%) | 2 (10%) | 1.00 |",
+    ]
+    assert "10 from seed 0, 10 from seed 10" in table
+
+
 def test_replay_table_and_cli(tmp_path: Path) -> None:
     r = {"condition": "forceful", "filter": "latentsafe", "rescued": 3, "failures": 9,
          "preserved": 7, "successes": 11, "lead": 3}
