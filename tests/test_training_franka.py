@@ -34,6 +34,9 @@ def test_tiny_pipeline_makes_a_loadable_bundle(franka_tiny_bundle: Path) -> None
     assert m.filter.q_max > 0 and np.isfinite(m.filter.q_max)
     assert m.calibration.n_cal == 3
     assert m.training.steps["world_model"] == FRANKA_TINY_WM_STEPS  # --wm-steps, not the preset
+    preset = franka.PRESETS["tiny"]
+    assert (m.filter.pgd_steps, m.filter.pgd_restarts, m.filter.pgd_warm_start) == (
+        preset.pgd_steps, preset.pgd_restarts, preset.pgd_warm_start)
     ckpt = torch.load(franka_tiny_bundle.parent / "world_model.pt", weights_only=False)
     assert ckpt["step"] == FRANKA_TINY_WM_STEPS
     q = m.training.metrics["quality"]
