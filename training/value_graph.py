@@ -108,7 +108,7 @@ def build_value_and_grad(
     one = g.const("one", 1.0)
     zero = g.const("zero", 0.0)
     x = input_name
-    cache: list[tuple[str | None, str | None, str, str]] = []  # (x_hat, rstd, pre-act, act)
+    cache: list[tuple[str | None, str | None, str]] = []  # (x_hat, rstd, activation's slope)
     for i, b in enumerate(blocks):
         z = g.one("Gemm", [x, g.const(f"w{i}", _np(b.linear.weight)),
                            g.const(f"b{i}", _np(b.linear.bias))], transB=1)
@@ -130,7 +130,7 @@ def build_value_and_grad(
         else:
             a = g.one("Relu", [y])
             d = g.one("Cast", [g.one("Greater", [y, zero])], to=TensorProto.FLOAT)
-        cache.append((xh, rs, d, a))
+        cache.append((xh, rs, d))
         x = a
     v = g.one("Gemm", [x, g.const("w_head", _np(head.weight)), g.const("b_head", _np(head.bias))],
               transB=1)
@@ -142,7 +142,7 @@ def build_value_and_grad(
     const_row = _np(head.weight)[0]
     for i in range(len(blocks) - 1, -1, -1):
         b = blocks[i]
-        xh, rs, d, _ = cache[i]
+        xh, rs, d = cache[i]
         scale = _np(b.norm.weight) if b.norm is not None else None
         if up is None:
             row = const_row * (scale if scale is not None else 1.0)
