@@ -49,10 +49,9 @@ def pool_runs(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
         key = (r["condition"], r["filter"])
         row = pooled.setdefault(key, {"condition": key[0], "filter": key[1], "episodes": 0,
                                       "success": 0, "failure": 0, "incompletion": 0,
-                                      "interventions": 0, "seeds": []})
+                                      "interventions": 0})
         for k in ("episodes", "success", "failure", "incompletion", "interventions"):
             row[k] += r[k]
-        row["seeds"].append((r["seed"], r["episodes"]))
     return list(pooled.values())
 
 
