@@ -46,7 +46,7 @@ from training.quality import auroc, filter_means, to_tensor, trajectory_q_max
 from training.robust_actor import RobustActorConfig, train_robust_actor
 from training.rssm import RSSM, DynamicsRole, MarginRole, PosteriorRole, RSSMConfig
 from training.value import ValueLearner, ValueTrainConfig, train_value
-from training.world_model import Stream, WMTrainConfig, load_world_model, train_world_model
+from training.world_model import Stream, WMTrainConfig, finished_world_model, train_world_model
 
 PROPRIO = 11
 ACTION = 7
@@ -105,7 +105,10 @@ class FrankaPreset:
         image_channels=6, proprio_size=PROPRIO, action_size=ACTION, privileged_size=7,
         deter=128, stoch=32, hidden=256, embed=128, cnn_depth=32, keypoints=12,
         decoder_depth=24))
-    wm: WMTrainConfig = field(default_factory=lambda: WMTrainConfig(steps=3000, chunk=16))
+    wm: WMTrainConfig = field(default_factory=lambda: WMTrainConfig(steps=9000, chunk=16))
+    """9,000 updates (sessions 1-5 shipped 3,000): mean nominal e_t 0.61 -> 0.30 and the AUROC of
+    e_t against dt 0.2 / staleness 2 / 4 from 0.77 / 0.60 / 0.67 to 0.88 / 0.73 / 0.82, which
+    turned into fewer failures under the shifts (docs/results/franka.md)."""
     value: ValueTrainConfig = field(default_factory=lambda: ValueTrainConfig(
         steps=8000, tau=0.02, actor="ddpg", pinned=PINNED))
     alpha_cal: float = 0.05
@@ -232,9 +235,9 @@ def episodes(d: FrankaData) -> list[slice]:
 
 
 def stage_world_model(job: FrankaJob, p: FrankaPreset, train: FrankaData) -> RSSM:
-    ckpt = job.work / "world_model.pt"
-    if ckpt.is_file() and torch.load(ckpt, weights_only=False)["step"] >= p.wm.steps:
-        return load_world_model(ckpt)
+    done = finished_world_model(job.work / "world_model.pt", p.wm)
+    if done is not None:
+        return done
     stream = to_stream(train)
     log(f"world model: {len(stream)} frames, {int(stream.failure.sum())} failed")
     return train_world_model(stream, p.rssm, replace(p.wm, seed=job.seed), job.work,
