@@ -10,16 +10,24 @@ from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
+import pytest
 import torch
 
 from benchmarks.pgd_gap import load_centres, parse_setting, run_pgd_gap
 from service.bundle import Bundle
 from tests.conftest import FRANKA_TINY_WM_STEPS, ROOT
 from training import franka
+from training.cli import main as training_main
 from training.franka_data import load_split
 from training.latent_geometry import errors_by_band, staleness_visibility
 from training.pgd_states import main as pgd_states
-from training.world_model import load_world_model
+from training.rssm import RSSM
+from training.world_model import (
+    CheckpointMismatchError,
+    WMTrainConfig,
+    finished_world_model,
+    load_world_model,
+)
 
 
 def test_tiny_pipeline_makes_a_loadable_bundle(franka_tiny_bundle: Path) -> None:
@@ -44,6 +52,33 @@ def test_tiny_pipeline_makes_a_loadable_bundle(franka_tiny_bundle: Path) -> None
                 "value_auroc_imminent_failure"):
         assert key in q, key
     assert sum(p.stat().st_size for p in franka_tiny_bundle.iterdir()) < 20 * 2**20
+
+
+def test_a_finished_world_model_loads_and_another_target_is_refused(
+        franka_tiny_bundle: Path, tmp_path: Path) -> None:
+    ckpt = franka_tiny_bundle.parent / "world_model.pt"
+    assert isinstance(finished_world_model(ckpt, WMTrainConfig(steps=FRANKA_TINY_WM_STEPS)), RSSM)
+    with pytest.raises(CheckpointMismatchError, match=f"toward {FRANKA_TINY_WM_STEPS} updates"):
+        finished_world_model(ckpt, WMTrainConfig(steps=FRANKA_TINY_WM_STEPS + 6))
+    # part-way toward the same target: nothing to load yet, the trainer resumes it
+    part = tmp_path / "world_model.pt"
+    torch.save({"step": 5, "train_cfg": {"steps": 10}}, part)
+    assert finished_world_model(part, WMTrainConfig(steps=10)) is None
+    with pytest.raises(CheckpointMismatchError):
+        finished_world_model(part, WMTrainConfig(steps=20))
+
+
+def test_training_cli_refuses_a_work_folder_of_another_world_model(
+        franka_tiny_bundle: Path, tmp_path: Path) -> None:
+    """A longer --wm-steps on an old work folder would resume its schedule and keep its value."""
+    work = franka_tiny_bundle.parent
+    before = {p.name: p.stat().st_mtime_ns for p in work.glob("*.pt")}
+    with pytest.raises(SystemExit, match="its own work folder"):
+        training_main(["franka", "--preset", "tiny", "--work", str(work), "--out",
+                       str(tmp_path / "bundle"), "--threads", "1", "--no-progress",
+                       "--wm-steps", str(FRANKA_TINY_WM_STEPS * 2)])
+    assert {p.name: p.stat().st_mtime_ns for p in work.glob("*.pt")} == before
+    assert not (tmp_path / "bundle").exists()
 
 
 def test_exported_encoder_and_decoder_match_torch(franka_tiny_bundle: Path) -> None:

@@ -96,7 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_pipeline_options(f, "franka")
     f.add_argument("--wm-steps", type=int, default=None, metavar="N",
                    help="world-model updates (default: the preset's); use a fresh --work and "
-                        "--out, since every later stage depends on the world model")
+                        "--out, since every later stage depends on the world model (a work "
+                        "folder trained toward another count is refused)")
     return parser
 
 
@@ -115,8 +116,13 @@ def summary(out_dir: Path, manifest: Manifest) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from training.world_model import CheckpointMismatchError
+
     args = build_parser().parse_args(argv)
-    manifest = args.build(args)
+    try:
+        manifest = args.build(args)
+    except CheckpointMismatchError as err:
+        raise SystemExit(f"error: {err}") from None
     print(summary(Path(args.out), manifest))
     return 0
 

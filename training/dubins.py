@@ -36,7 +36,7 @@ from training.quality import (
 )
 from training.rssm import RSSM, DynamicsRole, MarginRole, PosteriorRole, RSSMConfig
 from training.value import ValueLearner, ValueTrainConfig, train_value
-from training.world_model import WMTrainConfig, load_world_model, train_world_model
+from training.world_model import WMTrainConfig, finished_world_model, train_world_model
 
 ACTIONS = np.array([-1.25, 0.0, 1.25], dtype=np.float32)
 
@@ -129,9 +129,9 @@ def stage_collect(job: DubinsJob, p: DubinsPreset, env: DubinsConfig) -> dict[st
 
 
 def stage_world_model(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, train: dict) -> RSSM:
-    ckpt = job.work / "world_model.pt"
-    if ckpt.is_file() and torch.load(ckpt, weights_only=False)["step"] >= p.wm.steps:
-        return load_world_model(ckpt)
+    done = finished_world_model(job.work / "world_model.pt", p.wm)
+    if done is not None:
+        return done
     stream = dubins_data.to_stream(train, env, progress=job.progress)
     log(f"world model: {len(stream)} frames, {int(stream.failure.sum())} in the obstacle")
     return train_world_model(stream, p.rssm, replace(p.wm, seed=job.seed), job.work,

@@ -131,6 +131,7 @@ def train_world_model(
     step = 0
     if ckpt.is_file():
         state = torch.load(ckpt, weights_only=False)
+        _check_target(ckpt, state, cfg)
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["opt"])
         step = state["step"]
@@ -167,6 +168,31 @@ def train_world_model(
     model.encoder.bf16 = False
     model.eval()
     return model
+
+
+class CheckpointMismatchError(ValueError):
+    """A work folder's world model belongs to another run's configuration."""
+
+
+def _check_target(ckpt: Path, state: dict, cfg: WMTrainConfig) -> None:
+    """Refuse a checkpoint trained toward another number of updates: its learning-rate schedule
+    (cosine over `steps`) and every later stage's checkpoint in the folder belong to that run."""
+    planned = state.get("train_cfg", {}).get("steps", cfg.steps)
+    if planned != cfg.steps:
+        raise CheckpointMismatchError(
+            f"{ckpt} is a world model trained toward {planned} updates (now at {state['step']}); "
+            f"this run asks for {cfg.steps}. Its schedule and the stages after it belong to that "
+            "run: give this one its own work folder (--work).")
+
+
+def finished_world_model(ckpt: Path, cfg: WMTrainConfig) -> RSSM | None:
+    """The checkpoint's model if it completed `cfg.steps` updates, None if there is none yet or it
+    is part-way (train_world_model resumes it); a different target is refused."""
+    if not ckpt.is_file():
+        return None
+    state = torch.load(ckpt, weights_only=False)
+    _check_target(ckpt, state, cfg)
+    return load_world_model(ckpt) if state["step"] >= cfg.steps else None
 
 
 def load_world_model(path: Path) -> RSSM:
