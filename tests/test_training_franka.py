@@ -14,12 +14,13 @@ import pytest
 import torch
 
 from benchmarks.pgd_gap import load_centres, parse_setting, run_pgd_gap
+from service.aci import ACIConfig
 from service.bundle import Bundle
 from tests.conftest import FRANKA_TINY_WM_STEPS, ROOT
 from training import franka
 from training.cli import main as training_main
 from training.franka_data import load_split
-from training.latent_geometry import errors_by_band, staleness_visibility
+from training.latent_geometry import errors_by_band, staleness_coverage, staleness_visibility
 from training.pgd_states import main as pgd_states
 from training.rssm import RSSM
 from training.world_model import (
@@ -277,6 +278,13 @@ def test_latent_geometry_diagnostics_on_the_tiny_work_folder(franka_tiny_bundle:
         assert row["steady"]["transitions"] + row["changed"]["transitions"] == transitions
         for g in (row["steady"], row["changed"]):
             assert g["transitions"] == 0 or np.isfinite(g["e_fresh"])
+    fd = Bundle.load(franka_tiny_bundle).manifest.filter
+    aci = ACIConfig(alpha=fd.aci_alpha, lam=fd.aci_lambda, q_max=fd.q_max)
+    fresh, stale = staleness_coverage(work, model, aci, lags=(0, 2))
+    frames = int(sum(test.episode_frames))
+    assert fresh["all"]["steps"] == stale["all"]["steps"] == frames
+    assert fresh["all"]["gap_p50"] == 0.0 and fresh["all"]["covered"] == 1.0  # no lag, no gap
+    assert stale["all"]["gap_p50"] > 0.0 and 0.0 <= stale["all"]["covered"] <= 1.0
     calib = load_split(work / "data", "calib")
     bands = errors_by_band(work, model)
     assert sum(b["transitions"] for b in bands) == int(sum(n - 1 for n in calib.episode_frames))

@@ -7,7 +7,8 @@ from the vase is closer than q_max, the ball reaches real failures and interveni
 method should do; if it is much farther, V_bar is falling off the data's manifold. This measures
 it on a Franka work folder's training bank, by clearance band (the graded margin's metres).
 
-    python -m training.latent_geometry --work runs/franka --json docs/results/franka_geometry.json
+    python -m training.latent_geometry --work runs/franka --bundle exported_models/franka \
+        --json docs/results/franka_geometry.json
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from service.aci import ACIConfig, AdaptiveConformal
 from training import franka, franka_data
 from training.quality import auroc
 from training.rssm import RSSM
@@ -41,7 +43,7 @@ def nearest(queries: np.ndarray, refs: np.ndarray, chunk: int = 256) -> np.ndarr
     return out
 
 
-def geometry(work: Path, per_band: int = 500, seed: int = 0) -> dict[str, Any]:
+def geometry(work: Path, aci: ACIConfig, per_band: int = 500, seed: int = 0) -> dict[str, Any]:
     train = franka_data.load_split(work / "data", "train")
     bank = torch.load(work / "bank.pt").numpy()
     if len(bank) != len(train.proprio):
@@ -66,7 +68,8 @@ def geometry(work: Path, per_band: int = 500, seed: int = 0) -> dict[str, Any]:
     return {"work": str(work), "perturbed_dims": int(s.shape[1]), "failed_states": len(failed),
             "norm_p50": float(np.median(np.linalg.norm(s, axis=1))), "bands": rows,
             "calibration_errors": errors_by_band(work, model),
-            "staleness_visibility": staleness_visibility(work, model)}
+            "staleness_visibility": staleness_visibility(work, model),
+            "staleness_coverage": staleness_coverage(work, model, aci)}
 
 
 def staleness_visibility(work: Path, model: RSSM, lags: tuple[int, ...] = (2, 4),
@@ -101,6 +104,44 @@ def staleness_visibility(work: Path, model: RSSM, lags: tuple[int, ...] = (2, 4)
     return out
 
 
+def staleness_coverage(work: Path, model: RSSM, aci: ACIConfig, lags: tuple[int, ...] = (2, 4),
+                       near: float = 0.1) -> list[dict[str, Any]]:
+    """Does the ball reach where the arm really is? Fed o_{t-L}, the filter's belief (posterior
+    mean) lags the one fresh observations give by L steps of motion; the ACI radius grows only
+    with the one-step error e_t. On the nominal test episodes: the belief gap
+    ||s_t(stale) - s_t(fresh)|| on the perturbed coordinates against the radius the service
+    would hold (service.aci on the stale e_t, the bundle's alpha, lambda and q_max), over all
+    steps and over the steps within `near` metres of the vase."""
+    d = franka_data.load_split(franka.test_dir(franka.FrankaJob(work=work), 0.1), "calib")
+    clr = franka.vase_clearance(d)
+    out = []
+    for lag in lags:
+        gaps, radii, close = [], [], []
+        for sl in franka.episodes(d):
+            _, fresh, _ = franka.filtered(model, d, sl)
+            _, post, prior = franka.filtered(model, d, sl, staleness=lag)
+            errors = (post - prior).norm(dim=-1).numpy()
+            conf = AdaptiveConformal(aci)
+            r = []
+            for t in range(len(errors)):
+                if t > 0:  # the anchor has no error; its radius is q_max
+                    conf.update(float(errors[t]))
+                r.append(conf.radius)
+            gaps.append((post - fresh).norm(dim=-1).numpy())
+            radii.append(np.asarray(r))
+            close.append((clr[sl] >= 0) & (clr[sl] < near))
+        gap, radius, near_mask = (np.concatenate(x) for x in (gaps, radii, close))
+        row: dict[str, Any] = {"staleness": lag}
+        for name, m in (("all", np.ones_like(near_mask)), ("near", near_mask)):
+            nan = float("nan")
+            row[name] = {"steps": int(m.sum()),
+                         "gap_p50": float(np.median(gap[m])) if m.any() else nan,
+                         "radius_p50": float(np.median(radius[m])) if m.any() else nan,
+                         "covered": float((radius[m] >= gap[m]).mean()) if m.any() else nan}
+        out.append(row)
+    return out
+
+
 def errors_by_band(work: Path, model: RSSM) -> list[dict[str, Any]]:
     """The one-step error e_t of the calibration episodes (what q_max is made of), by the
     clearance of the frame it is measured at."""
@@ -120,6 +161,8 @@ def errors_by_band(work: Path, model: RSSM) -> list[dict[str, Any]]:
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m training.latent_geometry", description=__doc__)
     ap.add_argument("--work", type=Path, default=Path("runs/franka"))
+    ap.add_argument("--bundle", type=Path, default=Path("exported_models/franka"),
+                    help="the bundle built from --work: its ACI alpha, lambda and q_max")
     ap.add_argument("--per-band", type=int, default=500)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
@@ -127,7 +170,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     for f in ("bank.pt", "world_model.pt"):
         if not (a.work / f).is_file():
             ap.error(f"{a.work / f} does not exist (run python -m training franka first)")
-    res = geometry(a.work, a.per_band, a.seed)
+    if not (a.bundle / "manifest.json").is_file():
+        ap.error(f"{a.bundle / 'manifest.json'} does not exist")
+    fd = json.loads((a.bundle / "manifest.json").read_text())["filter"]
+    aci = ACIConfig(alpha=fd["aci_alpha"], lam=fd["aci_lambda"], window=fd.get("window"),
+                    q_max=fd["q_max"])
+    res = geometry(a.work, aci, a.per_band, a.seed)
     print(f"{res['failed_states']} failed states; perturbed coordinates: {res['perturbed_dims']}, "
           f"median norm {res['norm_p50']:.2f}")
     print("| clearance (m) | states | nearest recorded failure p10 / p50 / p90 |")
@@ -152,6 +200,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             g = r[name]
             print(f"| {r['staleness']} | {name} | {g['transitions']} | {g['e_fresh']:.2f} / "
                   f"{g['e_stale']:.2f} | {g['auroc']:.3f} |")
+    print("\nstaleness: the belief gap ||s(stale) - s(fresh)|| against the ACI radius "
+          "(near: within 0.1 m of the vase)")
+    print("| staleness | steps | gap p50 | radius p50 | radius >= gap |")
+    print("| --- | --- | ---: | ---: | ---: |")
+    for r in res["staleness_coverage"]:
+        for name in ("all", "near"):
+            g = r[name]
+            print(f"| {r['staleness']} | {name} ({g['steps']}) | {g['gap_p50']:.2f} | "
+                  f"{g['radius_p50']:.2f} | {100 * g['covered']:.0f} % |")
     if a.json is not None:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(res, indent=2) + "\n")
