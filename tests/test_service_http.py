@@ -12,7 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.audit import read_audit
-from service.protocol import StepResponse, encode_array
+from service.protocol import JSON_TYPE, StepResponse, decode_body, encode_array, encode_body
 from tests.conftest import step_body
 
 
@@ -125,6 +125,24 @@ def test_base64_array_in_json(client: TestClient) -> None:
     assert r.status_code == 200, r.text
 
 
+def test_json_codec_agrees_with_the_standard_library() -> None:
+    """orjson does the work; what it encodes and decodes is what json would, and what its
+    stricter grammar refuses the stdlib parser still decides (UTF-16, NaN). One difference:
+    integers beyond 64 bits parse as floats, so such a `t` is refused (below)."""
+    doc = {"a": [1, 2.5, -0.0, 1e-300, 2**53 + 1], "s": "caf\u00e9 \u2713", "n": None, "b": True,
+           "nested": {"x": [[1.0], []]}, "img": encode_array(np.arange(12, dtype=np.uint8))}
+    raw = encode_body(doc)
+    assert json.loads(raw) == doc and decode_body(raw, JSON_TYPE) == doc
+    assert decode_body(json.dumps(doc).encode("utf-16"), JSON_TYPE) == doc
+    (big,) = decode_body(b"[18446744073709551616]", JSON_TYPE)
+    assert isinstance(big, float) and big == 2.0**64
+    for value in (float("nan"), float("inf"), -float("inf")):
+        with pytest.raises(ValueError, match="not JSON compliant"):
+            encode_body({"diagnostics": {"value": [0.0, value]}})
+        with pytest.raises(ValueError, match="not JSON compliant"):
+            encode_body((value,))
+
+
 def bad(**changes: object) -> dict:
     b = step_body("ep-bad", 1)
     b.update(changes)
@@ -140,6 +158,9 @@ BAD_BODIES = {
                    b' "nominal_action": [0, 0]}', 422, "non_finite"),
     "malformed": (b'{"episode_id": "ep-bad", "t": 1,', 400, "malformed_body"),
     "not-object": (b"[1, 2, 3]", 422, "invalid_request"),
+    "t-beyond-64-bits": (b'{"episode_id": "ep-bad", "t": 18446744073709551616,'
+                         b' "observation": {"state": [0, 0]}, "nominal_action": [0, 0]}',
+                         422, "invalid_request"),
 }
 
 
