@@ -112,6 +112,19 @@ def coverage_bound(alpha: float, lam: float, steps: int) -> float:
     return (max(alpha, 1.0 - alpha) + lam) / (steps * lam)
 
 
+def episode_radii(scores: Sequence[float], config: ACIConfig) -> list[float]:
+    """The radius the filter holds at each step of one episode, replayed offline: step 0 is the
+    anchor (no score, radius q_max), step t > 0 updates ACI with scores[t] first. The first
+    score is never read."""
+    aci = AdaptiveConformal(config)
+    out = []
+    for t, score in enumerate(scores):
+        if t > 0:
+            aci.update(float(score))
+        out.append(aci.radius)
+    return out
+
+
 def _encode(x: float) -> float | str:
     """Strict JSON has no infinities, so +-inf travel as the strings "inf" / "-inf"."""
     if x == math.inf:

@@ -17,6 +17,7 @@ from service.aci import (
     AdaptiveConformal,
     conformal_quantile,
     coverage_bound,
+    episode_radii,
 )
 
 INF = math.inf
@@ -448,3 +449,18 @@ def test_copy_is_independent_and_identical() -> None:
     assert ua == ub and a.to_dict() == b.to_dict()
     b.update(0.05)
     assert a.steps == 7 and b.steps == 8 and a.scores != b.scores
+
+
+def test_episode_radii_replays_the_service_from_the_anchor() -> None:
+    cfg = ACIConfig(alpha=0.2, lam=0.05, q_max=2.0)
+    scores = [99.0, 0.5, 0.7, 0.3, 5.0, 0.4, 0.6, 0.5, 0.2, 0.9]
+    live, expected = AdaptiveConformal(cfg), [cfg.q_max]
+    for score in scores[1:]:
+        live.update(score)
+        expected.append(live.radius)
+    radii = episode_radii(scores, cfg)
+    assert radii == expected
+    assert radii[0] == cfg.q_max  # the anchor's score is never read: 99 would not move it
+    assert episode_radii([99.0, *scores[1:]], cfg) == episode_radii([0.0, *scores[1:]], cfg)
+    assert max(radii) <= cfg.q_max and min(radii[1:]) < cfg.q_max
+

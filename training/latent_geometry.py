@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from service.aci import ACIConfig, AdaptiveConformal
+from service.aci import ACIConfig, episode_radii
 from training import franka, franka_data
 from training.quality import auroc
 from training.rssm import RSSM
@@ -120,15 +120,8 @@ def staleness_coverage(work: Path, model: RSSM, aci: ACIConfig, lags: tuple[int,
         for sl in franka.episodes(d):
             _, fresh, _ = franka.filtered(model, d, sl)
             _, post, prior = franka.filtered(model, d, sl, staleness=lag)
-            errors = (post - prior).norm(dim=-1).numpy()
-            conf = AdaptiveConformal(aci)
-            r = []
-            for t in range(len(errors)):
-                if t > 0:  # the anchor has no error; its radius is q_max
-                    conf.update(float(errors[t]))
-                r.append(conf.radius)
             gaps.append((post - fresh).norm(dim=-1).numpy())
-            radii.append(np.asarray(r))
+            radii.append(np.asarray(episode_radii((post - prior).norm(dim=-1).numpy(), aci)))
             close.append((clr[sl] >= 0) & (clr[sl] < near))
         gap, radius, near_mask = (np.concatenate(x) for x in (gaps, radii, close))
         row: dict[str, Any] = {"staleness": lag}

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from service.aci import ACIConfig, AdaptiveConformal
+from service.aci import ACIConfig, episode_radii
 from training import franka, franka_data
 from training.rssm import DynamicsRole
 from training.world_model import load_world_model
@@ -41,11 +41,7 @@ def franka_states(work: Path, manifest: dict, split: str = "calib") -> dict[str,
         h2, s2 = DynamicsRole(model)(h, post, act)
         feat = torch.cat([h2, s2], -1)[:-1].numpy()  # the last frame has no action
         errors = (post - prior).norm(dim=-1).numpy()
-        aci = AdaptiveConformal(cfg)
-        for t in range(len(feat)):
-            if t > 0:  # t = 0 is an anchor: no error, the radius is q_max
-                aci.update(float(errors[t]))
-            radii.append(aci.radius)
+        radii += episode_radii(errors[:len(feat)], cfg)
         centres.append(feat)
         starts.append(np.arange(len(feat)) == 0)
     return {"center": np.concatenate(centres).astype(np.float32),
