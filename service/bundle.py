@@ -38,6 +38,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from service.aci import ACIConfig
+
 FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 BATCH = "batch"
@@ -174,6 +176,11 @@ class FilterDefaults(_Model):
         if not math.isfinite(v):
             raise ValueError("q_max must be finite")
         return v
+
+    def aci(self, q_max: float | None = None) -> ACIConfig:
+        """ACI as the bundle sets it, capped at the filter's q_max or another cap (ACoFi's)."""
+        return ACIConfig(alpha=self.aci_alpha, lam=self.aci_lambda, window=self.window,
+                         q_max=self.q_max if q_max is None else q_max)
 
 
 class CalibrationRecord(_Model):

@@ -50,12 +50,10 @@ class FilterSettings:
     ) -> FilterSettings:
         if start_radius is not None and not (math.isfinite(start_radius) and start_radius >= 0):
             raise ValueError(f"start_radius must be a finite number >= 0, got {start_radius!r}")
-        acofi = (None if d.acofi_q_max is None else
-                 ACIConfig(alpha=d.aci_alpha, lam=d.aci_lambda, window=d.window,
-                           q_max=d.acofi_q_max))
+        acofi = None if d.acofi_q_max is None else d.aci(d.acofi_q_max)
         return cls(
             delta=d.delta if delta is None else delta,
-            aci=ACIConfig(alpha=d.aci_alpha, lam=d.aci_lambda, window=d.window, q_max=d.q_max),
+            aci=d.aci(),
             gamma=d.gamma,
             acofi_aci=acofi,
             ood_threshold=d.ood_threshold,

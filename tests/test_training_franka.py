@@ -14,7 +14,6 @@ import pytest
 import torch
 
 from benchmarks.pgd_gap import load_centres, parse_setting, run_pgd_gap
-from service.aci import ACIConfig
 from service.bundle import Bundle
 from tests.conftest import FRANKA_TINY_WM_STEPS, ROOT
 from training import franka
@@ -278,8 +277,7 @@ def test_latent_geometry_diagnostics_on_the_tiny_work_folder(franka_tiny_bundle:
         assert row["steady"]["transitions"] + row["changed"]["transitions"] == transitions
         for g in (row["steady"], row["changed"]):
             assert g["transitions"] == 0 or np.isfinite(g["e_fresh"])
-    fd = Bundle.load(franka_tiny_bundle).manifest.filter
-    aci = ACIConfig(alpha=fd.aci_alpha, lam=fd.aci_lambda, q_max=fd.q_max)
+    aci = Bundle.load(franka_tiny_bundle).manifest.filter.aci()
     fresh, stale = staleness_coverage(work, model, aci, lags=(0, 2))
     frames = int(sum(test.episode_frames))
     assert fresh["all"]["steps"] == stale["all"]["steps"] == frames

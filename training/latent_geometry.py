@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from service.aci import ACIConfig, episode_radii
+from service.bundle import read_manifest
 from training import franka, franka_data
 from training.quality import auroc
 from training.rssm import RSSM
@@ -165,10 +166,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             ap.error(f"{a.work / f} does not exist (run python -m training franka first)")
     if not (a.bundle / "manifest.json").is_file():
         ap.error(f"{a.bundle / 'manifest.json'} does not exist")
-    fd = json.loads((a.bundle / "manifest.json").read_text())["filter"]
-    aci = ACIConfig(alpha=fd["aci_alpha"], lam=fd["aci_lambda"], window=fd.get("window"),
-                    q_max=fd["q_max"])
-    res = geometry(a.work, aci, a.per_band, a.seed)
+    res = geometry(a.work, read_manifest(a.bundle).filter.aci(), a.per_band, a.seed)
     print(f"{res['failed_states']} failed states; perturbed coordinates: {res['perturbed_dims']}, "
           f"median norm {res['norm_p50']:.2f}")
     print("| clearance (m) | states | nearest recorded failure p10 / p50 / p90 |")

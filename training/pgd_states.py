@@ -13,27 +13,25 @@ the ACI radius (service.aci, the bundle's alpha, lambda and q_max) the filter wo
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from service.aci import ACIConfig, episode_radii
+from service.aci import episode_radii
+from service.bundle import Manifest, read_manifest
 from training import franka, franka_data
 from training.rssm import DynamicsRole
 from training.world_model import load_world_model
 
 
 @torch.no_grad()
-def franka_states(work: Path, manifest: dict, split: str = "calib") -> dict[str, np.ndarray]:
+def franka_states(work: Path, manifest: Manifest, split: str = "calib") -> dict[str, np.ndarray]:
     model = load_world_model(work / "world_model.pt")
     model.eval()
     d = franka_data.load_split(work / "data", split)
-    fd = manifest["filter"]
-    cfg = ACIConfig(alpha=fd["aci_alpha"], lam=fd["aci_lambda"], window=fd.get("window"),
-                    q_max=fd["q_max"])
+    cfg = manifest.filter.aci()
     centres, radii, starts = [], [], []
     for sl in franka.episodes(d):
         h, post, prior = franka.filtered(model, d, sl)
@@ -59,7 +57,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for f in (a.work / "world_model.pt", a.bundle / "manifest.json"):
         if not f.is_file():
             ap.error(f"{f} does not exist")
-    states = franka_states(a.work, json.loads((a.bundle / "manifest.json").read_text()), a.split)
+    states = franka_states(a.work, read_manifest(a.bundle), a.split)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(a.out, **states)
     r = states["radius"]

@@ -192,11 +192,14 @@ def finished_world_model(ckpt: Path, cfg: WMTrainConfig) -> RSSM | None:
         return None
     state = torch.load(ckpt, weights_only=False)
     _check_target(ckpt, state, cfg)
-    return load_world_model(ckpt) if state["step"] >= cfg.steps else None
+    return _model_of(state) if state["step"] >= cfg.steps else None
 
 
 def load_world_model(path: Path) -> RSSM:
-    state = torch.load(path, weights_only=False)
+    return _model_of(torch.load(path, weights_only=False))
+
+
+def _model_of(state: dict) -> RSSM:
     model = RSSM(RSSMConfig(**state["model_cfg"]))
     model.load_state_dict(state["model"])
     model.eval()
