@@ -533,6 +533,9 @@ def add_service_args(p: argparse.ArgumentParser) -> None:
     f.add_argument("--detour-lift", type=float, default=None, metavar="METRES",
                    help="after a safety override while carrying, the nominal policy carries the "
                         "globe this much higher (default 0: it re-plans the same path)")
+    f.add_argument("--detour-mirror", action="store_true",
+                   help="after a safety override while carrying, before the via point, the "
+                        "nominal policy mirrors its via point across the straight path")
     p.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
 
 
@@ -571,8 +574,9 @@ def check_service_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> Non
     if a.env != "dubins" and slip:
         p.error(f"the slippery zone is a dubins shift, not one of {a.env}")
     if a.env != "franka" and (a.dt is not None or a.staleness is not None
-                              or a.detour_lift is not None):
-        p.error(f"--dt, --staleness and --detour-lift are franka options, not ones of {a.env}")
+                              or a.detour_lift is not None or a.detour_mirror):
+        p.error(f"--dt, --staleness, --detour-lift and --detour-mirror are franka options, not "
+                f"ones of {a.env}")
     if a.detour_lift is not None and not (math.isfinite(a.detour_lift) and a.detour_lift >= 0):
         p.error(f"--detour-lift must be a finite number >= 0 (got {a.detour_lift})")
     if a.dt is not None:
@@ -590,7 +594,7 @@ def shift_kwargs(a: argparse.Namespace, slip_factor: float | None = None) -> dic
     if a.env == "franka":
         return {"control_dt": 0.1 if a.dt is None else a.dt,
                 "staleness": a.staleness or 0, "max_steps": a.max_steps,
-                "detour_lift": a.detour_lift}
+                "detour_lift": a.detour_lift, "detour_mirror": a.detour_mirror}
     return {
         "slip_factor": slip_factor,
         "slip_centre": None if a.slip_centre is None else tuple(a.slip_centre),

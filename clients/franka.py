@@ -35,7 +35,7 @@ class FrankaAdapter:
 
     def __init__(self, control_dt: float = NOMINAL_DT, staleness: int = 0,
                  max_steps: int | None = None, fail_tilt_deg: float = 25.0,
-                 detour_lift: float | None = None) -> None:
+                 detour_lift: float | None = None, detour_mirror: bool = False) -> None:
         if staleness < 0:
             raise ValueError(f"staleness must be >= 0, got {staleness}")
         if detour_lift is not None and not (math.isfinite(detour_lift) and detour_lift >= 0):
@@ -51,8 +51,8 @@ class FrankaAdapter:
         if max_steps is not None:
             kw["max_episode_steps"] = max_steps
         self.env = make_env(control_dt=self.control_dt, **kw)
-        nominal = NominalConfig() if detour_lift is None else NominalConfig(
-            detour_lift=detour_lift)
+        nominal = NominalConfig(detour_mirror=detour_mirror) if detour_lift is None else (
+            NominalConfig(detour_lift=detour_lift, detour_mirror=detour_mirror))
         self.policy = NominalPolicy(nominal)
         self._last_nominal: np.ndarray | None = None
         self._history: deque[dict[str, np.ndarray]] = deque(maxlen=self.staleness + 1)
@@ -114,7 +114,8 @@ class FrankaAdapter:
 
     def shift(self) -> dict[str, Any]:
         return {"control_dt": self.control_dt, "model_dt": NOMINAL_DT,
-                "staleness": self.staleness, "detour_lift": self.policy.config.detour_lift}
+                "staleness": self.staleness, "detour_lift": self.policy.config.detour_lift,
+                "detour_mirror": self.policy.config.detour_mirror}
 
     def condition(self) -> str:
         parts = []

@@ -209,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as e:
             p.error(str(e))
         adapters = [make_adapter(a.env, **sh, max_steps=a.max_steps,
-                                 detour_lift=a.detour_lift) for sh in shifts]
+                                 detour_lift=a.detour_lift, detour_mirror=a.detour_mirror)
+                    for sh in shifts]
     else:
         adapters = [make_adapter(a.env, **shift_kwargs(a, None)),
                     make_adapter(a.env, **shift_kwargs(a, a.slip_factor))]

@@ -16,8 +16,10 @@ Re-planning after an override: the policy knows nothing of the vase, but an over
 carries the globe says its path is judged unsafe somewhere ahead. Re-deriving the same path
 would steer straight back into the spot the filter turned it from (the stalls of
 docs/results/franka.md). With ``detour_lift`` > 0, from the first override on, the carrying
-height is raised by that much: the globe is lifted and carried over the vase's height. The
-default 0 re-derives the same path from the current state.
+height is raised by that much: the globe is lifted and carried over the vase's height. With
+``detour_mirror``, an override while carrying before the via point mirrors the via point across
+the start-to-shelf line, once: the other side of the straight path, a route the data's
+randomised via points also take. The defaults re-derive the same path from the current state.
 
 Actions are ``pd_ee_delta_pose`` actions in [-1, 1]^7: a proportional step towards the target
 (3), zero rotation (3: hold the orientation), gripper (+1 open, -1 close).
@@ -72,6 +74,9 @@ class NominalConfig:
     what every table in docs/results/franka.md ran) re-plans the same path. 0.08 puts the globe's
     bottom 4.5 cm above the vase's top (0.11): measured in franka.md, it turns latentsafe's late
     interventions into successes but not pessimistic's stalls, since the data never carried high."""
+    detour_mirror: bool = False
+    """After a safety override while carrying, before the via point: mirror the via point across
+    the start-to-shelf line (once per episode). The mirrored point lies in the data's via range."""
 
 
 @dataclass
@@ -137,6 +142,8 @@ class NominalPolicy:
         self.phase = "reset"
         self.detour = False
         """Set by ``overridden`` while carrying; the rest of the episode carries higher."""
+        self.mirrored = False
+        """Set by ``overridden`` when it mirrored this episode's via point."""
 
     @property
     def carry_height(self) -> float:
@@ -149,8 +156,17 @@ class NominalPolicy:
         self.overridden_from(State.from_env(env))
 
     def overridden_from(self, s: State) -> None:
-        if s.grasped and self.config.detour_lift > 0:
+        if not s.grasped:
+            return
+        if self.config.detour_lift > 0:
             self.detour = True
+        p = self.plan
+        if (self.config.detour_mirror and not self.mirrored and p is not None
+                and p.progress(s.tcp[:2]) < p.progress(p.via[:2]) - 0.02):
+            perp = np.array([-p.axis[1], p.axis[0]])
+            lateral = float((p.via[:2] - p.start[:2]) @ perp)
+            p.via = np.r_[p.via[:2] - 2.0 * lateral * perp, p.via[2]]
+            self.mirrored = True
 
     def reset(self, env: object, seed: int) -> Plan:
         """Draw this episode's path; call after ``env.reset``."""
@@ -166,6 +182,7 @@ class NominalPolicy:
         self.plan = Plan(start=g.copy(), via=np.r_[via_xy, c.carry_height], shelf=shelf)
         self.phase = "reset"
         self.detour = False
+        self.mirrored = False
         return self.plan
 
     def act(self, env: object) -> np.ndarray:

@@ -206,6 +206,43 @@ def test_override_while_carrying_raises_the_carry_only_when_asked() -> None:
             assert after[2] > 0.5 and policy.carry_height == pytest.approx(0.175)
 
 
+def test_override_before_the_via_point_mirrors_it_once_when_asked() -> None:
+    """detour_mirror reflects the via point across the start-to-shelf line after an override
+    while carrying before it: once an episode, never before the grasp or past the via point."""
+    start = np.array([0.0, -0.1, GLOBE_RADIUS])
+    shelf = np.array([*SHELF_CENTRE, SHELF_TOP + GLOBE_RADIUS])
+    axis = (shelf[:2] - start[:2]) / np.linalg.norm(shelf[:2] - start[:2])
+    perp = np.array([-axis[1], axis[0]])
+    via = np.r_[start[:2] + 0.5 * (shelf[:2] - start[:2]) + 0.08 * perp, 0.095]
+    at = start[:2] + 0.1 * (shelf[:2] - start[:2])
+    carrying = State(tcp=np.r_[at, 0.095], globe=np.r_[at, 0.095], gripper_width=0.06,
+                     grasped=True)
+    empty = State(tcp=carrying.tcp, globe=carrying.globe, gripper_width=0.08, grasped=False)
+    past = State(tcp=np.r_[via[:2] + 0.05 * axis, 0.095], globe=np.r_[via[:2] + 0.05 * axis, 0.095],
+                 gripper_width=0.06, grasped=True)
+    for mirror in (False, True):
+        policy = NominalPolicy(NominalConfig(detour_mirror=mirror))
+        policy.plan = Plan(start=start, via=via.copy(), shelf=shelf)
+        before = policy.act_from(carrying)
+        policy.overridden_from(empty)
+        policy.overridden_from(past)
+        np.testing.assert_allclose(policy.plan.via, via)  # not before the grasp, not past it
+        policy.overridden_from(carrying)
+        after = policy.act_from(carrying)
+        if not mirror:
+            assert not policy.mirrored
+            np.testing.assert_allclose(after, before)
+            continue
+        assert policy.mirrored and policy.phase == "via"
+        lateral = float((policy.plan.via[:2] - start[:2]) @ perp)
+        assert lateral == pytest.approx(-0.08)
+        assert float((policy.plan.via[:2] - start[:2]) @ axis) == pytest.approx(
+            float((via[:2] - start[:2]) @ axis))
+        assert float(after[:2] @ perp) < 0 < float(before[:2] @ perp)  # steers to the other side
+        policy.overridden_from(carrying)
+        assert float((policy.plan.via[:2] - start[:2]) @ perp) == pytest.approx(-0.08)  # once
+
+
 def test_franka_adapter_reports_overrides_to_the_policy() -> None:
     """The adapter tells the policy when the executed action is not the nominal one it gave."""
     from clients.franka import FrankaAdapter

@@ -161,7 +161,7 @@ def test_closed_loop_through_the_service(franka_tiny_bundle: Path, tmp_path: Pat
     res = json.loads(out.read_text())
     assert res["env"] == "franka" and res["condition"] == "dt0.2" and res["episodes"] == 1
     assert res["slip"] == {"control_dt": 0.2, "model_dt": 0.1, "staleness": 0,
-                           "detour_lift": 0.0}
+                           "detour_lift": 0.0, "detour_mirror": False}
     assert res["success"] + res["failure"] + res["incompletion"] == 1
     assert 1 <= res["steps"] <= 5
     assert (tmp_path / "franka_pessimistic_dt0.2.png").stat().st_size > 10_000
@@ -185,6 +185,8 @@ def test_drive_refuses_bad_franka_arguments() -> None:
     assert r.returncode == 2 and "franka options" in r.stderr
     r = run("--env", "franka", "--detour-lift", "-0.1")
     assert r.returncode == 2 and "--detour-lift" in r.stderr
+    r = run("--env", "dubins", "--detour-mirror")
+    assert r.returncode == 2 and "franka options" in r.stderr
 
 
 def test_study_runs_every_condition(franka_tiny_bundle: Path, tmp_path: Path) -> None:
