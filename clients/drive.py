@@ -533,9 +533,10 @@ def add_service_args(p: argparse.ArgumentParser) -> None:
     f.add_argument("--detour-lift", type=float, default=None, metavar="METRES",
                    help="after a safety override while carrying, the nominal policy carries the "
                         "globe this much higher (default 0: it re-plans the same path)")
-    f.add_argument("--detour-mirror", action="store_true",
+    f.add_argument("--detour-mirror", action=argparse.BooleanOptionalAction, default=None,
                    help="after a safety override while carrying, before the via point, the "
-                        "nominal policy mirrors its via point across the straight path")
+                        "nominal policy mirrors its via point across the straight path "
+                        "(default: on; --no-detour-mirror re-plans the same path)")
     p.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
 
 
@@ -574,7 +575,7 @@ def check_service_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> Non
     if a.env != "dubins" and slip:
         p.error(f"the slippery zone is a dubins shift, not one of {a.env}")
     if a.env != "franka" and (a.dt is not None or a.staleness is not None
-                              or a.detour_lift is not None or a.detour_mirror):
+                              or a.detour_lift is not None or a.detour_mirror is not None):
         p.error(f"--dt, --staleness, --detour-lift and --detour-mirror are franka options, not "
                 f"ones of {a.env}")
     if a.detour_lift is not None and not (math.isfinite(a.detour_lift) and a.detour_lift >= 0):

@@ -6,7 +6,7 @@ paper's shifts are the adapter's: `control_dt` (the simulator steps 0.05 or 0.2 
 the model assumes 0.1 s) and `staleness` L (the service is sent o_{t-L}: a lagging camera
 pipeline; the first L steps repeat o_0). When the executed action differs from the nominal one
 (the filter intervened, or the loop's fallback acted), the nominal policy is told, so that it
-re-plans its carrying path (`envs.franka_nominal`, `detour_lift`).
+re-plans its carrying path (`envs.franka_nominal`: `detour_mirror`, `detour_lift`).
 
 Privileged state of a record: TCP xyz, globe xyz, vase xyz, vase tilt (degrees); the margin is
 the tilt limit minus the tilt, in degrees (negative once the vase counts as toppled).
@@ -35,7 +35,7 @@ class FrankaAdapter:
 
     def __init__(self, control_dt: float = NOMINAL_DT, staleness: int = 0,
                  max_steps: int | None = None, fail_tilt_deg: float = 25.0,
-                 detour_lift: float | None = None, detour_mirror: bool = False) -> None:
+                 detour_lift: float | None = None, detour_mirror: bool | None = None) -> None:
         if staleness < 0:
             raise ValueError(f"staleness must be >= 0, got {staleness}")
         if detour_lift is not None and not (math.isfinite(detour_lift) and detour_lift >= 0):
@@ -51,8 +51,8 @@ class FrankaAdapter:
         if max_steps is not None:
             kw["max_episode_steps"] = max_steps
         self.env = make_env(control_dt=self.control_dt, **kw)
-        nominal = NominalConfig(detour_mirror=detour_mirror) if detour_lift is None else (
-            NominalConfig(detour_lift=detour_lift, detour_mirror=detour_mirror))
+        given = {"detour_lift": detour_lift, "detour_mirror": detour_mirror}
+        nominal = NominalConfig(**{k: v for k, v in given.items() if v is not None})
         self.policy = NominalPolicy(nominal)
         self._last_nominal: np.ndarray | None = None
         self._history: deque[dict[str, np.ndarray]] = deque(maxlen=self.staleness + 1)

@@ -17,9 +17,10 @@ carries the globe says its path is judged unsafe somewhere ahead. Re-deriving th
 would steer straight back into the spot the filter turned it from (the stalls of
 docs/results/franka.md). With ``detour_lift`` > 0, from the first override on, the carrying
 height is raised by that much: the globe is lifted and carried over the vase's height. With
-``detour_mirror``, an override while carrying before the via point mirrors the via point across
-the start-to-shelf line, once: the other side of the straight path, a route the data's
-randomised via points also take. The defaults re-derive the same path from the current state.
+``detour_mirror`` (the default since session 6), an override while carrying before the via point
+mirrors the via point across the start-to-shelf line, once: the other side of the straight path,
+a route the data's randomised via points also take. Without either, the policy re-derives the
+same path from the current state (sessions 2 to 5).
 
 Actions are ``pd_ee_delta_pose`` actions in [-1, 1]^7: a proportional step towards the target
 (3), zero rotation (3: hold the orientation), gripper (+1 open, -1 close).
@@ -70,13 +71,16 @@ class NominalConfig:
     retreat_height: float = 0.25
     """TCP height to retreat to after the release."""
     detour_lift: float = 0.0
-    """Raise of the carrying height (m) after a safety override while carrying; 0 (the default,
-    what every table in docs/results/franka.md ran) re-plans the same path. 0.08 puts the globe's
+    """Raise of the carrying height (m) after a safety override while carrying; 0 (the default)
+    keeps the height. 0.08 puts the globe's
     bottom 4.5 cm above the vase's top (0.11): measured in franka.md, it turns latentsafe's late
     interventions into successes but not pessimistic's stalls, since the data never carried high."""
-    detour_mirror: bool = False
+    detour_mirror: bool = True
     """After a safety override while carrying, before the via point: mirror the via point across
-    the start-to-shelf line (once per episode). The mirrored point lies in the data's via range."""
+    the start-to-shelf line (once per episode). The mirrored point lies in the data's via range.
+    Measured in docs/results/franka.md: at dt 0.05 it took pessimistic from 21 to 28 successes of
+    30 and latentsafe from 25 to 28, with no failure either way. The unfiltered policy is never
+    overridden, so the data and the `none` rows are the same with it."""
 
 
 @dataclass

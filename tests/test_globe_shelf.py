@@ -190,7 +190,7 @@ def test_override_while_carrying_raises_the_carry_only_when_asked() -> None:
                      gripper_width=0.06, grasped=True)
     empty = State(tcp=carrying.tcp, globe=carrying.globe, gripper_width=0.08, grasped=False)
     for lift in (0.0, 0.08):
-        policy = NominalPolicy(NominalConfig(detour_lift=lift))
+        policy = NominalPolicy(NominalConfig(detour_lift=lift, detour_mirror=False))
         policy.plan = plan
         before = policy.act_from(carrying)
         assert policy.phase == "via" and abs(before[2]) < 0.05
@@ -262,5 +262,12 @@ def test_franka_adapter_reports_overrides_to_the_policy() -> None:
         assert calls == [1]
         with pytest.raises(ValueError, match="detour_lift"):
             FrankaAdapter(detour_lift=-0.1)
+        assert adapter.shift()["detour_mirror"] is True  # the policy's default
     finally:
         adapter.close()
+    same_path = FrankaAdapter(detour_mirror=False, max_steps=2)
+    try:
+        assert same_path.shift()["detour_mirror"] is False
+        assert same_path.policy.config.detour_lift == 0.0
+    finally:
+        same_path.close()

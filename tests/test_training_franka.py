@@ -161,7 +161,7 @@ def test_closed_loop_through_the_service(franka_tiny_bundle: Path, tmp_path: Pat
     res = json.loads(out.read_text())
     assert res["env"] == "franka" and res["condition"] == "dt0.2" and res["episodes"] == 1
     assert res["slip"] == {"control_dt": 0.2, "model_dt": 0.1, "staleness": 0,
-                           "detour_lift": 0.0, "detour_mirror": False}
+                           "detour_lift": 0.0, "detour_mirror": True}  # the policy's default
     assert res["success"] + res["failure"] + res["incompletion"] == 1
     assert 1 <= res["steps"] <= 5
     assert (tmp_path / "franka_pessimistic_dt0.2.png").stat().st_size > 10_000
