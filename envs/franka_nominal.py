@@ -72,9 +72,9 @@ class NominalConfig:
     """TCP height to retreat to after the release."""
     detour_lift: float = 0.0
     """Raise of the carrying height (m) after a safety override while carrying; 0 (the default)
-    keeps the height. 0.08 puts the globe's
-    bottom 4.5 cm above the vase's top (0.11): measured in franka.md, it turns latentsafe's late
-    interventions into successes but not pessimistic's stalls, since the data never carried high."""
+    keeps the height. 0.08 puts the globe's bottom 4.5 cm above the vase's top (0.11): measured in
+    franka.md, it turns latentsafe's late interventions into successes but not pessimistic's
+    stalls, since the data never carried high."""
     detour_mirror: bool = True
     """After a safety override while carrying, before the via point: mirror the via point across
     the start-to-shelf line (once per episode). The mirrored point lies in the data's via range.
@@ -132,9 +132,18 @@ class Plan:
         d = self.shelf[:2] - self.start[:2]
         return d / max(float(np.linalg.norm(d)), 1e-9)
 
+    @property
+    def perp(self) -> np.ndarray:
+        """Unit vector perpendicular to the axis (the via point's lateral direction)."""
+        return np.array([-self.axis[1], self.axis[0]])
+
     def progress(self, xy: np.ndarray) -> float:
         """Distance travelled along the start-to-shelf axis."""
         return float((xy - self.start[:2]) @ self.axis)
+
+    def before_via(self, xy: np.ndarray) -> bool:
+        """Still short of the via point (by more than 2 cm) along the axis."""
+        return self.progress(xy) < self.progress(self.via[:2]) - 0.02
 
 
 class NominalPolicy:
@@ -165,11 +174,10 @@ class NominalPolicy:
         if self.config.detour_lift > 0:
             self.detour = True
         p = self.plan
-        if (self.config.detour_mirror and not self.mirrored and p is not None
-                and p.progress(s.tcp[:2]) < p.progress(p.via[:2]) - 0.02):
-            perp = np.array([-p.axis[1], p.axis[0]])
-            lateral = float((p.via[:2] - p.start[:2]) @ perp)
-            p.via = np.r_[p.via[:2] - 2.0 * lateral * perp, p.via[2]]
+        if self.config.detour_mirror and not self.mirrored and p is not None and p.before_via(
+                s.tcp[:2]):
+            lateral = float((p.via[:2] - p.start[:2]) @ p.perp)
+            p.via = np.r_[p.via[:2] - 2.0 * lateral * p.perp, p.via[2]]
             self.mirrored = True
 
     def reset(self, env: object, seed: int) -> Plan:
@@ -216,7 +224,7 @@ class NominalPolicy:
             to_shelf = float(np.linalg.norm(p.shelf[:2] - g[:2]))
             if g[2] < carry - 0.03 and to_shelf > 0.05:
                 return lift, -1.0, "lift"
-            if p.progress(tcp[:2]) < p.progress(p.via[:2]) - 0.02:
+            if p.before_via(tcp[:2]):
                 via = np.r_[p.via[:2], carry]
                 return via + np.r_[globe_to_tcp[:2], globe_to_tcp[2]], -1.0, "via"
             if to_shelf > c.tol_xy:
