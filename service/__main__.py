@@ -21,8 +21,8 @@ from types import FrameType
 from service.app import Runtime, ServiceConfig, create_app
 from service.bundle import BundleError
 from service.protocol import FILTERS
+from service.wire import ROBOT_PATTERN
 
-ROBOT_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"  # one zenoh key chunk (service.zenoh_endpoint)
 _ENDPOINT = re.compile(r"^(?P<proto>[a-z][a-z0-9+-]*)/(?P<addr>\S+)$")
 
 

@@ -19,13 +19,12 @@ import numpy as np
 import orjson
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError
 
-EPISODE_ID_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
+from service.wire import EPISODE_ID_PATTERN, JSON_TYPE, MSGPACK_TYPE
+
 FilterName = Literal["none", "latentsafe", "pessimistic", "acofi", "unisafe"]
 FILTERS: tuple[str, ...] = ("none", "latentsafe", "pessimistic", "acofi", "unisafe")
 """acofi and unisafe are the paper's baselines; they need their networks in the bundle."""
 MAX_BODY_BYTES = 4 * 1024 * 1024
-JSON_TYPE = "application/json"
-MSGPACK_TYPE = "application/msgpack"
 _WIRE_DTYPES = {"float32": np.float32, "float64": np.float64, "uint8": np.uint8}
 
 

@@ -54,11 +54,10 @@ from service.protocol import (
     decode_body,
     encode_body,
 )
+from service.wire import Keys
 
 log = logging.getLogger("skeptic.zenoh")
 
-ROBOT_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
-"""One key-expression chunk: no '/', and none of zenoh's wildcard or verbatim characters."""
 MODES: tuple[str, ...] = ("peer", "client")
 """First bytes of a msgpack map (a request is always a map); '{' and the rest mean JSON."""
 
@@ -89,26 +88,6 @@ class ZenohSettings:
     multicast: bool = False
     max_pending: int = 64
     """Requests waiting for the worker beyond this are refused with 503 (the filter is busy)."""
-
-
-@dataclass(frozen=True)
-class Keys:
-    step: str
-    request: str
-    action: str
-    diagnostics: str
-    model: str
-    health: str
-    episodes: str
-
-    @classmethod
-    def for_robot(cls, robot: str) -> Keys:
-        if not re.fullmatch(ROBOT_PATTERN, robot):
-            raise ValueError(f"robot name {robot!r} is not 1 to 64 of [A-Za-z0-9_.-]")
-        base = f"skeptic/{robot}"
-        return cls(step=f"{base}/step", request=f"{base}/request", action=f"{base}/action",
-                   diagnostics=f"{base}/diagnostics", model=f"{base}/model",
-                   health=f"{base}/health", episodes=f"{base}/episodes")
 
 
 def session_config(s: ZenohSettings) -> zenoh.Config:
