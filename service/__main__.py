@@ -18,10 +18,11 @@ import threading
 from pathlib import Path
 from types import FrameType
 
-from service.app import Runtime, ServiceConfig, create_app
+from service.app import create_app
 from service.bundle import BundleError
 from service.protocol import FILTERS
-from service.wire import ROBOT_PATTERN
+from service.runtime import DEFAULT_ACI_WINDOW, Runtime, ServiceConfig
+from service.wire import ANY_ROBOT, ROBOT_PATTERN
 
 _ENDPOINT = re.compile(r"^(?P<proto>[a-z][a-z0-9+-]*)/(?P<addr>\S+)$")
 
@@ -65,7 +66,30 @@ def build_parser() -> argparse.ArgumentParser:
                         "steps; default: the bundle's q_max, as DESIGN section 2)")
     p.add_argument("--threads", type=int, default=d.intra_op_threads,
                    help="onnxruntime intra-op threads per network")
-    p.add_argument("--fsync", action="store_true", help="fsync the audit log after every step")
+    p.add_argument("--encoder-threads", type=int, default=d.encoder_threads,
+                   help="intra-op threads of the encoder, most of a batched step "
+                        "(default: %(default)s)")
+    p.add_argument("--aci-window", type=int, default=d.aci_window,
+                   help="scores ACI keeps per episode at most, whatever the bundle says "
+                        f"(default: {DEFAULT_ACI_WINDOW}; bounds memory and step time)")
+    p.add_argument("--max-batch", type=int, default=d.max_batch,
+                   help="steps of different episodes answered in one batch at most")
+    p.add_argument("--deadline-ms", type=float, default=d.deadline_ms,
+                   help="a step's deadline when its request sets no deadline_ms; steps that "
+                        "would miss it are refused at once with 503 overloaded "
+                        "(default: the 15 Hz period)")
+    p.add_argument("--max-body-bytes", type=int, default=None,
+                   help="largest step body (default: what the bundle's largest request needs)")
+    p.add_argument("--header-timeout", type=float, default=d.header_timeout,
+                   help="seconds a connection may take to send a request's headers")
+    p.add_argument("--body-timeout", type=float, default=d.body_timeout,
+                   help="seconds a step's body may take to arrive")
+    p.add_argument("--max-connections", type=int, default=None,
+                   help="HTTP connections at most (default: max-episodes + 64, lowered to "
+                        "what RLIMIT_NOFILE allows)")
+    p.add_argument("--fsync", action="store_true", help="fsync the audit log after every batch")
+    p.add_argument("--audit-segment-mb", type=float, default=d.audit_segment_bytes / 2**20,
+                   help="the audit log starts a new segment past this size")
     p.add_argument("--log-level", default="info")
     z = p.add_argument_group("zenoh (off unless an endpoint or --zenoh-multicast is given)")
     z.add_argument("--zenoh-listen", action="append", type=zenoh_endpoint, default=[],
@@ -77,7 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
     z.add_argument("--zenoh-multicast", action="store_true",
                    help="enable multicast scouting (off by default: containers drop multicast)")
     z.add_argument("--robot", default=d.robot,
-                   help="key space skeptic/<robot>/... (default: %(default)s)")
+                   help="key space skeptic/<robot>/... (default: %(default)s); '*' serves every "
+                        "robot's key space, each robot its own episodes")
     p.add_argument("--no-http", dest="http", action="store_false",
                    help="serve zenoh only (no uvicorn; --host and --port are ignored)")
     return p
@@ -97,8 +122,14 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         p.error(f"--start-radius must be a finite number >= 0 (got {a.start_radius})")
     if a.token_file is not None and not a.token_file.is_file():
         p.error(f"--token-file {a.token_file} does not exist")
-    if not re.fullmatch(ROBOT_PATTERN, a.robot):
-        p.error(f"--robot {a.robot!r} is not 1 to 64 of [A-Za-z0-9_.-]")
+    if a.robot != ANY_ROBOT and not re.fullmatch(ROBOT_PATTERN, a.robot):
+        p.error(f"--robot {a.robot!r} is not 1 to 64 of [A-Za-z0-9_.-] (or '*')")
+    for name in ("encoder_threads", "aci_window", "max_batch", "threads"):
+        if getattr(a, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1")
+    for name in ("deadline_ms", "header_timeout", "body_timeout", "audit_segment_mb"):
+        if not getattr(a, name) > 0:
+            p.error(f"--{name.replace('_', '-')} must be > 0")
     zenoh_on = bool(a.zenoh_listen or a.zenoh_connect or a.zenoh_multicast)
     if not a.http and not zenoh_on:
         p.error("--no-http needs a zenoh endpoint (--zenoh-listen or --zenoh-connect)")
@@ -111,7 +142,11 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         token_file=a.token_file, ttl_seconds=a.ttl, max_episodes=a.max_episodes, delta=a.delta,
         pgd_steps=a.pgd_steps, pgd_restarts=a.pgd_restarts, warm_start=a.warm_start,
         seed=a.seed, start_radius=a.start_radius, intra_op_threads=a.threads, fsync=a.fsync,
-        http=a.http,
+        encoder_threads=a.encoder_threads, aci_window=a.aci_window, max_batch=a.max_batch,
+        deadline_ms=a.deadline_ms, max_body_bytes=a.max_body_bytes,
+        header_timeout=a.header_timeout, body_timeout=a.body_timeout,
+        audit_segment_bytes=int(a.audit_segment_mb * 2**20),
+        max_connections=a.max_connections or a.max_episodes + 64, http=a.http,
         zenoh_listen=tuple(a.zenoh_listen), zenoh_connect=tuple(a.zenoh_connect),
         zenoh_mode=a.zenoh_mode, zenoh_multicast=a.zenoh_multicast, robot=a.robot,
     )
@@ -151,13 +186,14 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _on_signal)
     try:
         if config.http:
-            import uvicorn
+            from service.http_server import HttpSettings, serve
 
             print(f"skeptic: serving bundle {runtime.bundle.name} {runtime.bundle.version} on "
                   f"http://{config.host}:{config.port} "
                   f"(filter {runtime.store.config.default_filter})", flush=True)
-            uvicorn.run(create_app(runtime), host=config.host, port=config.port,
-                        log_level="warning", access_log=False)
+            serve(create_app(runtime), HttpSettings(
+                host=config.host, port=config.port, header_timeout=config.header_timeout,
+                max_connections=config.max_connections))
         else:
             print(f"skeptic: serving bundle {runtime.bundle.name} {runtime.bundle.version} over "
                   f"zenoh only (filter {runtime.store.config.default_filter})", flush=True)
@@ -169,8 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if endpoint is not None:
             endpoint.stop()
-        if runtime.audit is not None:
-            runtime.audit.close_all()
+        runtime.close()
     return 0
 
 

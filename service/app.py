@@ -1,213 +1,188 @@
 """The HTTP face of the service (FastAPI): POST /step, episodes, model, health and metrics.
 
-The step body is read and parsed by hand rather than by FastAPI's model binding, so that the
-same parser serves JSON and msgpack (and zenoh), oversized bodies are cut off while streaming, and
-every refusal has the one error body of DESIGN section 4. The step handler is `async` and runs
-the filter inline: the work is a few milliseconds of CPU under one lock, and a thread-pool hop
-would cost more than it frees.
+`POST /step` is answered by a plain ASGI handler in front of FastAPI (`StepRoute`): a fleet's
+15 Hz steps are the hot path, and the handler refuses an oversized body from its Content-Length
+before reading it, reads the body under a timeout, parses it (large bodies on a worker thread, so
+one client's megabytes never hold up the others' steps), hands it to the runtime's step engine
+and awaits the answer without blocking the event loop. The same parser serves JSON and msgpack
+(and zenoh), and every refusal has the one error body of the wire protocol. FastAPI still declares
+the route, so the OpenAPI document describes it. The bearer-token check is plain ASGI too.
 """
 
 from __future__ import annotations
 
+import asyncio
 import hmac
 import logging
 import re
 import time
+from collections.abc import Awaitable, Callable, MutableMapping
 from contextlib import asynccontextmanager
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.audit import AuditLog
-from service.bundle import Bundle, BundleError, SessionOptions
-from service.episodes import EpisodeStore, StoreConfig
-from service.filters import FilterSettings, NonFiniteOutputError, SafetyFilter
-from service.latent import LatentModel
-from service.metrics import Metrics
+from service.engine import Answer
+from service.logs import RateLimitedLog
 from service.protocol import (
-    EPISODE_ID_PATTERN,
-    MAX_BODY_BYTES,
-    MSGPACK_TYPE,
     EpisodeSummary,
     ProtocolError,
     StepRequest,
     StepResponse,
     encode_body,
-    parse_step_request,
 )
-from service.validation import check_step
+from service.runtime import Runtime
+from service.wire import (
+    EPISODE_ID_PATTERN,
+    HEALTH_PREFIX,
+    JSON_TYPE,
+    MSGPACK_TYPE,
+    ROUTE_EPISODE,
+    ROUTE_EPISODE_END,
+    ROUTE_IMAGINATION,
+    ROUTE_LIVE,
+    ROUTE_METRICS,
+    ROUTE_MODEL,
+    ROUTE_READY,
+    ROUTE_STEP,
+)
 
 log = logging.getLogger("skeptic.service")
 
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
-@dataclass(frozen=True)
-class ServiceConfig:
-    """Everything `python -m service` configures; defaults are the safe ones."""
-
-    bundle: Path = Path("exported_models/toy")
-    host: str = "127.0.0.1"
-    port: int = 8000
-    log_dir: Path | None = None
-    filter: str | None = None
-    """Default filter for new episodes; None takes the bundle's default."""
-    token_file: Path | None = None
-    ttl_seconds: float = 600.0
-    max_episodes: int = 256
-    delta: float | None = None
-    pgd_steps: int | None = None
-    pgd_restarts: int | None = None
-    warm_start: bool | None = None
-    """PGD warm start; None takes the bundle's default."""
-    seed: int = 0
-    start_radius: float | None = None
-    """Radius before ACI's quantile is finite (None: q_max, as DESIGN says)."""
-    intra_op_threads: int = 1
-    fsync: bool = False
-    http: bool = True
-    """Serve HTTP (uvicorn); off with --no-http for a zenoh-only service."""
-    zenoh_listen: tuple[str, ...] = ()
-    zenoh_connect: tuple[str, ...] = ()
-    zenoh_mode: str = "peer"
-    zenoh_multicast: bool = False
-    robot: str = "robot"
-    """The zenoh key space is skeptic/<robot>/..."""
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def zenoh(self) -> bool:
-        """Whether a zenoh endpoint runs beside (or instead of) HTTP."""
-        return bool(self.zenoh_listen or self.zenoh_connect or self.zenoh_multicast)
+INLINE_PARSE_BYTES = 64 * 1024
+"""Bodies up to this size are parsed on the event loop (a Franka msgpack step is ~25 KB and
+parses in tens of microseconds); larger ones on a worker thread."""
 
 
-class Runtime:
-    """The loaded bundle, the filter and the episode store: what HTTP and zenoh both serve."""
+def _headers(scope: Scope) -> dict[bytes, bytes]:
+    return {k.lower(): v for k, v in scope.get("headers", ())}
 
-    def __init__(self, config: ServiceConfig) -> None:
-        self.config = config
-        self.bundle = Bundle.load(
-            config.bundle, SessionOptions(intra_op_threads=config.intra_op_threads)
-        )
-        m = self.bundle.manifest
-        settings = FilterSettings.from_defaults(
-            m.filter,
-            delta=config.delta,
-            pgd_steps=config.pgd_steps,
-            pgd_restarts=config.pgd_restarts,
-            warm_start=config.warm_start,
-            seed=config.seed,
-            start_radius=config.start_radius,
-        )
-        self.filter = SafetyFilter(LatentModel(self.bundle), settings)
-        default = config.filter or m.filter.default_filter
-        if default not in self.filter.available():
-            raise BundleError(f"filter {default!r} needs networks bundle {m.name} does not have; "
-                              f"available: {', '.join(self.filter.available())}")
-        self.metrics = Metrics()
-        self.audit = AuditLog(config.log_dir, fsync=config.fsync) if config.log_dir else None
-        self.store = EpisodeStore(
-            self.filter,
-            bundle_name=m.name,
-            bundle_version=m.version,
-            config=StoreConfig(
-                default_filter=config.filter or m.filter.default_filter,
-                ttl_seconds=config.ttl_seconds,
-                max_episodes=config.max_episodes,
-            ),
-            audit=self.audit,
-            metrics=self.metrics,
-        )
-        self.token = _read_token(config.token_file) if config.token_file else None
-        self.ready = False
 
-    def warm_up(self) -> None:
-        """One throwaway step per filter on a neutral observation, outside the store."""
-        m = self.bundle.manifest
-        obs = {}
-        for o in m.observation:
-            lo = 0.0 if o.low is None else o.low
-            hi = lo if o.high is None else o.high
-            fill = min(max(0.0, lo), hi)
-            dtype = np.uint8 if o.dtype == "uint8" else np.float32
-            obs[o.name] = np.full(o.shape, fill, dtype=dtype)
-        a = ((np.asarray(m.action.low) + np.asarray(m.action.high)) / 2).astype(np.float32)
-        a = a.reshape(m.action.shape)
-        for mode in self.filter.available()[1:]:
-            _, state = self.filter.step(None, obs, a, mode, anchor=True)
-            self.filter.step(state, obs, a, mode, anchor=False)
-        self.ready = True
+async def _send(send: Send, status: int, body: bytes, content_type: str,
+                extra: list[tuple[bytes, bytes]] | None = None) -> None:
+    headers = [(b"content-type", content_type.encode()),
+               (b"content-length", str(len(body)).encode()), *(extra or [])]
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
 
-    def step(self, body: bytes, content_type: str | None) -> dict[str, Any]:
-        t0 = time.perf_counter()
-        req = parse_step_request(body, content_type)
-        checked = check_step(req, self.bundle.manifest)
+
+def _error_headers(e: ProtocolError) -> list[tuple[bytes, bytes]]:
+    if e.status != 503:
+        return []
+    wait = getattr(e, "retry_after", 1.0)
+    return [(b"retry-after", str(max(1, round(wait + 0.4999))).encode())]
+
+
+async def send_error(send: Send, e: ProtocolError) -> None:
+    await _send(send, e.status, encode_body(e.body()), JSON_TYPE, _error_headers(e))
+
+
+class TokenGuard:
+    """Every route but /health/* needs `Authorization: Bearer <token>` when a token is set
+    (compared in constant time)."""
+
+    def __init__(self, app: ASGIApp, runtime: Runtime) -> None:
+        self.app = app
+        self.runtime = runtime
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        token = self.runtime.token
+        if (token is None or scope["type"] != "http"
+                or scope["path"].startswith(HEALTH_PREFIX)):
+            await self.app(scope, receive, send)
+            return
+        header = _headers(scope).get(b"authorization", b"")
+        given = header[7:] if header[:7].lower() == b"bearer " else b""
+        if not hmac.compare_digest(given, token.encode()):
+            self.runtime.metrics.errors.labels("unauthorized").inc()
+            await send_error(send, ProtocolError(401, "unauthorized",
+                                                 "a valid bearer token is required"))
+            return
+        await self.app(scope, receive, send)
+
+
+class StepRoute:
+    """`POST /step` without FastAPI's per-request machinery; everything else passes through."""
+
+    def __init__(self, app: ASGIApp, runtime: Runtime) -> None:
+        self.app = app
+        self.runtime = runtime
+        self.log = RateLimitedLog(log)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["path"] != ROUTE_STEP or scope["method"] != "POST":
+            await self.app(scope, receive, send)
+            return
+        rt = self.runtime
         try:
-            return self.store.step(req, checked, started=t0)
-        except NonFiniteOutputError as e:
-            raise ProtocolError(422, "non_finite_model_output", str(e), "observation") from e
+            answer = await self._step(scope, receive)
+        except ProtocolError as e:
+            rt.metrics.errors.labels(e.code).inc()
+            await send_error(send, e)
+            return
+        except Exception:  # the service never falls over on a request
+            self.log("internal", "unhandled error on POST /step", exc_info=True)
+            rt.metrics.errors.labels("internal").inc()
+            await send_error(send, ProtocolError(500, "internal",
+                                                 "internal error; the episode was not changed"))
+            return
+        await _send(send, 200, answer.body, answer.content_type)
 
-    def model_info(self) -> dict[str, Any]:
-        m = self.bundle.manifest
-        return {
-            "name": m.name,
-            "version": m.version,
-            "created": m.created,
-            "git_revision": m.git_revision,
-            "observation": {
-                o.name: {"shape": o.shape, "dtype": o.dtype, "low": o.low, "high": o.high}
-                for o in m.observation
-            },
-            "action": {"shape": m.action.shape, "low": m.action.low, "high": m.action.high},
-            "latent": m.latent.model_dump(),
-            "filter_defaults": m.filter.model_dump(),
-            "default_filter": self.store.config.default_filter,
-            "filters": list(self.filter.available()),
-            "effective": {
-                "delta": self.filter.settings.delta,
-                "pgd_steps": self.filter.settings.pgd.steps,
-                "pgd_restarts": self.filter.settings.pgd.restarts,
-                "warm_start": self.filter.settings.pgd.warm_start,
-                "start_radius": self.filter.settings.start_radius,
-            },
-            "networks": sorted(m.networks),
-            "calibration": m.calibration.model_dump(),
-            "training": m.training.model_dump(),
-        }
+    async def _step(self, scope: Scope, receive: Receive) -> Answer:
+        arrival = time.perf_counter()
+        rt = self.runtime
+        headers = _headers(scope)
+        limit = rt.max_body_bytes
+        declared = headers.get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > limit:
+            raise ProtocolError(413, "too_large",
+                                f"body of {int(declared)} bytes exceeds {limit}")
+        body = await self._read(receive, limit)
+        ctype = headers.get(b"content-type", b"").decode("latin-1") or None
+        accept = headers.get(b"accept", b"").decode("latin-1")
+        reply = MSGPACK_TYPE if MSGPACK_TYPE in accept else JSON_TYPE
+        if len(body) <= INLINE_PARSE_BYTES:
+            fut = rt.submit(body, ctype, arrival=arrival, reply_type=reply)
+        else:
+            loop = asyncio.get_running_loop()
+            fut = await loop.run_in_executor(
+                None, lambda: rt.submit(body, ctype, arrival=arrival, reply_type=reply))
+        return await asyncio.wrap_future(fut)
 
-
-def _read_token(path: Path) -> str:
-    token = Path(path).read_text().strip()
-    if not token:
-        raise ValueError(f"token file {path} is empty")
-    return token
+    async def _read(self, receive: Receive, limit: int) -> bytes:
+        timeout = self.runtime.config.body_timeout
+        chunks, size = [], 0
+        loop = asyncio.get_running_loop()
+        end = loop.time() + timeout
+        while True:
+            try:
+                msg = await asyncio.wait_for(receive(), max(end - loop.time(), 0.001))
+            except TimeoutError as e:
+                raise ProtocolError(408, "body_timeout",
+                                    f"the body did not arrive within {timeout:g} s") from e
+            if msg["type"] == "http.disconnect":
+                raise ProtocolError(400, "disconnected", "the client went away mid-body")
+            chunk = msg.get("body", b"")
+            size += len(chunk)
+            if size > limit:
+                raise ProtocolError(413, "too_large", f"body exceeds {limit} bytes")
+            chunks.append(chunk)
+            if not msg.get("more_body", False):
+                return b"".join(chunks)
 
 
 def _error(status: int, code: str, message: str, field: str | None = None) -> JSONResponse:
-    return JSONResponse({"error": {"code": code, "message": message, "field": field}}, status)
-
-
-def _reply(data: Any, request: Request) -> Response:
-    if MSGPACK_TYPE in request.headers.get("accept", ""):
-        return Response(encode_body(data, MSGPACK_TYPE), media_type=MSGPACK_TYPE)
-    return Response(encode_body(data), media_type="application/json")
-
-
-async def _read_limited(request: Request) -> bytes:
-    declared = request.headers.get("content-length")
-    if declared is not None and declared.isdigit() and int(declared) > MAX_BODY_BYTES:
-        raise ProtocolError(413, "too_large", f"body of {declared} bytes exceeds {MAX_BODY_BYTES}")
-    chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > MAX_BODY_BYTES:
-            raise ProtocolError(413, "too_large", f"body exceeds {MAX_BODY_BYTES} bytes")
-        chunks.append(chunk)
-    return b"".join(chunks)
+    return JSONResponse({"error": {"code": code, "message": message, "field": field}}, status,
+                        headers={"Retry-After": "1"} if status == 503 else None)
 
 
 def create_app(runtime: Runtime) -> FastAPI:
@@ -216,36 +191,22 @@ def create_app(runtime: Runtime) -> FastAPI:
         if not runtime.ready:
             runtime.warm_up()
         yield
-        if runtime.audit is not None:
-            runtime.audit.close_all()
+        runtime.close()
 
     app = FastAPI(
         title="Skeptic safety filter",
         version="0.1.0",
-        description="Latent safety filter with ACI-calibrated pessimism (DESIGN.md sections 2, 4).",
+        description="Latent safety filter with ACI-calibrated pessimism (docs/design.md).",
         lifespan=lifespan,
     )
     app.state.runtime = runtime
-
-    @app.middleware("http")
-    async def auth(request: Request, call_next):
-        if runtime.token is not None and not request.url.path.startswith("/health/"):
-            header = request.headers.get("authorization", "")
-            given = header[7:] if header.lower().startswith("bearer ") else ""
-            if not hmac.compare_digest(given.encode(), runtime.token.encode()):
-                runtime.metrics.errors.labels("unauthorized").inc()
-                return _error(401, "unauthorized", "a valid bearer token is required")
-        try:
-            return await call_next(request)
-        except Exception:  # the service never falls over on a request
-            log.exception("unhandled error on %s", request.url.path)
-            runtime.metrics.errors.labels("internal").inc()
-            return _error(500, "internal", "internal error; the episode was not changed")
+    app.add_middleware(StepRoute, runtime=runtime)
+    app.add_middleware(TokenGuard, runtime=runtime)
 
     @app.exception_handler(ProtocolError)
     async def protocol_error(request: Request, exc: ProtocolError) -> JSONResponse:
         runtime.metrics.errors.labels(exc.code).inc()
-        return JSONResponse(exc.body(), exc.status)
+        return _error(exc.status, exc.code, exc.message, exc.field)
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -262,49 +223,49 @@ def create_app(runtime: Runtime) -> FastAPI:
         "requestBody": {
             "required": True,
             "content": {
-                "application/json": {"schema": {"$ref": "#/components/schemas/StepRequest"}},
+                JSON_TYPE: {"schema": {"$ref": "#/components/schemas/StepRequest"}},
                 MSGPACK_TYPE: {"schema": {"$ref": "#/components/schemas/StepRequest"}},
             },
         }
     }
 
-    @app.post("/step", response_model=StepResponse, openapi_extra=step_schema)
-    async def step(request: Request) -> Response:
-        body = await _read_limited(request)
-        return _reply(runtime.step(body, request.headers.get("content-type")), request)
+    @app.post(ROUTE_STEP, response_model=StepResponse, openapi_extra=step_schema)
+    async def step(request: Request) -> Response:  # answered by StepRoute; declared for OpenAPI
+        raise ProtocolError(500, "internal", "POST /step is served in front of this route")
 
-    @app.get("/episodes/{episode_id}")
+    @app.get(ROUTE_EPISODE)
     async def get_episode(episode_id: str) -> dict[str, Any]:
         _check_id(episode_id)
         return runtime.store.get(episode_id)
 
-    @app.get("/episodes/{episode_id}/imagination")
+    @app.get(ROUTE_IMAGINATION)
     async def imagination(episode_id: str) -> dict[str, Any]:
         """The last step's nominal and worst-case imaginations, decoded (base64 uint8 images)."""
         _check_id(episode_id)
         return runtime.store.imagination(episode_id)
 
-    @app.post("/episodes/{episode_id}/end", response_model=EpisodeSummary)
+    @app.post(ROUTE_EPISODE_END, response_model=EpisodeSummary)
     async def end_episode(episode_id: str) -> dict[str, Any]:
         _check_id(episode_id)
         return runtime.store.end(episode_id)
 
-    @app.get("/model")
+    @app.get(ROUTE_MODEL)
     async def model() -> dict[str, Any]:
         return runtime.model_info()
 
-    @app.get("/health/live")
+    @app.get(ROUTE_LIVE)
     async def live() -> dict[str, str]:
         return {"status": "live"}
 
-    @app.get("/health/ready")
+    @app.get(ROUTE_READY)
     async def ready() -> Response:
-        if not runtime.ready:
-            return _error(503, "not_ready", "warm-up has not finished")
+        ok, why = runtime.health()
+        if not ok:
+            return _error(503, "not_ready", why)
         return JSONResponse({"status": "ready", "bundle": runtime.bundle.name,
                              "episodes": len(runtime.store)})
 
-    @app.get("/metrics")
+    @app.get(ROUTE_METRICS)
     async def metrics() -> Response:
         return Response(runtime.metrics.render(), media_type="text/plain; version=0.0.4")
 

@@ -30,7 +30,7 @@ import hashlib
 import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
@@ -302,13 +302,16 @@ class SessionOptions:
     inter_op_threads: int = 1
     allow_spinning: bool = False
     optimization: Literal["all", "extended", "basic", "disabled"] = "all"
+    role_threads: Mapping[str, int] = field(default_factory=dict)
+    """Intra-op threads of some roles, where a network is big enough to gain from more (the
+    encoder of a batch of camera frames)."""
 
 
-def _ort_session(path: Path, opts: SessionOptions) -> Any:
+def _ort_session(path: Path, opts: SessionOptions, role: str = "") -> Any:
     import onnxruntime as ort
 
     so = ort.SessionOptions()
-    so.intra_op_num_threads = opts.intra_op_threads
+    so.intra_op_num_threads = opts.role_threads.get(role, opts.intra_op_threads)
     so.inter_op_num_threads = opts.inter_op_threads
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = {
@@ -406,7 +409,7 @@ class Bundle:
             for kind, listed, want in pairs:
                 problems += [f"manifest {p}" for p in _compare(role, kind, want, listed)]
             try:
-                sess = _ort_session(root / net.file, opts)
+                sess = _ort_session(root / net.file, opts, role)
             except Exception as e:  # onnxruntime raises its own exception types
                 problems.append(f"{role}: onnxruntime cannot load {net.file}: {e}")
                 continue

@@ -1,9 +1,14 @@
-"""Per-episode state and the sequencing rules of DESIGN section 4.
+"""Per-episode state and the sequencing rules of docs/design.md ("The wire protocol").
 
 t = last + 1 steps; t = last answers the stored response again (ACI is never updated twice);
 t < last is refused (409); t > last + 1 is a gap (re-anchor, no error recorded, `gap`); an unknown
-episode with t > 0 starts fresh at radius q_max, `restarted`. New state is committed only after
-the audit line is written, so a refused or failed request leaves the episode as it was.
+episode with t > 0 starts fresh at radius q_max, `restarted`.
+
+The store is split in two halves around the batched filter: `plan` decides, under the lock, what
+each step of a batch is (a step, a retry, a refusal), and `commit` stores the new states after the
+answers are encoded and the audit lines written, so a refused or failed step leaves its episode
+exactly as it was. The filter runs between the two without the lock: the step engine never has two
+steps of one episode in flight, so nothing else writes that episode meanwhile.
 """
 
 from __future__ import annotations
@@ -16,11 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from service.audit import AuditLog
 from service.filters import FilterState, SafetyFilter
 from service.metrics import Metrics
 from service.protocol import ProtocolError, StepRequest, encode_array
-from service.validation import CheckedStep
 
 
 @dataclass
@@ -58,23 +61,30 @@ class StoreConfig:
     max_episodes: int = 256
 
 
+@dataclass
+class Plan:
+    """What one request of a batch is, decided under the store's lock."""
+
+    episode: Episode
+    is_new: bool
+    anchor: bool
+    restarted: bool = False
+    gap: bool = False
+    retry: dict[str, Any] | None = None
+    """The stored response, when the request repeats the last answered t."""
+
+
 class EpisodeStore:
     def __init__(
         self,
         safety: SafetyFilter,
         *,
-        bundle_name: str,
-        bundle_version: str,
         config: StoreConfig,
-        audit: AuditLog | None = None,
         metrics: Metrics | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.safety = safety
-        self.bundle_name = bundle_name
-        self.bundle_version = bundle_version
         self.config = config
-        self.audit = audit
         self.metrics = metrics
         self.clock = clock
         self.episodes: dict[str, Episode] = {}
@@ -84,95 +94,69 @@ class EpisodeStore:
     def __len__(self) -> int:
         return len(self.episodes)
 
-    def step(self, req: StepRequest, checked: CheckedStep, started: float | None = None) -> dict:
-        """Answer one step request (already validated against the manifest)."""
-        t0 = time.perf_counter() if started is None else started
+    def retry_answer(self, req: StepRequest) -> dict[str, Any] | None:
+        """The stored response if `req` repeats its episode's last answered t (cheap, no queue)."""
         with self.lock:
-            now = self.clock()
-            self._sweep(now)
             ep = self.episodes.get(req.episode_id)
-            restarted = gap = False
-            if ep is None:
-                if len(self.episodes) >= self.config.max_episodes:
-                    raise ProtocolError(
-                        503, "too_many_episodes",
-                        f"{len(self.episodes)} live episodes (cap {self.config.max_episodes})",
-                    )
-                mode = req.filter or self.config.default_filter
-                if mode not in self.safety.available():
-                    raise ProtocolError(
-                        422, "unavailable_filter",
-                        f"filter {mode!r} needs networks bundle {self.bundle_name} does not "
-                        f"have; available: {', '.join(self.safety.available())}", "filter",
-                    )
-                ep = Episode(id=req.episode_id, filter=mode, created=now, last_seen=now)
-                restarted = req.t > 0
-                anchor = True
-                is_new = True
-            else:
-                is_new = False
-                assert ep.last_t is not None
-                if req.t == ep.last_t and ep.last_response is not None:
-                    ep.last_seen = now
-                    if self.metrics:
-                        self.metrics.steps.labels(ep.filter, "retry").inc()
-                    return ep.last_response
-                if req.t < ep.last_t:
-                    raise ProtocolError(
-                        409, "stale_step",
-                        f"t = {req.t} but episode {ep.id} is at t = {ep.last_t}", "t",
-                    )
-                gap = req.t > ep.last_t + 1
-                anchor = gap
+            if ep is not None and ep.last_t == req.t and ep.last_response is not None:
+                ep.last_seen = self.clock()
+                if self.metrics:
+                    self.metrics.steps.labels(ep.filter, "retry").inc()
+                return ep.last_response
+        return None
 
-            decision, new_state = self.safety.step(
-                ep.state, checked.observation, checked.nominal, ep.filter,
-                anchor=anchor, executed=None if anchor else checked.executed,
-            )
-            latency_ms = (time.perf_counter() - t0) * 1e3
-            response = {
-                "episode_id": ep.id,
-                "t": req.t,
-                "action": [float(x) for x in decision.action.reshape(-1)],
-                "intervened": decision.intervened,
-                "source": "safety" if decision.intervened else "nominal",
-                "diagnostics": decision.diagnostics(),
-                "restarted": restarted,
-                "gap": gap,
-                "latency_ms": latency_ms,
-                "bundle": self.bundle_name,
-                "bundle_version": self.bundle_version,
-            }
-            if self.audit is not None:
-                self.audit.append(ep.id, {
-                    "t": req.t,
-                    "nominal_action": [float(x) for x in checked.nominal.reshape(-1)],
-                    "executed_action": None if checked.executed is None
-                    else [float(x) for x in checked.executed.reshape(-1)],
-                    "err": decision.err,
-                    "response": response,
-                })
-            # Commit: nothing below can fail.
-            if is_new:
-                self.episodes[ep.id] = ep
-            ep.state = new_state
-            ep.last_t = req.t
-            ep.last_response = response
+    def plan(self, req: StepRequest, pending_new: int = 0) -> Plan:
+        """Classify one step against its episode (call with the lock held); raises the refusal.
+
+        `pending_new`: episodes this batch already plans to create, counted against the cap."""
+        now = self.clock()
+        self._sweep(now)
+        ep = self.episodes.get(req.episode_id)
+        if ep is None:
+            live = len(self.episodes) + pending_new
+            if live >= self.config.max_episodes:
+                raise ProtocolError(
+                    503, "too_many_episodes",
+                    f"{live} live episodes (cap {self.config.max_episodes})",
+                )
+            mode = req.filter or self.config.default_filter
+            if mode not in self.safety.available():
+                raise ProtocolError(
+                    422, "unavailable_filter",
+                    f"filter {mode!r} needs networks this bundle does not have; available: "
+                    f"{', '.join(self.safety.available())}", "filter",
+                )
+            ep = Episode(id=req.episode_id, filter=mode, created=now, last_seen=now)
+            return Plan(ep, is_new=True, anchor=True, restarted=req.t > 0)
+        assert ep.last_t is not None
+        if req.t == ep.last_t and ep.last_response is not None:
             ep.last_seen = now
-            ep.steps += 1
-            ep.interventions += int(decision.intervened)
-            ep.restarts += int(restarted)
-            ep.gaps += int(gap)
             if self.metrics:
-                m = self.metrics
-                kind = "restart" if restarted else "gap" if gap else "step"
-                m.steps.labels(ep.filter, kind).inc()
-                m.interventions.labels(ep.filter).inc(int(decision.intervened))
-                m.radius.labels(ep.filter).observe(decision.radius)
-                # the metric includes the audit write; the response's latency_ms cannot
-                m.step_latency.labels(ep.filter).observe(time.perf_counter() - t0)
-                m.episodes_live.set(len(self.episodes))
-            return response
+                self.metrics.steps.labels(ep.filter, "retry").inc()
+            return Plan(ep, is_new=False, anchor=False, retry=ep.last_response)
+        if req.t < ep.last_t:
+            raise ProtocolError(
+                409, "stale_step", f"t = {req.t} but episode {ep.id} is at t = {ep.last_t}", "t",
+            )
+        gap = req.t > ep.last_t + 1
+        return Plan(ep, is_new=False, anchor=gap, gap=gap)
+
+    def commit(self, plan: Plan, t: int, state: FilterState, response: dict[str, Any],
+               intervened: bool) -> None:
+        """Store an answered step (call with the lock held). Nothing here can fail."""
+        ep = plan.episode
+        if plan.is_new:
+            self.episodes[ep.id] = ep
+        elif self.episodes.get(ep.id) is not ep:
+            return  # ended (or evicted) while its step was in flight: answered, not kept
+        ep.state = state
+        ep.last_t = t
+        ep.last_response = response
+        ep.last_seen = self.clock()
+        ep.steps += 1
+        ep.interventions += int(intervened)
+        ep.restarts += int(plan.restarted)
+        ep.gaps += int(plan.gap)
 
     def get(self, episode_id: str) -> dict[str, Any]:
         with self.lock:
@@ -207,8 +191,6 @@ class EpisodeStore:
         with self.lock:
             ep = self._find(episode_id)
             del self.episodes[episode_id]
-            if self.audit is not None:
-                self.audit.close(episode_id)
             if self.metrics:
                 self.metrics.episodes_live.set(len(self.episodes))
             return ep.summary(ended=True)
@@ -228,8 +210,6 @@ class EpisodeStore:
         ttl = self.config.ttl_seconds
         for eid in [e.id for e in self.episodes.values() if now - e.last_seen > ttl]:
             del self.episodes[eid]
-            if self.audit is not None:
-                self.audit.close(eid)
             if self.metrics:
                 self.metrics.evictions.inc()
         if self.metrics:

@@ -1,4 +1,8 @@
-"""Prometheus metrics of the filter. Never labelled by episode: ids are unbounded."""
+"""Prometheus metrics of the filter. Never labelled by episode: ids are unbounded.
+
+Latency is measured from a step's arrival (its body read) to its answer being ready, queue
+included, because that is what a robot waits for; the batch's compute time is a metric of its own.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, gene
 _LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.004, 0.006, 0.008, 0.01, 0.015, 0.02, 0.03, 0.05,
                     0.0667, 0.1, 0.25, 1.0)
 _RADIUS_BUCKETS = (0.0, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
+_BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 
 
 class Metrics:
@@ -14,8 +19,27 @@ class Metrics:
         self.registry = registry or CollectorRegistry()
         r = self.registry
         self.step_latency = Histogram(
-            "skeptic_step_latency_seconds", "Time to answer a step request", ["filter"],
+            "skeptic_step_latency_seconds",
+            "Time from a step's arrival to its answer, queue included", ["filter"],
             buckets=_LATENCY_BUCKETS, registry=r,
+        )
+        self.queue_wait = Histogram(
+            "skeptic_queue_wait_seconds", "Time a step waited before its batch started",
+            buckets=_LATENCY_BUCKETS, registry=r,
+        )
+        self.batch_seconds = Histogram(
+            "skeptic_batch_seconds", "Compute time of one batch (all stages, audit write)",
+            buckets=_LATENCY_BUCKETS, registry=r,
+        )
+        self.batch_size = Histogram(
+            "skeptic_batch_size", "Steps per batch", buckets=_BATCH_BUCKETS, registry=r,
+        )
+        self.queue_depth = Gauge(
+            "skeptic_queue_depth", "Steps admitted and not yet answered", registry=r,
+        )
+        self.refusals = Counter(
+            "skeptic_refusals_total", "Steps refused before any work, by cause", ["cause"],
+            registry=r,
         )
         self.steps = Counter(
             "skeptic_steps_total", "Answered steps", ["filter", "kind"], registry=r

@@ -62,6 +62,9 @@ class StepRequest(_Model):
     nominal_action: ArrayPayload
     executed_action: ArrayPayload | None = None
     filter: FilterName | None = None
+    deadline_ms: float | None = Field(default=None, gt=0, le=60_000)
+    """How long after its arrival the answer is still of use; a step that the service predicts
+    it cannot answer by then is refused at once (503 overloaded). Default: the service's."""
 
 
 class Diagnostics(_Model):
@@ -183,10 +186,12 @@ def _error_field(e: ValidationError) -> str | None:
     return ".".join(loc) or None
 
 
-def parse_step_request(body: bytes, content_type: str | None) -> StepRequest:
+def parse_step_request(
+    body: bytes, content_type: str | None, max_bytes: int = MAX_BODY_BYTES
+) -> StepRequest:
     """Bytes to a validated StepRequest; every failure is a ProtocolError with a status."""
-    if len(body) > MAX_BODY_BYTES:
-        raise ProtocolError(413, "too_large", f"body of {len(body)} bytes exceeds {MAX_BODY_BYTES}")
+    if len(body) > max_bytes:
+        raise ProtocolError(413, "too_large", f"body of {len(body)} bytes exceeds {max_bytes}")
     data = decode_body(body, content_type)
     if not isinstance(data, dict):
         raise ProtocolError(422, "invalid_request", "the body must be an object")

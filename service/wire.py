@@ -29,6 +29,8 @@ HEALTH_PREFIX = "/health/"
 """Routes under this prefix never need a token (load balancers probe them)."""
 
 KEY_ROOT = "skeptic"
+ANY_ROBOT = "*"
+"""A service's key space for every robot: skeptic/*/... (one zenoh chunk wildcard)."""
 
 
 def episode_route(episode_id: str, end: bool = False) -> str:
@@ -60,8 +62,9 @@ class Keys:
 
     @classmethod
     def for_robot(cls, robot: str) -> Keys:
-        if not re.fullmatch(ROBOT_PATTERN, robot):
-            raise ValueError(f"robot name {robot!r} is not 1 to 64 of [A-Za-z0-9_.-]")
+        """One robot's keys, or with `ANY_ROBOT` the wildcard keys a fleet service declares."""
+        if robot != ANY_ROBOT and not re.fullmatch(ROBOT_PATTERN, robot):
+            raise ValueError(f"robot name {robot!r} is not 1 to 64 of [A-Za-z0-9_.-] (or '*')")
         base = f"{KEY_ROOT}/{robot}"
         return cls(robot=robot, step=f"{base}/step", request=f"{base}/request",
                    action=f"{base}/action", diagnostics=f"{base}/diagnostics",
@@ -69,3 +72,15 @@ class Keys:
 
     def episode(self, episode_id: str, end: bool = False) -> str:
         return f"{self.episodes}/{episode_id}" + ("/end" if end else "")
+
+    @property
+    def wildcard(self) -> bool:
+        return self.robot == ANY_ROBOT
+
+
+def robot_of(key: str) -> str:
+    """The robot chunk of a concrete key skeptic/<robot>/..."""
+    parts = key.split("/")
+    if len(parts) < 3 or parts[0] != KEY_ROOT:
+        raise ValueError(f"{key!r} is not a key of the skeptic/<robot>/... space")
+    return parts[1]

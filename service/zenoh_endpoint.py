@@ -38,13 +38,14 @@ import logging
 import queue
 import re
 import threading
+import time
 import weakref
 from dataclasses import dataclass
 from typing import Any
 
 import zenoh
 
-from service.app import Runtime
+from service.engine import OverloadedError
 from service.protocol import (
     EPISODE_ID_PATTERN,
     JSON_TYPE,
@@ -54,7 +55,8 @@ from service.protocol import (
     decode_body,
     encode_body,
 )
-from service.wire import Keys
+from service.runtime import Runtime
+from service.wire import KEY_ROOT, Keys, robot_of
 
 log = logging.getLogger("skeptic.zenoh")
 
@@ -145,8 +147,11 @@ class ZenohEndpoint:
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
         self._worker: threading.Thread | None = None
+        self._pending = 0
+        """Steps taken from the inbox and handed to the engine, not yet answered."""
+        robot = r"[^/]+" if self.keys.wildcard else re.escape(settings.robot)
         self._episode_key = re.compile(
-            re.escape(self.keys.episodes) + r"/([^/]+)(/end)?$")
+            rf"^{KEY_ROOT}/{robot}/episodes/([^/]+)(/end)?$")
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -154,9 +159,9 @@ class ZenohEndpoint:
         self._session = s = zenoh.open(session_config(self.settings))
         _LIVE.add(self)
         k = self.keys
-        self._action = s.declare_publisher(k.action, express=True)
-        self._diagnostics = s.declare_publisher(k.diagnostics,
-                                                encoding=zenoh.Encoding.APPLICATION_JSON)
+        self._action = None if k.wildcard else s.declare_publisher(k.action, express=True)
+        self._diagnostics = None if k.wildcard else s.declare_publisher(
+            k.diagnostics, encoding=zenoh.Encoding.APPLICATION_JSON)
         self._worker = threading.Thread(target=self._run, name="skeptic-zenoh", daemon=True)
         self._worker.start()
         self._declared = [
@@ -189,7 +194,7 @@ class ZenohEndpoint:
         where = ", ".join([*(f"listening on {e}" for e in s.listen),
                            *(f"connecting to {e}" for e in s.connect)]) or "no endpoints"
         return (f"zenoh {s.mode} ({where}; multicast {'on' if s.multicast else 'off'}) "
-                f"on skeptic/{s.robot}/{{step,request,action,diagnostics}}")
+                f"on {KEY_ROOT}/{s.robot}/{{step,request,action,diagnostics}}")
 
     # -- callbacks: enqueue only ---------------------------------------------------------------
 
@@ -201,29 +206,34 @@ class ZenohEndpoint:
     # -- the worker ----------------------------------------------------------------------------
 
     def _run(self) -> None:
+        """Every zenoh call of the endpoint happens on this thread: parsing a request and handing
+        it to the step engine, and replying when the engine's answer comes back (as an
+        "answer" item the engine's callback puts in the same inbox)."""
         handlers = {"step": self._step_query, "request": self._request_sample,
                     "model": self._model_query, "health": self._health_query,
-                    "episode": self._episode_query,
+                    "episode": self._episode_query, "answer": self._deliver,
                     "overloaded_step": self._overloaded_query,
                     "overloaded_request": self._overloaded_sample}
+        stopping = False
         while True:
-            item = self._inbox.get()
-            if item is None:
+            if stopping and self._pending == 0 and self._inbox.empty():
                 return
-            kind, obj = item
-            answered = None
             try:
-                answered = handlers[kind](obj)
+                item = self._inbox.get(timeout=10.0 if stopping else None)
+            except queue.Empty:
+                return  # the engine never answered: give up rather than hang the shutdown
+            if item is None:
+                stopping = True
+                continue
+            kind, obj = item
+            deferred = False
+            try:
+                deferred = bool(handlers[kind](obj))
             except Exception:  # the worker never dies on a request
                 log.exception("zenoh %s handler failed", kind)
             finally:
-                if isinstance(obj, zenoh.Query):
+                if isinstance(obj, zenoh.Query) and not deferred:
                     obj.drop()  # finalise now: the querier stops waiting for more replies
-            if answered is not None:
-                try:
-                    self._publish_diagnostics(answered)
-                except Exception:
-                    log.exception("publishing diagnostics failed")
 
     def _count_error(self, e: ProtocolError) -> None:
         self.runtime.metrics.errors.labels(e.code).inc()
@@ -247,75 +257,106 @@ class ZenohEndpoint:
     def _reply(self, query: zenoh.Query, key: str, data: Any, ctype: str = JSON_TYPE) -> None:
         query.reply(key, encode_body(data, ctype), encoding=ctype, express=True)
 
-    def _answer(self, payload: bytes, encoding: str | None) -> tuple[dict[str, Any], str]:
-        ctype = content_type_of(encoding, payload)
-        return self.runtime.step(payload, ctype), ctype
-
-    def _step_query(self, query: zenoh.Query) -> dict[str, Any] | None:
-        payload = _bytes(query.payload)
+    def _submit(self, origin: Any, key: str, payload: bytes, encoding: str | None,
+                attachment: zenoh.ZBytes | None) -> bool:
+        """Hand one step to the engine; its answer comes back to this thread as an "answer"
+        item. Returns False when it was refused at once (the refusal is already sent)."""
+        arrival = time.perf_counter()
         try:
-            if not self._authorized(query.attachment):
+            if not self._authorized(attachment):
                 raise self._unauthorized()
-            response, ctype = self._answer(payload, _encoding(query.encoding))
+            ctype = content_type_of(encoding, payload)
+            fut = self.runtime.submit(payload, ctype, arrival=arrival, reply_type=ctype)
         except ProtocolError as e:
-            self._reply_err(query, e)
-            return None
-        except Exception:
-            log.exception("zenoh step failed")
-            self._reply_err(query, _internal())
-            return None
-        self._reply(query, self.keys.step, response, ctype)
-        return response
+            self._refuse(origin, e, payload)
+            return False
+        self._pending += 1
+        fut.add_done_callback(lambda f: self._inbox.put(("answer", (origin, key, payload, f))))
+        return True
 
-    def _request_sample(self, sample: zenoh.Sample) -> dict[str, Any] | None:
-        payload = _bytes(sample.payload)
+    def _refuse(self, origin: Any, e: ProtocolError, payload: bytes) -> None:
+        if isinstance(origin, zenoh.Query):
+            self._reply_err(origin, e)
+        else:
+            self._publish_error(e, payload, robot=origin)
+
+    def _deliver(self, item: tuple[Any, str, bytes, Any]) -> None:
+        """The engine's answer (or refusal) of a step this endpoint submitted."""
+        origin, key, payload, fut = item
+        self._pending -= 1
         try:
-            if not self._authorized(sample.attachment):
-                raise self._unauthorized()
-            response, ctype = self._answer(payload, _encoding(sample.encoding))
+            answer = fut.result()
         except ProtocolError as e:
-            self._publish_error(e, payload)
-            return None
-        except Exception:
-            log.exception("zenoh request failed")
-            self._publish_error(_internal(), payload)
-            return None
-        self._action.put(encode_body(response, ctype), encoding=ctype)
-        return response
+            self._refuse(origin, e, payload)
+            return
+        finally:
+            if isinstance(origin, zenoh.Query):
+                pass  # dropped below, after the reply
+        try:
+            if isinstance(origin, zenoh.Query):
+                origin.reply(key, answer.body, encoding=answer.content_type, express=True)
+            else:
+                self._put(self.keys.action if self._action else f"{KEY_ROOT}/{origin}/action",
+                          answer.body, answer.content_type, self._action)
+            self._publish_diagnostics(answer.response, robot_of(key))
+        finally:
+            if isinstance(origin, zenoh.Query):
+                origin.drop()
 
-    def _publish_error(self, e: ProtocolError, payload: bytes) -> None:
+    def _put(self, key: str, body: bytes, encoding: str, publisher: Any) -> None:
+        if publisher is not None:
+            publisher.put(body, encoding=encoding)
+        else:
+            assert self._session is not None
+            self._session.put(key, body, encoding=encoding, express=True)
+
+    def _step_query(self, query: zenoh.Query) -> bool:
+        key = str(query.key_expr)
+        return self._submit(query, key, _bytes(query.payload), _encoding(query.encoding),
+                            query.attachment)
+
+    def _request_sample(self, sample: zenoh.Sample) -> bool:
+        key = str(sample.key_expr)
+        self._submit(robot_of(key), key, _bytes(sample.payload), _encoding(sample.encoding),
+                     sample.attachment)
+        return False
+
+    def _publish_error(self, e: ProtocolError, payload: bytes, robot: str) -> None:
         self._count_error(e)
         body = error_body(e, **_peek_ids(payload))
-        self._action.put(encode_body(body), encoding=zenoh.Encoding.APPLICATION_JSON)
+        self._put(f"{KEY_ROOT}/{robot}/action", encode_body(body), JSON_TYPE, self._action)
 
-    def _publish_diagnostics(self, r: dict[str, Any]) -> None:
+    def _publish_diagnostics(self, r: dict[str, Any], robot: str) -> None:
         """For monitors: JSON whatever the request's encoding (a retry publishes again)."""
         d = {"episode_id": r["episode_id"], "t": r["t"], "intervened": r["intervened"],
              "source": r["source"], **r["diagnostics"]}
-        self._diagnostics.put(encode_body(d))
+        self._put(f"{KEY_ROOT}/{robot}/diagnostics", encode_body(d), JSON_TYPE,
+                  self._diagnostics)
 
     def _overloaded(self) -> ProtocolError:
-        return ProtocolError(503, "overloaded",
-                             f"more than {self.settings.max_pending} requests are waiting")
+        return OverloadedError(f"more than {self.settings.max_pending} requests are waiting",
+                          retry_after=1.0)
 
     def _overloaded_query(self, query: zenoh.Query) -> None:
         self._reply_err(query, self._overloaded())
 
     def _overloaded_sample(self, sample: zenoh.Sample) -> None:
-        self._publish_error(self._overloaded(), _bytes(sample.payload))
+        self._publish_error(self._overloaded(), _bytes(sample.payload),
+                            robot_of(str(sample.key_expr)))
 
     def _model_query(self, query: zenoh.Query) -> None:
         if not self._authorized(query.attachment):
             self._reply_err(query, self._unauthorized())
             return
-        self._reply(query, self.keys.model, self.runtime.model_info())
+        self._reply(query, str(query.key_expr), self.runtime.model_info())
 
     def _health_query(self, query: zenoh.Query) -> None:
         rt = self.runtime
-        if not rt.ready:
-            self._reply_err(query, ProtocolError(503, "not_ready", "warm-up has not finished"))
+        ok, why = rt.health()
+        if not ok:
+            self._reply_err(query, ProtocolError(503, "not_ready", why))
             return
-        self._reply(query, self.keys.health,
+        self._reply(query, str(query.key_expr),
                     {"status": "ready", "bundle": rt.bundle.name, "episodes": len(rt.store)})
 
     def _episode_query(self, query: zenoh.Query) -> None:

@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from service.app import Runtime, ServiceConfig, create_app
+from service.app import create_app
+from service.runtime import Runtime, ServiceConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 TOY = ROOT / "exported_models" / "toy"

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.audit import read_audit
+from service.audit import read_episode
 from service.protocol import JSON_TYPE, StepResponse, decode_body, encode_array, encode_body
 from tests.conftest import step_body
 
@@ -100,7 +100,7 @@ def test_end_reports_miscoverage(client: TestClient) -> None:
     s = r.json()
     assert s["steps"] == 30 and s["ended"]
     assert s["interventions"] == sum(x["intervened"] for x in steps)
-    audit = read_audit(Path(client.app.state.runtime.config.log_dir) / "ep-e.jsonl")
+    audit = read_episode(client.app.state.runtime.config.log_dir, "ep-e")
     errs = [a["err"] for a in audit if a["err"] is not None]
     assert s["miscoverage"] == pytest.approx(np.mean(errs))
     assert client.get("/episodes/ep-e").status_code == 404
@@ -294,7 +294,7 @@ def test_audit_log_has_every_answered_step(client: TestClient) -> None:
     steps = drive(client, "ep-audit", 5)
     post(client, step_body("ep-audit", 4))  # a retry is not a new step
     post(client, step_body("ep-audit", 1))  # refused
-    log = read_audit(Path(client.app.state.runtime.config.log_dir) / "ep-audit.jsonl")
+    log = read_episode(client.app.state.runtime.config.log_dir, "ep-audit")
     assert [x["t"] for x in log] == [0, 1, 2, 3, 4]
     assert [x["response"] for x in log] == steps
     assert log[0]["nominal_action"] == [1.0, 0.0]

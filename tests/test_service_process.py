@@ -13,7 +13,7 @@ import pytest
 
 from clients.http import HttpClient, ServiceError
 from clients.launch import ServiceProcess
-from service.audit import read_audit
+from service.audit import read_episode
 from tests.conftest import ROOT, TOY
 
 
@@ -32,7 +32,7 @@ def test_audit_log_survives_sigkill(tmp_path: Path) -> None:
     finally:
         svc.stop()
     assert svc.proc is not None and svc.proc.returncode == -9
-    log = read_audit(logs / "killed-episode.jsonl")
+    log = read_episode(logs, "killed-episode")
     assert [x["t"] for x in log] == list(range(25))
     assert [x["response"] for x in log] == acked
 
@@ -43,7 +43,7 @@ def test_audit_log_survives_sigkill(tmp_path: Path) -> None:
         with pytest.raises(ServiceError) as e:
             c.step("killed-episode", 3, {"state": [-0.5, 0.9]}, [1.0, 0.0])
         assert e.value.status == 409
-    assert [x["t"] for x in read_audit(logs / "killed-episode.jsonl")][-1] == 25
+    assert [x["t"] for x in read_episode(logs, "killed-episode")][-1] == 25
 
 
 def _alive(pid: int) -> bool:
@@ -108,7 +108,8 @@ def test_service_process_never_imports_torch() -> None:
     code = (
         "import sys, numpy as np\n"
         "import service.__main__, service.app\n"
-        "from service.app import Runtime, ServiceConfig, create_app\n"
+        "from service.app import create_app\n"
+        "from service.runtime import Runtime, ServiceConfig\n"
         "from fastapi.testclient import TestClient\n"
         f"rt = Runtime(ServiceConfig(bundle={str(TOY)!r}))\n"
         "with TestClient(create_app(rt)) as c:\n"

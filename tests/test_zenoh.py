@@ -497,7 +497,8 @@ def test_taken_zenoh_port_is_one_clear_line() -> None:
     ("args", "message"),
     [
         (["--robot", "a/b"], "--robot"),
-        (["--robot", "*"], "--robot"),
+        (["--robot", "r*"], "--robot"),
+        (["--robot", "**"], "--robot"),
         (["--no-http"], "--no-http needs a zenoh endpoint"),
         (["--zenoh-listen", "localhost:7447"], "not a zenoh endpoint"),
         (["--zenoh-connect", "tcp/localhost"], "needs HOST:PORT"),

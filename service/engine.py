@@ -1,0 +1,394 @@
+"""The step engine: one scheduler for every transport, continuous batching, admission by wait.
+
+HTTP and zenoh hand parsed, validated steps to `StepEngine.submit`, which answers with a future.
+An inference worker thread takes everything pending (at most one step per episode: a later t of
+the same episode waits behind its predecessor) and runs it as one batch: the filter's stages are
+one onnxruntime call each for the whole batch (`SafetyFilter.step_batch`), then the answers are
+encoded, the audit lines written in one write, the states committed, and the futures resolved, in
+that order, so nothing after the commit can fail and no acknowledged step is missing from the log.
+There is no fixed wait when idle: a step that arrives to an idle engine starts at once, and what
+arrives during a batch forms the next one. onnxruntime releases the GIL, so parsing and answering
+on the event loop overlap the compute.
+
+Overload is explicit: `submit` predicts when the step would be answered (the queue ahead of it,
+at the batch cost the engine measures as it runs, `CostModel`) and refuses a step that would miss
+its deadline at once, with 503 `overloaded` and no state touched, so the steps it admits keep
+theirs. The deadline is the request's `deadline_ms`, else the service's default (the 15 Hz period).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import Any
+
+from service.audit import AuditLog
+from service.episodes import EpisodeStore, Plan
+from service.filters import NonFiniteOutputError, SafetyFilter, StepInput
+from service.metrics import Metrics
+from service.protocol import JSON_TYPE, ProtocolError, StepRequest, encode_body
+from service.validation import CheckedStep
+
+log = logging.getLogger("skeptic.engine")
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    max_batch: int = 64
+    """Steps per batch at most: beyond it a batch's latency grows past what it saves."""
+    deadline_ms: float = 1000.0 / 15.0
+    """A step's deadline when its request names none: the 15 Hz control period."""
+    slack_ms: float = 3.0
+    """Kept free of a deadline for what follows the batch: sending the answer, the network."""
+    max_queue: int = 4096
+    """Steps admitted and unanswered at most, whatever the prediction says."""
+    saturation_seconds: float = 2.0
+    """Refusing for this long without a break turns /health/ready false."""
+
+    def __post_init__(self) -> None:
+        if self.max_batch < 1:
+            raise ValueError(f"max_batch must be >= 1, got {self.max_batch}")
+        if not self.deadline_ms > 0:
+            raise ValueError(f"deadline_ms must be > 0, got {self.deadline_ms}")
+        if self.slack_ms < 0:
+            raise ValueError(f"slack_ms must be >= 0, got {self.slack_ms}")
+        if self.max_queue < 1:
+            raise ValueError(f"max_queue must be >= 1, got {self.max_queue}")
+
+
+@dataclass(frozen=True)
+class Answer:
+    """An answered step: the response and its encoded body, ready to send."""
+
+    response: dict[str, Any]
+    body: bytes
+    content_type: str
+
+
+class OverloadedError(ProtocolError):
+    """503 `overloaded`: refused before any work, with when to try again."""
+
+    def __init__(self, message: str, retry_after: float) -> None:
+        super().__init__(503, "overloaded", message)
+        self.retry_after = retry_after
+
+
+class CostModel:
+    """A batch of n steps takes fixed + per_row * n seconds: a least-squares fit over the recent
+    batches (exponentially forgotten), so the prediction follows the machine's load."""
+
+    def __init__(self, fixed: float = 0.002, per_row: float = 0.001, memory: float = 0.98):
+        self.fixed = fixed
+        self.per_row = per_row
+        self.memory = memory
+        self._s = [0.0] * 5  # weights, n, n^2, T, nT
+
+    def observe(self, n: int, seconds: float) -> None:
+        m = self.memory
+        for i, x in enumerate((1.0, n, n * n, seconds, n * seconds)):
+            self._s[i] = m * self._s[i] + x
+        w, sn, snn, st, snt = self._s
+        det = w * snn - sn * sn
+        if det > 1e-9 * max(w * snn, 1e-30):
+            self.per_row = max((w * snt - sn * st) / det, 0.0)
+            self.fixed = max((st - self.per_row * sn) / w, 0.0)
+        else:  # every batch the same size so far: keep the split, scale it to the mean
+            mean_n, mean_t = sn / w, st / w
+            scale = mean_t / max(self.fixed + self.per_row * mean_n, 1e-12)
+            self.fixed *= scale
+            self.per_row *= scale
+
+    def predict(self, n: int) -> float:
+        return self.fixed + self.per_row * n
+
+
+class _Job:
+    __slots__ = ("arrival", "checked", "deadline", "future", "reply_type", "req", "started")
+
+    def __init__(self, req: StepRequest, checked: CheckedStep, arrival: float, deadline: float,
+                 reply_type: str) -> None:
+        self.req = req
+        self.checked = checked
+        self.arrival = arrival
+        self.deadline = deadline
+        self.reply_type = reply_type
+        self.future: Future[Answer] = Future()
+        self.started = 0.0
+
+
+class StepEngine:
+    def __init__(
+        self,
+        safety: SafetyFilter,
+        store: EpisodeStore,
+        *,
+        bundle_name: str,
+        bundle_version: str,
+        config: EngineConfig | None = None,
+        audit: AuditLog | None = None,
+        metrics: Metrics | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self.safety = safety
+        self.store = store
+        self.bundle_name = bundle_name
+        self.bundle_version = bundle_version
+        self.config = config or EngineConfig()
+        self.audit = audit
+        self.metrics = metrics or Metrics()
+        self.clock = clock
+        self.cost = CostModel()
+        self._cv = threading.Condition()
+        self._ready: collections.deque[_Job] = collections.deque()
+        self._busy: dict[str, collections.deque[_Job]] = {}
+        """Episodes with a step queued or in flight, and the later steps waiting behind it."""
+        self._queued = 0
+        self._batch_end = 0.0
+        self._last_unsaturated = clock()
+        self._worker: threading.Thread | None = None
+        self._stopping = False
+
+    # -- lifecycle -----------------------------------------------------------------------------
+
+    def start(self) -> StepEngine:
+        if self._worker is None:
+            self._stopping = False
+            self._worker = threading.Thread(target=self._run, name="skeptic-engine", daemon=True)
+            self._worker.start()
+        return self
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Answer what was admitted, then stop the worker."""
+        with self._cv:
+            self._stopping = True
+            self._cv.notify_all()
+        if self._worker is not None:
+            self._worker.join(timeout)
+            self._worker = None
+
+    @property
+    def running(self) -> bool:
+        return self._worker is not None and self._worker.is_alive()
+
+    # -- admission -----------------------------------------------------------------------------
+
+    def submit(self, req: StepRequest, checked: CheckedStep, *, arrival: float | None = None,
+               reply_type: str = JSON_TYPE) -> Future[Answer]:
+        """Queue one step; the future holds its Answer or the ProtocolError refusing it.
+
+        Raises `OverloadedError` at once (nothing queued, nothing changed) when the step could
+        not be answered by its deadline."""
+        now = self.clock()
+        arrival = now if arrival is None else arrival
+        cfg = self.config
+        deadline_ms = cfg.deadline_ms if req.deadline_ms is None else req.deadline_ms
+        job = _Job(req, checked, arrival, arrival + deadline_ms / 1e3, reply_type)
+        eid = req.episode_id
+        with self._cv:
+            if self._stopping or self._worker is None:
+                raise ProtocolError(503, "not_ready", "the step engine is not running")
+            waiting = self._busy.get(eid)
+            if waiting is None:
+                stored = self.store.retry_answer(req)
+                if stored is not None:
+                    job.future.set_result(self._encode(stored, reply_type))
+                    return job.future
+            expected = self._expected_finish(now, behind=waiting is not None)
+            if expected > job.deadline - cfg.slack_ms / 1e3 or self._queued >= cfg.max_queue:
+                cause = "queue_full" if self._queued >= cfg.max_queue else "deadline"
+                self.metrics.refusals.labels(cause).inc()
+                self._note_saturation(now, saturated=True)
+                wait_ms = (expected - now) * 1e3
+                raise OverloadedError(
+                    f"the service is at capacity: this step would be answered in about "
+                    f"{wait_ms:.0f} ms, past its deadline of {deadline_ms:.0f} ms",
+                    retry_after=max(expected - now, 0.001))
+            self._note_saturation(now, saturated=False)
+            if waiting is None:
+                self._busy[eid] = collections.deque()
+                self._ready.append(job)
+                self._cv.notify()
+            else:
+                waiting.append(job)
+            self._queued += 1
+            self.metrics.queue_depth.set(self._queued)
+        return job.future
+
+    def _expected_finish(self, now: float, behind: bool) -> float:
+        """When a step admitted now would be answered: after the batch in flight, the full
+        batches ahead of it, and its own (one more if it waits behind its episode's step)."""
+        mb = self.config.max_batch
+        t = max(now, self._batch_end)
+        full, rest = divmod(len(self._ready), mb)
+        t += full * self.cost.predict(mb) + self.cost.predict(rest + 1)
+        if behind:
+            t += self.cost.predict(1)
+        return t
+
+    def _note_saturation(self, now: float, saturated: bool) -> None:
+        if not saturated:
+            self._last_unsaturated = now
+
+    def saturated(self) -> bool:
+        """Refusing without a break for `saturation_seconds`: a load balancer should look
+        elsewhere (GET /health/ready turns false)."""
+        with self._cv:
+            idle = not self._ready and not self._queued
+            if idle:
+                return False
+            return self.clock() - self._last_unsaturated > self.config.saturation_seconds
+
+    def queue_depth(self) -> int:
+        return self._queued
+
+    # -- the worker ----------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        cfg = self.config
+        while True:
+            with self._cv:
+                while not self._ready and not self._stopping:
+                    self._cv.wait()
+                if not self._ready:
+                    return
+                n = min(len(self._ready), cfg.max_batch)
+                batch = [self._ready.popleft() for _ in range(n)]
+                now = self.clock()
+                self._batch_end = now + self.cost.predict(n)
+                if not self._ready:
+                    self._note_saturation(now, saturated=False)
+            started = self.clock()
+            try:
+                self._process(batch, started)
+            except Exception:  # the worker never dies on a batch
+                log.exception("batch of %d steps failed", len(batch))
+                err = ProtocolError(500, "internal", "internal error; the episode was not changed")
+                for job in batch:
+                    if not job.future.done():
+                        job.future.set_exception(err)
+            finally:
+                elapsed = self.clock() - started
+                self.cost.observe(len(batch), elapsed)
+                self.metrics.batch_seconds.observe(elapsed)
+                self.metrics.batch_size.observe(len(batch))
+                with self._cv:
+                    for job in batch:
+                        eid = job.req.episode_id
+                        waiting = self._busy.get(eid)
+                        if waiting:
+                            self._ready.append(waiting.popleft())
+                        else:
+                            self._busy.pop(eid, None)
+                    self._queued -= len(batch)
+                    self._batch_end = 0.0
+                    self.metrics.queue_depth.set(self._queued)
+
+    def _process(self, batch: list[_Job], started: float) -> None:
+        store, m = self.store, self.metrics
+        plans: list[Plan | ProtocolError] = []
+        with store.lock:
+            new = 0
+            for job in batch:
+                job.started = started
+                m.queue_wait.observe(started - job.arrival)
+                try:
+                    p = store.plan(job.req, pending_new=new)
+                    new += int(p.is_new)
+                    plans.append(p)
+                except ProtocolError as e:
+                    plans.append(e)
+            m.episodes_live.set(len(store))
+        rows = [i for i, p in enumerate(plans) if isinstance(p, Plan) and p.retry is None]
+        inputs = []
+        for i in rows:
+            p, c = plans[i], batch[i].checked
+            assert isinstance(p, Plan)
+            inputs.append(StepInput(p.episode.state, c.observation, c.nominal, p.episode.filter,
+                                    anchor=p.anchor, executed=None if p.anchor else c.executed))
+        results = self.safety.step_batch(inputs)
+
+        answers: dict[int, Answer] = {}
+        failures: dict[int, ProtocolError] = {}
+        records: list[tuple[str, dict[str, Any]]] = []
+        kept: list[tuple[int, Any]] = []
+        for i, res in zip(rows, results, strict=True):
+            job, p = batch[i], plans[i]
+            assert isinstance(p, Plan)
+            if isinstance(res, NonFiniteOutputError):
+                failures[i] = ProtocolError(422, "non_finite_model_output", str(res),
+                                            "observation")
+                continue
+            decision, state = res
+            response = {
+                "episode_id": job.req.episode_id,
+                "t": job.req.t,
+                "action": [float(x) for x in decision.action.reshape(-1)],
+                "intervened": decision.intervened,
+                "source": "safety" if decision.intervened else "nominal",
+                "diagnostics": decision.diagnostics(),
+                "restarted": p.restarted,
+                "gap": p.gap,
+                "latency_ms": (self.clock() - job.arrival) * 1e3,
+                "bundle": self.bundle_name,
+                "bundle_version": self.bundle_version,
+            }
+            try:
+                answers[i] = self._encode(response, job.reply_type)
+            except (ValueError, TypeError) as e:  # a number JSON cannot carry
+                failures[i] = ProtocolError(422, "non_finite_model_output", str(e), None)
+                continue
+            c = job.checked
+            records.append((job.req.episode_id, {
+                "t": job.req.t,
+                "nominal_action": [float(x) for x in c.nominal.reshape(-1)],
+                "executed_action": None if c.executed is None
+                else [float(x) for x in c.executed.reshape(-1)],
+                "err": decision.err,
+                "response": response,
+            }))
+            kept.append((i, (state, response, decision)))
+        if self.audit is not None and records:
+            try:
+                self.audit.append_many(records)
+            except OSError as e:
+                log.error("audit log write failed: %s", e)
+                for i, _ in kept:
+                    answers.pop(i, None)
+                    failures[i] = ProtocolError(503, "audit_unavailable",
+                                                "the audit log cannot be written; not answered")
+                kept = []
+        with store.lock:  # commit: nothing below can fail
+            for i, (state, response, decision) in kept:
+                p = plans[i]
+                assert isinstance(p, Plan)
+                store.commit(p, batch[i].req.t, state, response, decision.intervened)
+            m.episodes_live.set(len(store))
+        for i, (_, response, decision) in kept:
+            p = plans[i]
+            assert isinstance(p, Plan)
+            f = p.episode.filter
+            kind = "restart" if p.restarted else "gap" if p.gap else "step"
+            m.steps.labels(f, kind).inc()
+            m.interventions.labels(f).inc(int(decision.intervened))
+            m.radius.labels(f).observe(response["diagnostics"]["radius"])
+        done = self.clock()
+        for i, job in enumerate(batch):
+            p = plans[i]
+            if isinstance(p, ProtocolError):
+                job.future.set_exception(p)
+            elif i in failures:
+                job.future.set_exception(failures[i])
+            elif p.retry is not None:
+                job.future.set_result(self._encode(p.retry, job.reply_type))
+            else:
+                m.step_latency.labels(p.episode.filter).observe(done - job.arrival)
+                job.future.set_result(answers[i])
+
+    @staticmethod
+    def _encode(response: dict[str, Any], reply_type: str) -> Answer:
+        return Answer(response, encode_body(response, reply_type), reply_type)

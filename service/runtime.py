@@ -1,0 +1,235 @@
+"""The runtime both faces serve: the verified bundle, the filter, the episodes and the engine.
+
+`service.app` (HTTP) and `service.zenoh_endpoint` build on one `Runtime`, so an episode can step
+over either transport and every step goes through the one step engine.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.audit import DEFAULT_SEGMENT_BYTES, AuditLog
+from service.bundle import Bundle, BundleError, Manifest, SessionOptions
+from service.engine import Answer, EngineConfig, StepEngine
+from service.episodes import EpisodeStore, StoreConfig
+from service.filters import FilterSettings, SafetyFilter, StepInput
+from service.latent import LatentModel
+from service.metrics import Metrics
+from service.protocol import JSON_TYPE, parse_step_request
+from service.validation import check_step
+
+log = logging.getLogger("skeptic.service")
+
+DEFAULT_ACI_WINDOW = 1024
+"""Scores ACI keeps per episode when the bundle keeps all (`window: null`). Any window keeps the
+coverage bound (it holds for any sequence of quantiles); 1,024 is 68 s at 15 Hz, longer than every
+recorded and simulated episode of the shipped bundles (at most a few hundred steps), so their
+decisions are those of the unbounded window, while a robot stepping for hours costs a fixed
+~40 KB and a fixed step time."""
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """Everything `python -m service` configures; defaults are the safe ones."""
+
+    bundle: Path = Path("exported_models/toy")
+    host: str = "127.0.0.1"
+    port: int = 8000
+    log_dir: Path | None = None
+    filter: str | None = None
+    """Default filter for new episodes; None takes the bundle's default."""
+    token_file: Path | None = None
+    ttl_seconds: float = 600.0
+    max_episodes: int = 256
+    delta: float | None = None
+    pgd_steps: int | None = None
+    pgd_restarts: int | None = None
+    warm_start: bool | None = None
+    """PGD warm start; None takes the bundle's default."""
+    seed: int = 0
+    start_radius: float | None = None
+    """Radius before ACI's quantile is finite (None: q_max, as the design says)."""
+    aci_window: int = DEFAULT_ACI_WINDOW
+    intra_op_threads: int = 1
+    encoder_threads: int = 2
+    """The encoder is most of a batched step and gains from a second core; the small networks
+    do not."""
+    fsync: bool = False
+    audit_segment_bytes: int = DEFAULT_SEGMENT_BYTES
+    max_batch: int = 64
+    deadline_ms: float = 1000.0 / 15.0
+    max_body_bytes: int | None = None
+    """None: what the bundle's largest possible request needs (`body_limit`)."""
+    header_timeout: float = 10.0
+    body_timeout: float = 10.0
+    max_connections: int = 320
+    http: bool = True
+    """Serve HTTP (uvicorn); off with --no-http for a zenoh-only service."""
+    zenoh_listen: tuple[str, ...] = ()
+    zenoh_connect: tuple[str, ...] = ()
+    zenoh_mode: str = "peer"
+    zenoh_multicast: bool = False
+    robot: str = "robot"
+    """The zenoh key space is skeptic/<robot>/...; '*' serves every robot's."""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def zenoh(self) -> bool:
+        """Whether a zenoh endpoint runs beside (or instead of) HTTP."""
+        return bool(self.zenoh_listen or self.zenoh_connect or self.zenoh_multicast)
+
+
+def body_limit(manifest: Manifest) -> int:
+    """The largest body a valid step of this bundle can need: every observation and both actions
+    as JSON lists of numbers of up to 24 characters each, plus 64 KiB of the rest. A larger body
+    is refused from its Content-Length before it is read, so no client makes the service parse
+    megabytes."""
+    elements = sum(math.prod(o.shape) for o in manifest.observation)
+    elements += 2 * math.prod(manifest.action.shape)
+    return 64 * 1024 + 24 * elements
+
+
+class Runtime:
+    """The loaded bundle, the filter, the episode store and the step engine."""
+
+    def __init__(self, config: ServiceConfig) -> None:
+        self.config = config
+        self.bundle = Bundle.load(
+            config.bundle,
+            SessionOptions(intra_op_threads=config.intra_op_threads,
+                           role_threads={"encoder": config.encoder_threads}),
+        )
+        m = self.bundle.manifest
+        settings = FilterSettings.from_defaults(
+            m.filter,
+            delta=config.delta,
+            pgd_steps=config.pgd_steps,
+            pgd_restarts=config.pgd_restarts,
+            warm_start=config.warm_start,
+            seed=config.seed,
+            start_radius=config.start_radius,
+            max_window=config.aci_window,
+        )
+        self.filter = SafetyFilter(LatentModel(self.bundle), settings)
+        default = config.filter or m.filter.default_filter
+        if default not in self.filter.available():
+            raise BundleError(f"filter {default!r} needs networks bundle {m.name} does not have; "
+                              f"available: {', '.join(self.filter.available())}")
+        self.max_body_bytes = config.max_body_bytes or body_limit(m)
+        self.metrics = Metrics()
+        self.audit = (AuditLog(config.log_dir, fsync=config.fsync,
+                               segment_bytes=config.audit_segment_bytes)
+                      if config.log_dir else None)
+        self.store = EpisodeStore(
+            self.filter,
+            config=StoreConfig(default_filter=default, ttl_seconds=config.ttl_seconds,
+                               max_episodes=config.max_episodes),
+            metrics=self.metrics,
+        )
+        self.engine = StepEngine(
+            self.filter, self.store, bundle_name=m.name, bundle_version=m.version,
+            config=EngineConfig(max_batch=config.max_batch, deadline_ms=config.deadline_ms),
+            audit=self.audit, metrics=self.metrics,
+        )
+        self.token = _read_token(config.token_file) if config.token_file else None
+        self.ready = False
+
+    def warm_up(self) -> None:
+        """Throwaway steps outside the store: every filter once, then batches of the default
+        filter at a few sizes, which also give the engine's cost model its first measurements;
+        then the engine starts."""
+        m = self.bundle.manifest
+        obs = {}
+        for o in m.observation:
+            lo = 0.0 if o.low is None else o.low
+            hi = lo if o.high is None else o.high
+            fill = min(max(0.0, lo), hi)
+            dtype = np.uint8 if o.dtype == "uint8" else np.float32
+            obs[o.name] = np.full(o.shape, fill, dtype=dtype)
+        a = ((np.asarray(m.action.low) + np.asarray(m.action.high)) / 2).astype(np.float32)
+        a = a.reshape(m.action.shape)
+        for mode in self.filter.available()[1:]:
+            _, state = self.filter.step(None, obs, a, mode, anchor=True)
+            self.filter.step(state, obs, a, mode, anchor=False)
+        mode = self.store.config.default_filter
+        _, state = self.filter.step(None, obs, a, mode, anchor=True)
+        for n in (1, 8, 1, 8, min(32, self.config.max_batch), 1):
+            batch = [StepInput(state, obs, a, mode, anchor=False)] * n
+            t0 = time.perf_counter()
+            self.filter.step_batch(batch)
+            self.engine.cost.observe(n, time.perf_counter() - t0)
+        self.engine.start()
+        self.ready = True
+
+    def close(self) -> None:
+        self.engine.stop()
+        if self.audit is not None:
+            self.audit.close()
+
+    def submit(self, body: bytes, content_type: str | None, *, arrival: float | None = None,
+               reply_type: str = JSON_TYPE) -> Future[Answer]:
+        """Parse, validate and queue one step body (raises the ProtocolError refusing it)."""
+        t0 = time.perf_counter() if arrival is None else arrival
+        req = parse_step_request(body, content_type, max_bytes=self.max_body_bytes)
+        checked = check_step(req, self.bundle.manifest)
+        return self.engine.submit(req, checked, arrival=t0, reply_type=reply_type)
+
+    def step(self, body: bytes, content_type: str | None) -> dict[str, Any]:
+        """One step, waiting for its answer (for callers without an event loop)."""
+        return self.submit(body, content_type).result().response
+
+    def health(self) -> tuple[bool, str]:
+        """Ready or not, and why not."""
+        if not self.ready or not self.engine.running:
+            return False, "warm-up has not finished"
+        if self.engine.saturated():
+            return False, "saturated: refusing steps that would miss their deadlines"
+        return True, "ready"
+
+    def model_info(self) -> dict[str, Any]:
+        m = self.bundle.manifest
+        st = self.filter.settings
+        return {
+            "name": m.name,
+            "version": m.version,
+            "created": m.created,
+            "git_revision": m.git_revision,
+            "observation": {
+                o.name: {"shape": o.shape, "dtype": o.dtype, "low": o.low, "high": o.high}
+                for o in m.observation
+            },
+            "action": {"shape": m.action.shape, "low": m.action.low, "high": m.action.high},
+            "latent": m.latent.model_dump(),
+            "filter_defaults": m.filter.model_dump(),
+            "default_filter": self.store.config.default_filter,
+            "filters": list(self.filter.available()),
+            "effective": {
+                "delta": st.delta,
+                "pgd_steps": st.pgd.steps,
+                "pgd_restarts": st.pgd.restarts,
+                "warm_start": st.pgd.warm_start,
+                "start_radius": st.start_radius,
+                "aci_window": st.aci.window,
+                "max_batch": self.engine.config.max_batch,
+                "deadline_ms": self.engine.config.deadline_ms,
+                "max_body_bytes": self.max_body_bytes,
+            },
+            "networks": sorted(m.networks),
+            "calibration": m.calibration.model_dump(),
+            "training": m.training.model_dump(),
+        }
+
+
+def _read_token(path: Path) -> str:
+    token = Path(path).read_text().strip()
+    if not token:
+        raise ValueError(f"token file {path} is empty")
+    return token

@@ -1,0 +1,277 @@
+"""The batched step engine: batched answers equal one-at-a-time answers, per-episode order,
+admission by expected wait, retries, failures that stay in their row, and bounded state."""
+
+from __future__ import annotations
+
+import math
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.aci import ACIConfig
+from service.audit import AuditLog, read_episode, segments
+from service.bundle import Bundle
+from service.engine import CostModel, EngineConfig, OverloadedError, StepEngine
+from service.episodes import EpisodeStore, StoreConfig
+from service.filters import FilterSettings, NonFiniteOutputError, SafetyFilter, StepInput
+from service.latent import LatentModel
+from service.metrics import Metrics
+from service.protocol import ProtocolError, StepRequest
+from service.validation import CheckedStep, check_step
+from tests.conftest import TOY
+
+
+def _filter(bundle: Path, **kw: object) -> SafetyFilter:
+    b = Bundle.load(bundle)
+    return SafetyFilter(LatentModel(b), FilterSettings.from_defaults(b.manifest.filter, **kw))
+
+
+def _random_obs(b: Bundle, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    out = {}
+    for o in b.manifest.observation:
+        if o.dtype == "uint8":
+            out[o.name] = rng.integers(0, 256, size=o.shape, dtype=np.uint8)
+        else:
+            lo = -3.0 if o.low is None else o.low
+            hi = 3.0 if o.high is None else o.high
+            out[o.name] = rng.uniform(lo, hi, size=o.shape).astype(np.float32)
+    return out
+
+
+def _random_action(b: Bundle, rng: np.random.Generator) -> np.ndarray:
+    a = b.manifest.action
+    return rng.uniform(a.low, a.high).astype(np.float32).reshape(a.shape)
+
+
+def _compare_batched_with_single(safety: SafetyFilter, episodes: int, steps: int,
+                                 seed: int) -> int:
+    """Step `episodes` episodes alone and as one batch per t; every decision must agree."""
+    b = safety.model.bundle
+    rng = np.random.default_rng(seed)
+    modes = list(safety.available())
+    plan = [[(_random_obs(b, rng), _random_action(b, rng)) for _ in range(steps)]
+            for _ in range(episodes)]
+    mode_of = [modes[i % len(modes)] for i in range(episodes)]
+    single = [None] * episodes
+    batched = [None] * episodes
+    compared = 0
+    for t in range(steps):
+        inputs = []
+        for i in range(episodes):
+            obs, a = plan[i][t]
+            gap = t == steps // 2 and i % 3 == 0  # some rows re-anchor mid-way
+            d1, single[i] = safety.step(single[i], obs, a, mode_of[i], anchor=t == 0 or gap)
+            inputs.append((StepInput(batched[i], obs, a, mode_of[i], anchor=t == 0 or gap), d1))
+        results = safety.step_batch([x for x, _ in inputs])
+        for i, ((_, d1), res) in enumerate(zip(inputs, results, strict=True)):
+            assert not isinstance(res, NonFiniteOutputError)
+            d2, batched[i] = res
+            assert d2.intervened == d1.intervened, (i, t, mode_of[i])
+            np.testing.assert_allclose(d2.action, d1.action, atol=1e-5)
+            for key in ("value", "radius", "threshold", "alpha"):
+                assert getattr(d2, key) == pytest.approx(getattr(d1, key), abs=1e-5), key
+            for key in ("pessimistic_value", "prediction_error", "acofi_score", "ood_score"):
+                x1, x2 = getattr(d1, key), getattr(d2, key)
+                assert (x1 is None) == (x2 is None), key
+                if x1 is not None:
+                    assert x2 == pytest.approx(x1, abs=1e-5), key
+            assert d2.err == d1.err and d2.pgd_iterations == d1.pgd_iterations
+            compared += 1
+    return compared
+
+
+def test_batched_answers_equal_single_answers_on_the_toy_bundle() -> None:
+    safety = _filter(TOY)
+    assert set(safety.available()) == {"none", "latentsafe", "pessimistic", "acofi", "unisafe"}
+    assert _compare_batched_with_single(safety, episodes=11, steps=12, seed=0) == 132
+
+
+def test_batched_answers_equal_single_answers_on_a_trained_bundle(
+    dubins_tiny_bundle: Path,
+) -> None:
+    safety = _filter(dubins_tiny_bundle, warm_start=True)
+    assert "pessimistic" in safety.available()
+    assert _compare_batched_with_single(safety, episodes=9, steps=8, seed=1) == 72
+
+
+def test_a_non_finite_row_fails_alone() -> None:
+    safety = _filter(TOY)
+    obs = {"state": np.array([-2.0, 0.1], dtype=np.float32)}
+    a = np.array([1.0, 0.0], dtype=np.float32)
+    _, st = safety.step(None, obs, a, "pessimistic", anchor=True)
+    bad = StepInput(st.__class__(**{**st.__dict__, "h": st.h, "s": np.array(
+        [np.nan, 0.0], dtype=np.float32)}), obs, a, "pessimistic", anchor=False)
+    good = StepInput(st, obs, a, "pessimistic", anchor=False)
+    out = safety.step_batch([good, bad, good])
+    assert isinstance(out[1], NonFiniteOutputError)
+    assert not isinstance(out[0], NonFiniteOutputError)
+    assert not isinstance(out[2], NonFiniteOutputError)
+    assert out[0][0].value == pytest.approx(out[2][0].value)
+
+
+# -- the engine ----------------------------------------------------------------------------------
+
+
+def _engine(tmp_path: Path | None = None, **cfg: object) -> StepEngine:
+    safety = _filter(TOY)
+    metrics = Metrics()
+    store = EpisodeStore(safety, config=StoreConfig(), metrics=metrics)
+    audit = AuditLog(tmp_path / "audit") if tmp_path is not None else None
+    eng = StepEngine(safety, store, bundle_name="toy", bundle_version="1", audit=audit,
+                     metrics=metrics, config=EngineConfig(**cfg))  # type: ignore[arg-type]
+    return eng.start()
+
+
+def _req(eid: str, t: int, x: float = -2.0, **extra: object) -> tuple[StepRequest, CheckedStep]:
+    req = StepRequest.model_validate({"episode_id": eid, "t": t,
+                                      "observation": {"state": [x, 0.1]},
+                                      "nominal_action": [1.0, 0.0], **extra})
+    return req, check_step(req, Bundle.load(TOY).manifest)
+
+
+def test_steps_of_one_episode_are_answered_in_order_and_retries_repeat(tmp_path: Path) -> None:
+    eng = _engine(tmp_path)
+    try:
+        futs = [eng.submit(*_req("ep", t, -2.0 + 0.1 * t)) for t in range(6)]
+        retry = eng.submit(*_req("ep", 5, -2.0 + 0.5))
+        answers = [f.result(5) for f in futs]
+        assert [a.response["t"] for a in answers] == list(range(6))
+        assert retry.result(5).response == answers[5].response  # waited for t = 5, then repeated
+        errors = [a.response["diagnostics"]["prediction_error"] for a in answers]
+        assert errors[0] is None and all(e is not None for e in errors[1:])
+        again = eng.submit(*_req("ep", 5)).result(5)  # idle episode: answered from the store
+        assert again.response == answers[5].response
+        with pytest.raises(ProtocolError) as e:
+            eng.submit(*_req("ep", 2)).result(5)
+        assert e.value.status == 409
+        log = read_episode(tmp_path / "audit", "ep")
+        assert [x["t"] for x in log] == list(range(6))  # retries are not steps
+    finally:
+        eng.stop()
+
+
+def test_many_episodes_share_batches_but_one_step_per_episode_per_batch() -> None:
+    eng = _engine(max_batch=16)
+    seen: list[list[str]] = []
+    original = eng.safety.step_batch
+
+    def spy(inputs: list[StepInput]):  # type: ignore[no-untyped-def]
+        seen.append([id(i.state) if i.state is not None else None for i in inputs])
+        return original(inputs)
+
+    eng.safety.step_batch = spy  # type: ignore[method-assign]
+    gate = threading.Event()
+    slow = eng.safety.model.embed
+
+    def gated(obs):  # type: ignore[no-untyped-def]
+        gate.wait(5)
+        return slow(obs)
+
+    eng.safety.model.embed = gated  # type: ignore[method-assign]
+    try:
+        first = eng.submit(*_req("e0", 0))  # occupies the worker until the gate opens
+        futs = [eng.submit(*_req(f"e{i}", t)) for t in range(3) for i in range(1, 9)]
+        gate.set()
+        first.result(5)
+        for f in futs:
+            f.result(5)
+        sizes = [len(b) for b in seen]
+        assert sum(sizes) == 1 + 24
+        assert max(sizes) == 8  # the eight episodes' t = 0 went together, then t = 1, t = 2
+        for batch in seen:  # never two steps of one episode (one state object) in a batch
+            states = [s for s in batch if s is not None]
+            assert len(states) == len(set(states))
+    finally:
+        gate.set()
+        eng.stop()
+
+
+def test_a_step_that_would_miss_its_deadline_is_refused_at_once() -> None:
+    eng = _engine()
+    try:
+        eng.cost.fixed, eng.cost.per_row = 0.5, 0.0  # every batch predicted to take 500 ms
+        eng.cost.memory = 1.0
+        with pytest.raises(OverloadedError) as e:
+            eng.submit(*_req("late", 0))
+        assert e.value.status == 503 and e.value.code == "overloaded"
+        assert e.value.retry_after > 0
+        assert len(eng.store) == 0 and eng.queue_depth() == 0
+        # the same step with a deadline it can meet is admitted
+        ok = eng.submit(*_req("late", 0, deadline_ms=5000.0)).result(5)
+        assert ok.response["t"] == 0 and len(eng.store) == 1
+        text = eng.metrics.render().decode()
+        assert 'skeptic_refusals_total{cause="deadline"} 1.0' in text
+    finally:
+        eng.stop()
+
+
+def test_saturation_turns_after_refusing_without_a_break() -> None:
+    now = [100.0]
+    eng = _engine(saturation_seconds=2.0)
+    eng.clock = lambda: now[0]
+    eng._last_unsaturated = now[0]
+    eng._queued = 3  # pretend steps are queued
+    eng._note_saturation(now[0], saturated=True)
+    assert not eng.saturated()
+    now[0] += 2.5
+    assert eng.saturated()
+    eng._note_saturation(now[0], saturated=False)
+    assert not eng.saturated()
+    eng._queued = 0
+    eng.stop()
+
+
+def test_cost_model_learns_a_line() -> None:
+    cm = CostModel(fixed=0.01, per_row=0.01)
+    for n in (1, 8, 32, 1, 64, 8, 16) * 20:
+        cm.observe(n, 0.002 + 0.0005 * n)
+    assert cm.fixed == pytest.approx(0.002, rel=1e-3)
+    assert cm.per_row == pytest.approx(0.0005, rel=1e-3)
+    one = CostModel(fixed=0.001, per_row=0.001)
+    for _ in range(50):
+        one.observe(4, 0.010)  # one size only: scaled, not solved
+    assert one.predict(4) == pytest.approx(0.010, rel=1e-3)
+
+
+# -- bounded state -------------------------------------------------------------------------------
+
+
+def test_aci_window_bounds_the_episode_state() -> None:
+    safety = _filter(TOY, max_window=16)
+    assert safety.settings.aci.window == 16 and safety.settings.acofi_aci is not None
+    assert safety.settings.acofi_aci.window == 16
+    obs = {"state": np.array([-2.0, 0.1], dtype=np.float32)}
+    a = np.array([1.0, 0.0], dtype=np.float32)
+    _, st = safety.step(None, obs, a, "pessimistic", anchor=True)
+    for k in range(100):
+        o = {"state": np.array([-2.0 + 0.01 * k, 0.1 + 0.03 * (k % 3)], dtype=np.float32)}
+        _, st = safety.step(st, o, a, "pessimistic", anchor=False)
+    assert st.aci.steps == 100 and len(st.aci.scores) == 16
+    # a bundle window smaller than the cap is kept
+    small = FilterSettings.from_defaults(
+        Bundle.load(TOY).manifest.filter.model_copy(update={"window": 8}), max_window=16)
+    assert small.aci.window == 8
+    assert ACIConfig(window=16).window == 16
+    with pytest.raises(ValueError, match="max_window"):
+        FilterSettings.from_defaults(Bundle.load(TOY).manifest.filter, max_window=0)
+
+
+def test_audit_rotates_by_size_and_keeps_every_line(tmp_path: Path) -> None:
+    log = AuditLog(tmp_path, segment_bytes=2048)
+    for t in range(200):
+        log.append_many([(f"ep{t % 3}", {"t": t // 3, "pad": "x" * 20})])
+        assert log.open_files() == 1
+    log.close()
+    files = segments(tmp_path)
+    assert len(files) > 3
+    assert all(p.stat().st_size <= 2048 for p in files)
+    for e in range(3):
+        ts = [r["t"] for r in read_episode(tmp_path, f"ep{e}")]
+        assert ts == list(range(len(ts))) and len(ts) == len(range(e, 200, 3))
+    # a torn last line (a crash mid-write) is skipped, the rest read
+    with files[-1].open("ab") as f:
+        f.write(b'{"episode_id": "ep0", "t": ')
+    assert len(read_episode(tmp_path, "ep0")) == len(range(0, 200, 3))
+    assert not math.isnan(files[0].stat().st_mtime)
