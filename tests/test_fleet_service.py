@@ -1,0 +1,140 @@
+"""The fleet-facing edges of a real service process: refusals before reading, header timeouts,
+503 with Retry-After, the new metrics, and one zenoh service answering many robots' key spaces.
+No timed assertions: timeouts are set short and the tests wait far longer than them."""
+
+from __future__ import annotations
+
+import socket
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from clients.launch import ServiceProcess, free_port
+from clients.transport.zenoh import ZenohTransport
+from service.audit import read_episode
+from service.bundle import read_manifest
+from service.runtime import body_limit
+from tests.conftest import TOY, step_body
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("fleet-audit")
+
+
+@pytest.fixture(scope="module")
+def svc(logs: Path) -> Iterator[ServiceProcess]:
+    with ServiceProcess(TOY, log_dir=logs,
+                        extra_args=["--header-timeout", "0.5", "--body-timeout", "0.5"]) as s:
+        yield s
+
+
+def _connect(svc: ServiceProcess) -> socket.socket:
+    host, port = svc.url.removeprefix("http://").split(":")
+    s = socket.create_connection((host, int(port)), timeout=10)
+    return s
+
+
+def _read_all(s: socket.socket) -> bytes:
+    out = b""
+    while True:
+        try:
+            chunk = s.recv(65536)
+        except (TimeoutError, ConnectionResetError):
+            break
+        if not chunk:
+            break
+        out += chunk
+        if b"\r\n\r\n" in out:
+            head, _, rest = out.partition(b"\r\n\r\n")
+            for line in head.split(b"\r\n"):
+                if (line.lower().startswith(b"content-length:")
+                        and len(rest) >= int(line.split(b":")[1])):
+                    return out
+    return out
+
+
+def test_an_oversized_body_is_refused_from_its_content_length(svc: ServiceProcess) -> None:
+    limit = body_limit(read_manifest(TOY))
+    with _connect(svc) as s:
+        s.sendall(b"POST /step HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                  b"Content-Length: %d\r\n\r\n" % (limit + 1))
+        answer = _read_all(s)  # nothing of the body was sent: the refusal cannot have read it
+    assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
+    assert b'"too_large"' in answer
+
+
+def test_a_connection_that_never_finishes_its_headers_is_closed(svc: ServiceProcess) -> None:
+    with _connect(svc) as s:
+        s.sendall(b"POST /step HTTP/1.1\r\nHost: x\r\n")  # and then nothing
+        t0 = time.monotonic()
+        assert _read_all(s) == b""  # the server closed it (the socket's own timeout is 10 s)
+        assert time.monotonic() - t0 < 9.0
+    # the service still answers
+    with _connect(svc) as s:
+        s.sendall(b"GET /health/live HTTP/1.1\r\nHost: x\r\n\r\n")
+        assert _read_all(s).startswith(b"HTTP/1.1 200")
+
+
+def test_a_body_that_never_arrives_is_refused(svc: ServiceProcess) -> None:
+    with _connect(svc) as s:
+        s.sendall(b"POST /step HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                  b"Content-Length: 100\r\n\r\n{\"episode_id\"")
+        answer = _read_all(s)
+    assert answer.startswith(b"HTTP/1.1 408"), answer[:200]
+    assert b'"body_timeout"' in answer
+
+
+def test_steps_answered_over_http_are_in_the_audit_log(svc: ServiceProcess, logs: Path) -> None:
+    import httpx
+
+    with httpx.Client(base_url=svc.url) as c:
+        for t in range(3):
+            assert c.post("/step", json=step_body("audited", t)).status_code == 200
+    assert [r["t"] for r in read_episode(logs, "audited")] == [0, 1, 2]
+
+
+def test_a_step_past_its_deadline_is_503_with_retry_after(make_client) -> None:  # type: ignore[no-untyped-def]
+    client: TestClient = make_client()
+    rt = client.app.state.runtime
+    rt.engine.cost.fixed, rt.engine.cost.per_row, rt.engine.cost.memory = 0.2, 0.0, 1.0
+    r = client.post("/step", json=step_body("slow", 0, deadline_ms=50.0))
+    assert r.status_code == 503 and r.json()["error"]["code"] == "overloaded"
+    assert int(r.headers["retry-after"]) >= 1
+    assert client.get("/episodes/slow").status_code == 404  # nothing was created
+    r = client.post("/step", json=step_body("slow", 0, deadline_ms=5000.0))
+    assert r.status_code == 200
+    text = client.get("/metrics").text
+    assert 'skeptic_refusals_total{cause="deadline"} 1.0' in text
+    for name in ("skeptic_queue_depth", "skeptic_batch_size_bucket", "skeptic_queue_wait_seconds",
+                 "skeptic_batch_seconds_bucket"):
+        assert name in text
+    assert client.get("/model").json()["effective"]["aci_window"] == 1024
+
+
+def test_a_bad_deadline_is_refused(client: TestClient) -> None:
+    for bad in (0, -1.0, 1e9, "soon"):
+        r = client.post("/step", json=step_body("dl", 0, deadline_ms=bad))
+        assert r.status_code == 422, bad
+    assert client.get("/episodes/dl").status_code == 404
+
+
+def test_one_zenoh_service_serves_every_robots_key_space(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    args = ["--zenoh-listen", endpoint, "--robot", "*"]
+    with ServiceProcess(TOY, log_dir=tmp_path, extra_args=args), \
+            ZenohTransport(endpoint, robot="arm-1", path="query", timeout=10) as q, \
+            ZenohTransport(endpoint, robot="arm-2", path="pubsub", timeout=10) as p:
+        for t in range(3):
+            a = q.step(step_body("ep-arm-1", t))
+            b = p.step(step_body("ep-arm-2", t, state=(-2.5, 0.2)))
+            assert a["episode_id"] == "ep-arm-1" and a["t"] == t
+            assert b["episode_id"] == "ep-arm-2" and b["t"] == t
+        assert q.episode("ep-arm-1")["steps"] == 3
+        assert p.end("ep-arm-2")["steps"] == 3
+    assert [r["t"] for r in read_episode(tmp_path, "ep-arm-2")] == [0, 1, 2]
