@@ -160,8 +160,15 @@ def _on_signal(signum: int, frame: FrameType | None) -> None:
     raise _TerminatedError(signum)
 
 
+SWITCH_INTERVAL = 0.0005
+"""Seconds a thread may hold the GIL while another waits (CPython's default is 5 ms). The step
+engine's worker gives the GIL up for every onnxruntime call and needs it back after; with the
+default, an event loop busy parsing requests could hold each of those returns up for 5 ms."""
+
+
 def main(argv: list[str] | None = None) -> int:
     config = parse_args(argv)
+    sys.setswitchinterval(SWITCH_INTERVAL)
     try:
         runtime = Runtime(config)
     except (BundleError, ValueError, OSError) as e:

@@ -27,10 +27,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.engine import Answer
 from service.logs import RateLimitedLog
+from service.openapi import complete
 from service.protocol import (
     EpisodeSummary,
     ProtocolError,
-    StepRequest,
     StepResponse,
     encode_body,
 )
@@ -211,7 +211,9 @@ def create_app(runtime: Runtime) -> FastAPI:
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        return _error(exc.status_code, code, str(exc.detail))
+        r = _error(exc.status_code, code, str(exc.detail))
+        r.headers.update(exc.headers or {})  # 405 names the allowed methods (Allow)
+        return r
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -219,17 +221,7 @@ def create_app(runtime: Runtime) -> FastAPI:
         loc = ".".join(str(p) for p in err.get("loc", ()))
         return _error(422, "invalid_request", str(err.get("msg", "invalid")), loc or None)
 
-    step_schema = {
-        "requestBody": {
-            "required": True,
-            "content": {
-                JSON_TYPE: {"schema": {"$ref": "#/components/schemas/StepRequest"}},
-                MSGPACK_TYPE: {"schema": {"$ref": "#/components/schemas/StepRequest"}},
-            },
-        }
-    }
-
-    @app.post(ROUTE_STEP, response_model=StepResponse, openapi_extra=step_schema)
+    @app.post(ROUTE_STEP, response_model=StepResponse)
     async def step(request: Request) -> Response:  # answered by StepRoute; declared for OpenAPI
         raise ProtocolError(500, "internal", "POST /step is served in front of this route")
 
@@ -273,12 +265,9 @@ def create_app(runtime: Runtime) -> FastAPI:
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
-            schema = original_openapi()
-            defs = StepRequest.model_json_schema(ref_template="#/components/schemas/{model}")
-            comps = schema.setdefault("components", {}).setdefault("schemas", {})
-            comps.update(defs.pop("$defs", {}))
-            comps["StepRequest"] = defs
-            app.openapi_schema = schema
+            app.openapi_schema = complete(original_openapi(), runtime.bundle.manifest,
+                                          list(runtime.filter.available()),
+                                          token=runtime.token is not None)
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]

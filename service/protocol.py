@@ -13,11 +13,11 @@ import base64
 import json
 import math
 from collections.abc import Mapping
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import orjson
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt, ValidationError
 
 from service.wire import EPISODE_ID_PATTERN, JSON_TYPE, MSGPACK_TYPE
 
@@ -42,6 +42,24 @@ class ProtocolError(Exception):
         return {"error": {"code": self.code, "message": self.message, "field": self.field}}
 
 
+def _integral(x: Any) -> Any:
+    """JSON has numbers, not integers: 12.0 is the integer 12 (as JSON Schema says), 12.5 and
+    true are not."""
+    if isinstance(x, bool):
+        raise ValueError("must be an integer, not a boolean")
+    if isinstance(x, float):
+        if not (math.isfinite(x) and x.is_integer()):
+            raise ValueError("must be an integer")
+        return int(x)
+    return x
+
+
+WireInt = Annotated[StrictInt, BeforeValidator(_integral)]
+MIN_DEADLINE_MS = 10.0
+"""A deadline shorter than this (a 100 Hz loop) is a malformed request, not an overload."""
+INT64_MAX = 2**63 - 1
+
+
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -57,12 +75,12 @@ ArrayPayload = EncodedArray | list[Any]
 
 class StepRequest(_Model):
     episode_id: str = Field(pattern=EPISODE_ID_PATTERN)
-    t: StrictInt = Field(ge=0)
+    t: WireInt = Field(ge=0, le=INT64_MAX)
     observation: dict[str, ArrayPayload]
     nominal_action: ArrayPayload
     executed_action: ArrayPayload | None = None
     filter: FilterName | None = None
-    deadline_ms: float | None = Field(default=None, gt=0, le=60_000)
+    deadline_ms: float | None = Field(default=None, ge=MIN_DEADLINE_MS, le=60_000)
     """How long after its arrival the answer is still of use; a step that the service predicts
     it cannot answer by then is refused at once (503 overloaded). Default: the service's."""
 

@@ -288,10 +288,9 @@ class ZenohEndpoint:
             answer = fut.result()
         except ProtocolError as e:
             self._refuse(origin, e, payload)
-            return
-        finally:
             if isinstance(origin, zenoh.Query):
-                pass  # dropped below, after the reply
+                origin.drop()
+            return
         try:
             if isinstance(origin, zenoh.Query):
                 origin.reply(key, answer.body, encoding=answer.content_type, express=True)

@@ -118,7 +118,7 @@ def test_a_step_past_its_deadline_is_503_with_retry_after(make_client) -> None: 
 
 
 def test_a_bad_deadline_is_refused(client: TestClient) -> None:
-    for bad in (0, -1.0, 1e9, "soon"):
+    for bad in (0, 5.0, -1.0, 1e9, "soon"):
         r = client.post("/step", json=step_body("dl", 0, deadline_ms=bad))
         assert r.status_code == 422, bad
     assert client.get("/episodes/dl").status_code == 404
