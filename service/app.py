@@ -20,7 +20,7 @@ from collections.abc import Awaitable, Callable, MutableMapping
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, Header, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -48,6 +48,7 @@ from service.wire import (
     ROUTE_MODEL,
     ROUTE_READY,
     ROUTE_STEP,
+    SECRET_HEADER,
 )
 
 log = logging.getLogger("skeptic.service")
@@ -225,21 +226,24 @@ def create_app(runtime: Runtime) -> FastAPI:
     async def step(request: Request) -> Response:  # answered by StepRoute; declared for OpenAPI
         raise ProtocolError(500, "internal", "POST /step is served in front of this route")
 
+    secret_header = Header(None, alias=SECRET_HEADER,
+                           description="the episode_secret of the episode's first step, if any")
+
     @app.get(ROUTE_EPISODE)
-    async def get_episode(episode_id: str) -> dict[str, Any]:
+    async def get_episode(episode_id: str, secret: str | None = secret_header) -> dict[str, Any]:
         _check_id(episode_id)
-        return runtime.store.get(episode_id)
+        return runtime.store.get(episode_id, secret)
 
     @app.get(ROUTE_IMAGINATION)
-    async def imagination(episode_id: str) -> dict[str, Any]:
+    async def imagination(episode_id: str, secret: str | None = secret_header) -> dict[str, Any]:
         """The last step's nominal and worst-case imaginations, decoded (base64 uint8 images)."""
         _check_id(episode_id)
-        return runtime.store.imagination(episode_id)
+        return runtime.store.imagination(episode_id, secret)
 
     @app.post(ROUTE_EPISODE_END, response_model=EpisodeSummary)
-    async def end_episode(episode_id: str) -> dict[str, Any]:
+    async def end_episode(episode_id: str, secret: str | None = secret_header) -> dict[str, Any]:
         _check_id(episode_id)
-        return runtime.store.end(episode_id)
+        return runtime.store.end(episode_id, secret)
 
     @app.get(ROUTE_MODEL)
     async def model() -> dict[str, Any]:

@@ -13,6 +13,8 @@ steps of one episode in flight, so nothing else writes that episode meanwhile.
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import threading
 import time
 from collections.abc import Callable
@@ -39,6 +41,17 @@ class Episode:
     interventions: int = 0
     restarts: int = 0
     gaps: int = 0
+    secret: bytes | None = None
+    """sha256 of the episode secret its first step carried (None: anyone may step it)."""
+
+    def check_secret(self, given: str | None) -> None:
+        """Refuse (403) a request without this episode's secret; state untouched."""
+        if self.secret is None:
+            return
+        if given is None or not hmac.compare_digest(_digest(given), self.secret):
+            raise ProtocolError(403, "wrong_secret",
+                                f"episode {self.id} belongs to another client: present its "
+                                "episode_secret", "episode_secret")
 
     def summary(self, ended: bool = False) -> dict[str, Any]:
         aci = self.state.aci if self.state is not None else None
@@ -74,6 +87,10 @@ class Plan:
     """The stored response, when the request repeats the last answered t."""
 
 
+def _digest(secret: str) -> bytes:
+    return hashlib.sha256(secret.encode()).digest()
+
+
 class EpisodeStore:
     def __init__(
         self,
@@ -99,6 +116,7 @@ class EpisodeStore:
         with self.lock:
             ep = self.episodes.get(req.episode_id)
             if ep is not None and ep.last_t == req.t and ep.last_response is not None:
+                ep.check_secret(req.episode_secret)
                 ep.last_seen = self.clock()
                 if self.metrics:
                     self.metrics.steps.labels(ep.filter, "retry").inc()
@@ -126,9 +144,16 @@ class EpisodeStore:
                     f"filter {mode!r} needs networks this bundle does not have; available: "
                     f"{', '.join(self.safety.available())}", "filter",
                 )
-            ep = Episode(id=req.episode_id, filter=mode, created=now, last_seen=now)
+            ep = Episode(id=req.episode_id, filter=mode, created=now, last_seen=now,
+                         secret=None if req.episode_secret is None
+                         else _digest(req.episode_secret))
             return Plan(ep, is_new=True, anchor=True, restarted=req.t > 0)
         assert ep.last_t is not None
+        ep.check_secret(req.episode_secret)
+        if req.filter is not None and req.filter != ep.filter:
+            raise ProtocolError(409, "filter_mismatch",
+                                f"episode {ep.id} runs {ep.filter!r}, not {req.filter!r}; a "
+                                "filter is chosen when an episode starts", "filter")
         if req.t == ep.last_t and ep.last_response is not None:
             ep.last_seen = now
             if self.metrics:
@@ -158,18 +183,20 @@ class EpisodeStore:
         ep.restarts += int(plan.restarted)
         ep.gaps += int(plan.gap)
 
-    def get(self, episode_id: str) -> dict[str, Any]:
+    def get(self, episode_id: str, secret: str | None = None) -> dict[str, Any]:
         with self.lock:
             ep = self._find(episode_id)
+            ep.check_secret(secret)
             return {**ep.summary(), "restarts": ep.restarts, "gaps": ep.gaps,
                     "last_response": ep.last_response}
 
-    def imagination(self, episode_id: str) -> dict[str, Any]:
+    def imagination(self, episode_id: str, secret: str | None = None) -> dict[str, Any]:
         """The last step's nominal imagination feat' and, for pessimistic, the worst point of the
         ball, decoded to images by the bundle's decoder (the paper's Fig. 4 pictures)."""
         model = self.safety.model
         with self.lock:
             ep = self._find(episode_id)
+            ep.check_secret(secret)
             st = ep.state
             if st is None or st.imagined is None:
                 raise ProtocolError(409, "no_step", f"episode {episode_id!r} has no step yet",
@@ -187,9 +214,10 @@ class EpisodeStore:
                 "nominal": {k: v[0] for k, v in pick.items()},
                 "worst": {k: v[1] for k, v in pick.items()} if len(feats) > 1 else None}
 
-    def end(self, episode_id: str) -> dict[str, Any]:
+    def end(self, episode_id: str, secret: str | None = None) -> dict[str, Any]:
         with self.lock:
             ep = self._find(episode_id)
+            ep.check_secret(secret)
             del self.episodes[episode_id]
             if self.metrics:
                 self.metrics.episodes_live.set(len(self.episodes))

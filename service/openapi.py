@@ -15,7 +15,7 @@ import math
 from typing import Any
 
 from service.bundle import Manifest
-from service.protocol import INT64_MAX, MIN_DEADLINE_MS, StepResponse
+from service.protocol import EPISODE_SECRET_PATTERN, INT64_MAX, MIN_DEADLINE_MS, StepResponse
 from service.wire import (
     EPISODE_ID_PATTERN,
     HEALTH_PREFIX,
@@ -48,13 +48,15 @@ ERROR_SCHEMA: dict[str, Any] = {
 STEP_ERRORS = {
     "400": "malformed body (not UTF-8 JSON or msgpack, duplicate keys, too deep)",
     "408": "the body did not arrive within the body timeout",
-    "409": "t is behind the episode's last step",
+    "403": "the episode belongs to another client: its episode_secret is missing or wrong",
+    "409": "t is behind the episode's last step, or a filter other than the episode's",
     "413": "the body is larger than this bundle's largest valid step",
     "415": "a content type other than JSON or msgpack",
     "422": "a field does not match the bundle (name, shape, dtype, range, bounds, filter)",
     "503": "overloaded (the step would miss its deadline), or too many live episodes",
 }
-EPISODE_ERRORS = {"404": "no live episode with this id",
+EPISODE_ERRORS = {"403": "the episode's secret is missing or wrong (X-Episode-Secret)",
+                  "404": "no live episode with this id",
                   "422": "the id does not match the episode id pattern"}
 
 
@@ -137,6 +139,10 @@ def step_request_schema(manifest: Manifest, filters: list[str]) -> dict[str, Any
                 {"type": "null"}]},
             "filter": {"oneOf": [{"enum": filters}, {"type": "null"}],
                        "description": "honoured when the episode starts"},
+            "episode_secret": {"oneOf": [
+                {"type": "string", "pattern": EPISODE_SECRET_PATTERN}, {"type": "null"}],
+                "description": "on the first step, binds the episode to its robot: later steps "
+                               "and GET/end must present it"},
             "deadline_ms": {"oneOf": [
                 {"type": "number", "minimum": MIN_DEADLINE_MS, "maximum": 60000},
                 {"type": "null"}],

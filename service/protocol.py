@@ -55,6 +55,7 @@ def _integral(x: Any) -> Any:
 
 
 WireInt = Annotated[StrictInt, BeforeValidator(_integral)]
+EPISODE_SECRET_PATTERN = r"^[A-Za-z0-9_.~+/=-]{16,128}$"
 MIN_DEADLINE_MS = 10.0
 """A deadline shorter than this (a 100 Hz loop) is a malformed request, not an overload."""
 INT64_MAX = 2**63 - 1
@@ -80,6 +81,9 @@ class StepRequest(_Model):
     nominal_action: ArrayPayload
     executed_action: ArrayPayload | None = None
     filter: FilterName | None = None
+    episode_secret: str | None = Field(default=None, pattern=EPISODE_SECRET_PATTERN)
+    """Set on an episode's first step, it makes the episode its robot's: every later step (and
+    GET or end, with the X-Episode-Secret header) must carry it, or is refused with 403."""
     deadline_ms: float | None = Field(default=None, ge=MIN_DEADLINE_MS, le=60_000)
     """How long after its arrival the answer is still of use; a step that the service predicts
     it cannot answer by then is refused at once (503 overloaded). Default: the service's."""

@@ -25,6 +25,8 @@ ROUTE_METRICS = "/metrics"
 ROUTE_EPISODE = "/episodes/{episode_id}"
 ROUTE_EPISODE_END = "/episodes/{episode_id}/end"
 ROUTE_IMAGINATION = "/episodes/{episode_id}/imagination"
+SECRET_HEADER = "X-Episode-Secret"
+"""Carries an episode's secret on GET /episodes/{id}, its imagination and its end."""
 HEALTH_PREFIX = "/health/"
 """Routes under this prefix never need a token (load balancers probe them)."""
 

@@ -368,7 +368,9 @@ class ZenohEndpoint:
                 raise ProtocolError(422, "invalid_episode_id",
                                     "ids are 1 to 64 of [A-Za-z0-9_.-]", "id")
             eid = m.group(1)
-            data = self.runtime.store.end(eid) if m.group(2) else self.runtime.store.get(eid)
+            secret = _bytes(query.payload).decode(errors="replace") or None  # episode_secret
+            store = self.runtime.store
+            data = store.end(eid, secret) if m.group(2) else store.get(eid, secret)
         except ProtocolError as e:
             self._reply_err(query, e)
             return

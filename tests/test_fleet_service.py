@@ -138,3 +138,33 @@ def test_one_zenoh_service_serves_every_robots_key_space(tmp_path: Path) -> None
         assert q.episode("ep-arm-1")["steps"] == 3
         assert p.end("ep-arm-2")["steps"] == 3
     assert [r["t"] for r in read_episode(tmp_path, "ep-arm-2")] == [0, 1, 2]
+
+
+SECRET = "robot-7-secret-0123456789"
+
+
+def test_an_episode_with_a_secret_belongs_to_its_robot(client: TestClient) -> None:
+    assert client.post("/step", json=step_body("owned", 0, episode_secret=SECRET)).status_code \
+        == 200
+    for body in (step_body("owned", 1), step_body("owned", 1, episode_secret="x" * 20),
+                 step_body("owned", 0)):  # a retry without the secret too
+        r = client.post("/step", json=body)
+        assert r.status_code == 403 and r.json()["error"]["code"] == "wrong_secret"
+    assert client.post("/episodes/owned/end").status_code == 403
+    assert client.get("/episodes/owned", headers={"X-Episode-Secret": "y" * 20}).status_code \
+        == 403
+    got = client.get("/episodes/owned", headers={"X-Episode-Secret": SECRET}).json()
+    assert got["last_t"] == 0 and got["steps"] == 1  # nothing above moved it
+    assert client.post("/step", json=step_body("owned", 1, episode_secret=SECRET)).status_code \
+        == 200
+    r = client.post("/episodes/owned/end", headers={"X-Episode-Secret": SECRET})
+    assert r.status_code == 200 and r.json()["steps"] == 2
+
+
+def test_a_filter_other_than_the_episodes_is_refused(client: TestClient) -> None:
+    assert client.post("/step", json=step_body("f", 0, filter="latentsafe")).status_code == 200
+    r = client.post("/step", json=step_body("f", 1, filter="pessimistic"))
+    assert r.status_code == 409 and r.json()["error"]["code"] == "filter_mismatch"
+    assert client.get("/episodes/f").json()["last_t"] == 0
+    assert client.post("/step", json=step_body("f", 1, filter="latentsafe")).status_code == 200
+    assert client.post("/step", json=step_body("f", 2)).status_code == 200  # None: the episode's
