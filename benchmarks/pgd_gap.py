@@ -81,7 +81,6 @@ def record_steps(
 ) -> list[Record]:
     """Run `pessimistic` in process and keep each step's feat' and ACI radius."""
     rng = np.random.default_rng(seed)
-    m = safety.model
     out: list[Record] = []
     state = None
     for i in range(steps):
@@ -90,9 +89,9 @@ def record_steps(
         decision, state = safety.step(None if t == 0 else state,
                                       random_observation(manifest, rng), nominal,
                                       "pessimistic", anchor=t == 0)
-        # The filter's own prediction: h' = GRU(h_t, s_t, a_nom), s^' = prior(h').
-        h_next, s_pred = m.dynamics(state.h, state.s, nominal)
-        out.append(Record(m.feat(h_next, s_pred), decision.radius, t == 0))
+        # The filter's own prediction feat' = (h', s^'), as the step kept it.
+        assert state.imagined is not None
+        out.append(Record(state.imagined, decision.radius, t == 0))
     return out
 
 

@@ -10,10 +10,13 @@ There is no fixed wait when idle: a step that arrives to an idle engine starts a
 arrives during a batch forms the next one. onnxruntime releases the GIL, so parsing and answering
 on the event loop overlap the compute.
 
-Overload is explicit: `submit` predicts when the step would be answered (the queue ahead of it,
-at the batch cost the engine measures as it runs, `CostModel`) and refuses a step that would miss
-its deadline at once, with 503 `overloaded` and no state touched, so the steps it admits keep
-theirs. The deadline is the request's `deadline_ms`, else the service's default (the 15 Hz period).
+Overload is explicit: `submit` predicts how long the step would wait and take (the queue ahead of
+it, at the batch cost the engine measures as it runs, `CostModel`) and refuses a step that would
+miss its deadline at once, with 503 `overloaded` and no state touched, so the steps it admits keep
+theirs. The deadline is the request's `deadline_ms`, else the service's default (the 15 Hz
+period), counted from the step's admission: the queue is what admission controls. Time spent
+before it (reading and parsing the body) is in the latency a robot sees and in the metrics, but a
+machine slowed by other work does not make a lone robot's steps refusals.
 """
 
 from __future__ import annotations
@@ -108,14 +111,13 @@ class CostModel:
 
 
 class _Job:
-    __slots__ = ("arrival", "checked", "deadline", "future", "reply_type", "req", "started")
+    __slots__ = ("arrival", "checked", "future", "reply_type", "req", "started")
 
-    def __init__(self, req: StepRequest, checked: CheckedStep, arrival: float, deadline: float,
+    def __init__(self, req: StepRequest, checked: CheckedStep, arrival: float,
                  reply_type: str) -> None:
         self.req = req
         self.checked = checked
         self.arrival = arrival
-        self.deadline = deadline
         self.reply_type = reply_type
         self.future: Future[Answer] = Future()
         self.started = 0.0
@@ -187,7 +189,7 @@ class StepEngine:
         arrival = now if arrival is None else arrival
         cfg = self.config
         deadline_ms = cfg.deadline_ms if req.deadline_ms is None else req.deadline_ms
-        job = _Job(req, checked, arrival, arrival + deadline_ms / 1e3, reply_type)
+        job = _Job(req, checked, arrival, reply_type)
         eid = req.episode_id
         with self._cv:
             if self._stopping or self._worker is None:
@@ -199,7 +201,8 @@ class StepEngine:
                     job.future.set_result(self._encode(stored, reply_type))
                     return job.future
             expected = self._expected_finish(now, behind=waiting is not None)
-            if expected > job.deadline - cfg.slack_ms / 1e3 or self._queued >= cfg.max_queue:
+            budget = deadline_ms / 1e3 - cfg.slack_ms / 1e3
+            if expected - now > budget or self._queued >= cfg.max_queue:
                 cause = "queue_full" if self._queued >= cfg.max_queue else "deadline"
                 self.metrics.refusals.labels(cause).inc()
                 self._note_saturation(now, saturated=True)
