@@ -6,9 +6,10 @@ r"""`python -m benchmarks.soak`: Dubins episodes at a fixed control rate for a w
         --rate 15 --json docs/results/soak_http.json
 
 One service process (HTTP and a zenoh peer on loopback, whichever transport is measured, so
-both runs meet the same process), and clients.drive's episode runner under a RateLoop: every
-step has a deadline of 1 / rate, a late answer is replaced by the fallback. Reports the client's
-round trip p50 / p95 / p99 / max, the service's own step time, and the missed deadlines.
+both runs meet the same process), and the drivers' episode loop (clients/episode.py) under a
+RateLoop: every step has a deadline of 1 / rate, a late answer is replaced by the fallback.
+Reports the client's round trip p50 / p95 / p99 / max, the service's own step time, and the
+missed deadlines.
 Episodes run to their end, so a run lasts `--seconds` plus at most one episode. Run it on a
 quiet machine: the figures are the machine's as much as the code's.
 """
@@ -25,9 +26,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from clients import drive
+from clients.adapters import make_adapter
+from clients.episode import run_episode
 from clients.http import ServiceError
 from clients.launch import ServiceProcess, free_port
+from clients.options import ZENOH_PATHS
+from clients.records import OUTCOMES, EpisodeResult
 from clients.transport import (
     FALLBACKS,
     HttpTransport,
@@ -49,17 +53,17 @@ def open_transport(kind: str, svc: ServiceProcess, zenoh_endpoint: str, path: st
 
 def soak(a: argparse.Namespace) -> dict[str, Any]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    adapter = drive.make_adapter("dubins", slip_factor=a.slip_factor, max_steps=a.max_steps)
+    adapter = make_adapter("dubins", slip_factor=a.slip_factor, max_steps=a.max_steps)
     load0 = os.getloadavg()
     with ServiceProcess(a.bundle, extra_args=["--zenoh-listen", endpoint]) as svc:
         transport = open_transport(a.transport, svc, endpoint, a.zenoh_path)
         try:
             model = transport.model()
             loop = RateLoop(transport, rate_hz=a.rate, fallback=a.fallback)
-            episodes: list[drive.EpisodeResult] = []
+            episodes: list[EpisodeResult] = []
             t0 = time.perf_counter()
             while time.perf_counter() - t0 < a.seconds:
-                episodes.append(drive.run_episode(transport, adapter, a.filter,
+                episodes.append(run_episode(transport, adapter, a.filter,
                                                   a.seed + len(episodes), loop=loop))
                 if not a.quiet:
                     e = episodes[-1]
@@ -82,7 +86,7 @@ def soak(a: argparse.Namespace) -> dict[str, Any]:
         "seconds": round(wall, 2),
         "episodes": len(episodes),
         "steps": stats.steps,
-        "outcomes": {o: sum(e.outcome == o for e in episodes) for o in drive.OUTCOMES},
+        "outcomes": {o: sum(e.outcome == o for e in episodes) for o in OUTCOMES},
         "deadline_misses": stats.deadline_misses,
         "deadline_miss_rate": (round(stats.deadline_misses / stats.steps, 6)
                                if stats.steps else None),
@@ -117,7 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bundle", type=Path, required=True, help="a Dubins bundle folder")
     p.add_argument("--transport", choices=("zenoh", "http"), required=True)
-    p.add_argument("--zenoh-path", choices=drive.ZENOH_PATHS, default="pubsub")
+    p.add_argument("--zenoh-path", choices=ZENOH_PATHS, default="pubsub")
     p.add_argument("--seconds", type=float, default=300.0)
     p.add_argument("--rate", type=float, default=15.0, metavar="HZ")
     p.add_argument("--fallback", choices=FALLBACKS, default="hold")

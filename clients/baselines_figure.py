@@ -43,21 +43,17 @@ from typing import Any
 import numpy as np
 from matplotlib.axes import Axes
 
-from clients.drive import (
+from clients.adapters import DubinsAdapter, close_adapter, make_adapter
+from clients.episode import run_episode
+from clients.options import (
     CLIENT_ERRORS,
     DriveError,
-    DubinsAdapter,
-    EpisodeResult,
-    StepRecord,
     check_bundle_fits,
     client_error_line,
-    close_adapter,
-    make_adapter,
-    run_episode,
     service_session,
-    write_json,
 )
 from clients.plots import NOMINAL_C, SAFETY_C, SPAN_C, ZONE_C, _series, _spans, draw_dubins_map
+from clients.records import EpisodeResult, StepRecord, write_json
 from clients.transport import Transport
 from envs.dubins import DubinsConfig, nominal_action, obstacle_margin, render_batch
 

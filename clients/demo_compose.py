@@ -20,6 +20,7 @@ from pathlib import Path
 
 from clients import drive
 from clients.launch import ServiceProcess, free_port
+from clients.options import ZENOH_PATHS
 from clients.transport import FALLBACKS, TransportError
 from service.protocol import FILTERS
 
@@ -74,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--filter", choices=FILTERS, default="pessimistic")
     p.add_argument("--rate", type=float, default=15.0, metavar="HZ")
     p.add_argument("--fallback", choices=FALLBACKS, default="hold")
-    p.add_argument("--zenoh-path", choices=drive.ZENOH_PATHS, default="pubsub")
+    p.add_argument("--zenoh-path", choices=ZENOH_PATHS, default="pubsub")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--slip-factor", type=float, default=1.5,
                    help="the slippery zone's speed factor (default %(default)s; 1 for none)")

@@ -1,4 +1,4 @@
-"""The Franka GlobeShelf adapter of clients.drive, and its figures.
+"""The Franka GlobeShelf adapter of the drivers (clients/adapters.py registers it), and its figures.
 
 The simulator (ManiSkill3, imported only when a Franka episode is driven) runs the scripted
 nominal policy on privileged state; the service sees the two camera images and proprio. The
@@ -18,12 +18,11 @@ import math
 from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from clients.drive import EnvStep, StepRecord
+from clients.records import EnvStep, StepRecord
 
 NOMINAL_DT = 0.1
 
@@ -68,7 +67,6 @@ class FrankaAdapter:
         return np.array([*tcp, *globe, *vase, tilt], dtype=np.float64)
 
     def _wrap(self, obs: Any, info: dict[str, Any], truncated: bool) -> EnvStep:
-        from clients.drive import EnvStep
         from envs.globe_shelf import flat_observation
 
         flat = flat_observation(obs)

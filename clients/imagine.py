@@ -21,16 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from clients.drive import (
-    ADAPTERS,
-    CLIENT_ERRORS,
-    DriveError,
-    client_error_line,
-    close_adapter,
-    make_adapter,
-)
+from clients.adapters import ADAPTERS, close_adapter, make_adapter
 from clients.http import HttpClient
 from clients.launch import ServiceProcess
+from clients.options import CLIENT_ERRORS, DriveError, client_error_line
 from service.protocol import FILTERS, decode_array
 
 

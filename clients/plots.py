@@ -28,7 +28,7 @@ from matplotlib.patches import Circle, Patch, Rectangle
 from envs.dubins import DubinsConfig
 
 if TYPE_CHECKING:
-    from clients.drive import StepRecord
+    from clients.records import StepRecord
 
 NOMINAL_C = "#1f5fd6"
 SAFETY_C = "#e8590c"

@@ -39,15 +39,15 @@ from typing import Any
 
 import numpy as np
 
-from clients.drive import (
+from clients.options import (
     CLIENT_ERRORS,
     ZENOH_MODES,
     ZENOH_PATHS,
     bundle_identity,
     client_error_line,
     service_session,
-    write_json,
 )
+from clients.records import write_json
 from clients.transport import Transport
 from service.protocol import FILTERS
 

@@ -24,25 +24,19 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from clients.drive import (
+from clients.adapters import EnvAdapter, close_adapter, make_adapter
+from clients.episode import run_filter
+from clients.options import (
     CLIENT_ERRORS,
-    EnvAdapter,
-    EpisodeResult,
-    RunResult,
     add_service_args,
     bundle_identity,
     check_bundle_fits,
     check_service_args,
     client_error_line,
-    close_adapter,
-    format_loop,
-    format_table,
-    make_adapter,
-    run_filter,
     service_session,
     shift_kwargs,
-    write_json,
 )
+from clients.records import EpisodeResult, RunResult, format_loop, format_table, write_json
 from service.protocol import FILTERS
 
 CSV_FIELDS = (

@@ -25,7 +25,7 @@ from clients.baselines_figure import (
     pick_stall,
     require_filters,
 )
-from clients.drive import OUTCOMES, EpisodeResult
+from clients.records import OUTCOMES, EpisodeResult
 from envs.dubins import DubinsConfig
 
 PNG = b"\x89PNG\r\n\x1a\n"
