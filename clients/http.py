@@ -1,4 +1,5 @@
-"""A thin HTTP client of the service: the wire schema from `service.protocol`, nothing else.
+"""A thin HTTP client of the service: the wire schema from `service.protocol` and the routes from
+`service.wire`, nothing else.
 
 Like openpi's client package, it knows the protocol and not the filter: a controller sends its
 observation and nominal action and gets back the action to execute.
@@ -12,7 +13,16 @@ from typing import Any
 import httpx
 import numpy as np
 
-from service.protocol import JSON_TYPE, MSGPACK_TYPE, decode_body, encode_array, encode_body
+from service.protocol import decode_body, encode_array, encode_body
+from service.wire import (
+    JSON_TYPE,
+    MSGPACK_TYPE,
+    ROUTE_IMAGINATION,
+    ROUTE_MODEL,
+    ROUTE_READY,
+    ROUTE_STEP,
+    episode_route,
+)
 
 
 class ServiceError(RuntimeError):
@@ -86,28 +96,28 @@ class HttpClient:
         if filter is not None:
             body["filter"] = filter
         r = self.http.post(
-            "/step",
+            ROUTE_STEP,
             content=encode_body(body, self.content_type),
             headers={"content-type": self.content_type, "accept": self.content_type},
         )
         return self._check(r)
 
     def end(self, episode_id: str) -> dict[str, Any]:
-        return self._check(self.http.post(f"/episodes/{episode_id}/end"))
+        return self._check(self.http.post(episode_route(episode_id, end=True)))
 
     def episode(self, episode_id: str) -> dict[str, Any]:
-        return self._check(self.http.get(f"/episodes/{episode_id}"))
+        return self._check(self.http.get(episode_route(episode_id)))
 
     def imagination(self, episode_id: str) -> dict[str, Any]:
         """GET /episodes/{id}/imagination: the last step's decoded nominal and worst-case
         imaginations (images as {"dtype", "shape", "data": base64})."""
-        return self._check(self.http.get(f"/episodes/{episode_id}/imagination"))
+        return self._check(self.http.get(ROUTE_IMAGINATION.format(episode_id=episode_id)))
 
     def model(self) -> dict[str, Any]:
-        return self._check(self.http.get("/model"))
+        return self._check(self.http.get(ROUTE_MODEL))
 
     def ready(self) -> bool:
         try:
-            return self.http.get("/health/ready").status_code == 200
+            return self.http.get(ROUTE_READY).status_code == 200
         except httpx.TransportError:
             return False

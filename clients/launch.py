@@ -16,6 +16,8 @@ from pathlib import Path
 
 import httpx
 
+from service.wire import ROUTE_READY
+
 
 def _die_with_parent() -> None:
     """In the child, before exec: ask Linux to SIGTERM it when the parent dies, so a killed study
@@ -83,7 +85,7 @@ class ServiceProcess:
                 out = self.proc.stdout.read().decode() if self.proc.stdout else ""
                 raise RuntimeError(f"service exited with {self.proc.returncode}:\n{out}")
             try:
-                if httpx.get(self.url + "/health/ready", timeout=1.0).status_code == 200:
+                if httpx.get(self.url + ROUTE_READY, timeout=1.0).status_code == 200:
                     return self
             except httpx.TransportError:
                 pass

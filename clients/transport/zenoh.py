@@ -2,6 +2,8 @@
 
     t = ZenohTransport("tcp/127.0.0.1:7447", robot="robot", path="pubsub")
 
+The key expressions are service.wire.Keys (skeptic/<robot>/...), the service's own.
+
 `path="query"` sends each step as a get on skeptic/<robot>/step: one request, one reply (or an
 error reply), finalised by the service. `path="pubsub"` publishes on skeptic/<robot>/request and
 matches the answer on skeptic/<robot>/action by (episode_id, t): one message each way, the path
@@ -28,8 +30,9 @@ import zenoh
 
 from clients.http import ServiceError
 from clients.transport.base import Pending, Transport, TransportError, wire_request
-from service.protocol import JSON_TYPE, MSGPACK_TYPE, ProtocolError, decode_body, encode_body
+from service.protocol import ProtocolError, decode_body, encode_body
 from service.protocol import content_type_of as protocol_content_type
+from service.wire import JSON_TYPE, KEY_ROOT, MSGPACK_TYPE, Keys
 
 PATHS: tuple[str, ...] = ("pubsub", "query")
 MODES: tuple[str, ...] = ("peer", "client")
@@ -119,10 +122,7 @@ class ZenohTransport(Transport):
         self.timeout = timeout
         self.resend_after = resend_after
         self.attachment = f"Bearer {token}".encode() if token else None
-        base = f"skeptic/{robot}"
-        self.keys = {k: f"{base}/{k}" for k in
-                     ("step", "request", "action", "diagnostics", "model", "health")}
-        self.keys["episodes"] = f"{base}/episodes"
+        self.keys = Keys.for_robot(robot)
         self._lock = threading.Lock()
         self._pending: dict[tuple[str, int], Pending] = {}
         self._publisher: zenoh.Publisher | None = None
@@ -138,8 +138,8 @@ class ZenohTransport(Transport):
         try:
             if path == "pubsub":
                 self._publisher = self.session.declare_publisher(
-                    self.keys["request"], encoding=self.content_type, express=True)
-                self._subscriber = self.session.declare_subscriber(self.keys["action"],
+                    self.keys.request, encoding=self.content_type, express=True)
+                self._subscriber = self.session.declare_subscriber(self.keys.action,
                                                                    self._on_action)
             if wait_ready:
                 self.wait_ready(connect_timeout)
@@ -175,7 +175,7 @@ class ZenohTransport(Transport):
 
         def on_final() -> None:
             pending.set_error(TransportError(
-                f"zenoh get {key}: no answer (is a service serving skeptic/{self.robot}/ "
+                f"zenoh get {key}: no answer (is a service serving {KEY_ROOT}/{self.robot}/ "
                 f"reachable at {', '.join(self.endpoints)}?)"))
 
         kw: dict[str, Any] = {"timeout": timeout, "express": True}
@@ -224,7 +224,7 @@ class ZenohTransport(Transport):
     def submit(self, request: Mapping[str, Any]) -> Pending:
         payload = self._encode(request)
         if self.path == "query":
-            return self._get(self.keys["step"], payload, self.timeout)
+            return self._get(self.keys.step, payload, self.timeout)
         key = (str(request["episode_id"]), int(request["t"]))
         with self._lock:
             self._forget_stale(time.perf_counter())
@@ -242,7 +242,7 @@ class ZenohTransport(Transport):
         """Blocking step; on the pub/sub path the same t is sent again every `resend_after`."""
         total = self.timeout if timeout is None else timeout
         if self.path == "query":
-            return self._get(self.keys["step"], self._encode(request), total).result(total + 1.0)
+            return self._get(self.keys.step, self._encode(request), total).result(total + 1.0)
         deadline = time.perf_counter() + total
         while True:
             pending = self.submit(request)
@@ -250,19 +250,19 @@ class ZenohTransport(Transport):
             if pending.wait(min(self.resend_after, max(left, 0.0))):
                 return pending.result(0)
             if time.perf_counter() >= deadline:
-                raise TransportError(f"no answer on {self.keys['action']} within {total:.3g} s")
+                raise TransportError(f"no answer on {self.keys.action} within {total:.3g} s")
 
     def end(self, episode_id: str) -> dict[str, Any]:
-        return self._query(f"{self.keys['episodes']}/{episode_id}/end")
+        return self._query(self.keys.episode(episode_id, end=True))
 
     def episode(self, episode_id: str) -> dict[str, Any]:
-        return self._query(f"{self.keys['episodes']}/{episode_id}")
+        return self._query(self.keys.episode(episode_id))
 
     def model(self) -> dict[str, Any]:
-        return self._query(self.keys["model"])
+        return self._query(self.keys.model)
 
     def health(self, timeout: float = 1.0) -> dict[str, Any]:
-        return self._query(self.keys["health"], timeout=timeout)
+        return self._query(self.keys.health, timeout=timeout)
 
     def wait_ready(self, timeout: float) -> dict[str, Any]:
         """Poll skeptic/<robot>/health until the service answers ready (connections and
@@ -278,7 +278,7 @@ class ZenohTransport(Transport):
             except (TransportError, ServiceError) as e:
                 last = e
                 time.sleep(0.1)
-        raise TransportError(f"zenoh: no ready service on skeptic/{self.robot}/health at "
+        raise TransportError(f"zenoh: no ready service on {self.keys.health} at "
                              f"{', '.join(self.endpoints)} after {timeout:.3g} s ({last})")
 
     def _await_route(self, deadline: float) -> None:
