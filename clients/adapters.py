@@ -1,6 +1,7 @@
 """The simulator side of an episode: the EnvAdapter interface, the Dubins adapter, and the
-registry by env name (the Franka adapter lives in clients/franka.py and is imported only when a
-Franka episode is driven, so that ManiSkill is needed only then).
+registry by env name. A simulator is imported when its adapter is built (the Franka adapter lives
+in clients/franka.py), so the command lines parse, and refuse bad options, without gymnasium or
+ManiSkill installed.
 """
 
 from __future__ import annotations
@@ -8,12 +9,14 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from clients.records import EnvStep, StepRecord
-from envs.dubins import DubinsConfig, DubinsEnv, nominal_action
+
+if TYPE_CHECKING:
+    from envs.dubins import DubinsConfig
 
 
 class EnvAdapter(Protocol):
@@ -51,8 +54,11 @@ class DubinsAdapter:
     name = "dubins"
 
     def __init__(self, config: DubinsConfig) -> None:
+        from envs.dubins import DubinsEnv, nominal_action
+
         self.config = config
         self.env = DubinsEnv(config)
+        self._nominal = nominal_action
 
     def _wrap(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> EnvStep:
         return EnvStep(obs=obs, state=np.asarray(info["state"], dtype=np.float64).copy(),
@@ -68,7 +74,7 @@ class DubinsAdapter:
         return self._wrap(obs, info)
 
     def nominal(self, state: np.ndarray) -> np.ndarray:
-        return np.array([nominal_action(state, self.config)], dtype=np.float64)
+        return np.array([self._nominal(state, self.config)], dtype=np.float64)
 
     def observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {"image": obs["image"], "heading": obs["heading"]}
@@ -105,6 +111,8 @@ def dubins_config(
     max_steps: int | None = None,
 ) -> DubinsConfig:
     """No factor means no zone (DubinsConfig's own default has the zone on, so say 1.0)."""
+    from envs.dubins import DubinsConfig
+
     base = DubinsConfig()
     kw: dict[str, Any] = {"slip_factor": 1.0 if slip_factor is None else slip_factor}
     if slip_centre is not None:
