@@ -1,17 +1,58 @@
-"""Shared fixtures: the committed toy bundle, and in-process service apps built on it."""
+"""Shared fixtures: the committed toy bundle, and in-process service apps built on it; and the
+test parts (markers `train` and `sim`, registered in pyproject.toml).
+
+A test that asks for a bundle trained here is marked `train`. A file whose own `pytestmark`
+the -m expression deselects is not even imported, so `pytest -m "not train and not sim"` runs
+where torch, ManiSkill, gymnasium and matplotlib are not installed (the service and client
+extras only).
+"""
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from _pytest.mark.expression import Expression
 from fastapi.testclient import TestClient
 
 from service.app import Runtime, ServiceConfig, create_app
 
 ROOT = Path(__file__).resolve().parents[1]
 TOY = ROOT / "exported_models" / "toy"
+
+
+TRAINING_FIXTURES = frozenset({"dubins_tiny_bundle", "franka_tiny_bundle"})
+"""Fixtures that run the training pipeline (torch; ManiSkill for Franka)."""
+_FILE_MARKS = re.compile(r"^pytestmark\s*=\s*(.+)$", re.M)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if TRAINING_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.train)
+
+
+def pytest_ignore_collect(collection_path: Path, config: pytest.Config) -> bool | None:
+    """True for a test file whose every test -m deselects by the file's own markers: importing it
+    would fail where its extra is not installed, and none of its tests would run anyway."""
+    expr = config.getoption("markexpr", "")
+    if not expr or collection_path.suffix != ".py" or not collection_path.name.startswith("test_"):
+        return None
+    found = _FILE_MARKS.search(collection_path.read_text())
+    if found is None:
+        return None
+    marks = set(re.findall(r"pytest\.mark\.(\w+)", found.group(1)))
+    every = marks | {m.split(":")[0].strip() for m in config.getini("markers")}
+    try:
+        compiled = Expression.compile(expr)
+        # deselected whatever other markers its tests carry
+        if not any(compiled.evaluate(lambda name, _m=m, **kw: name in _m) for m in (marks, every)):
+            return True
+    except Exception:  # an expression this hook cannot read: let pytest collect and decide
+        return None
+    return None
 
 
 @pytest.fixture(scope="session")

@@ -15,9 +15,9 @@ from service.bundle import Bundle
 from service.filters import FilterSettings, SafetyFilter
 from service.latent import LatentModel
 from tests.conftest import TOY, step_body
-from training.toy import GAMMA
 
-G = GAMMA
+G = Bundle.load(TOY).manifest.filter.gamma
+"""The bundle's discount as the service reads it (the toy critic is built with the same)."""
 
 
 def _filter() -> SafetyFilter:

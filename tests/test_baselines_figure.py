@@ -28,6 +28,8 @@ from clients.baselines_figure import (
 from clients.records import OUTCOMES, EpisodeResult
 from envs.dubins import DubinsConfig
 
+pytestmark = pytest.mark.sim
+
 PNG = b"\x89PNG\r\n\x1a\n"
 
 

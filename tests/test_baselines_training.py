@@ -30,6 +30,8 @@ from training.baselines import (
 )
 from training.value import ValueLearner, ValueTrainConfig
 
+pytestmark = pytest.mark.train
+
 
 def test_jrd_is_zero_for_agreeing_members_and_grows_with_disagreement() -> None:
     mean = torch.zeros(1, 5, 3)

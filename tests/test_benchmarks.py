@@ -16,7 +16,6 @@ from benchmarks.pgd_gap import (
     run_pgd_gap,
 )
 from benchmarks.step_latency import MODES, measure_in_process, random_action, random_observation
-from benchmarks.synthetic_bundle import PRESETS, build_synthetic
 from service.bundle import Bundle
 from service.validation import check_step
 from tests.conftest import ROOT
@@ -24,12 +23,18 @@ from tests.conftest import ROOT
 
 @pytest.fixture(scope="module")
 def small_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A synthetic Franka-sized bundle (built with torch: its tests are `train` tests)."""
+    from benchmarks.synthetic_bundle import build_synthetic
+
     out = tmp_path_factory.mktemp("synthetic") / "small"
     build_synthetic(out, "small", seed=0)
     return out
 
 
+@pytest.mark.train
 def test_small_synthetic_bundle_loads_with_the_declared_layout(small_bundle: Path) -> None:
+    from benchmarks.synthetic_bundle import PRESETS
+
     b = Bundle.load(small_bundle)
     m, p = b.manifest, PRESETS["small"]
     assert [o.name for o in m.observation] == ["wrist_rgb", "top_rgb", "proprio"]
@@ -41,6 +46,7 @@ def test_small_synthetic_bundle_loads_with_the_declared_layout(small_bundle: Pat
     assert sum(f.stat().st_size for f in small_bundle.iterdir()) < p.max_bytes
 
 
+@pytest.mark.train
 def test_random_inputs_are_valid_requests_for_the_manifest(small_bundle: Path) -> None:
     """What the benchmarks send must pass the service's own validation."""
     from service.protocol import StepRequest, encode_array
@@ -55,6 +61,7 @@ def test_random_inputs_are_valid_requests_for_the_manifest(small_bundle: Path) -
         check_step(req, m)
 
 
+@pytest.mark.train
 def test_in_process_latency_has_finite_positive_numbers_for_every_filter(
     small_bundle: Path,
 ) -> None:
@@ -69,6 +76,7 @@ def test_in_process_latency_has_finite_positive_numbers_for_every_filter(
     assert res["none"]["intervention_rate"] == 0.0
 
 
+@pytest.mark.train
 def test_pgd_gap_never_reports_a_value_above_v(small_bundle: Path) -> None:
     res = run_pgd_gap(small_bundle, steps=6, episode_len=3, seed=0)
     assert set(res["sets"]) == {"aci", "uniform"}

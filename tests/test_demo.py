@@ -5,6 +5,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
 from tests.conftest import ROOT
 
 
@@ -27,6 +29,7 @@ def test_demo_refuses_a_missing_bundle(tmp_path) -> None:
     assert r.returncode == 2 and "not a bundle folder" in r.stderr
 
 
+@pytest.mark.sim
 def test_dubins_demo_runs_the_filters_it_is_given(tmp_path) -> None:
     r = subprocess.run([sys.executable, "-m", "clients.demo", "--episodes", "1", "--filters",
                         "none", "acofi", "--out", str(tmp_path)], cwd=ROOT, capture_output=True,

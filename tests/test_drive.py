@@ -21,6 +21,8 @@ from envs.dubins import DubinsConfig, DubinsEnv, step_dynamics
 from service.protocol import FILTERS, Diagnostics
 from tests.conftest import ROOT, TOY
 
+pytestmark = pytest.mark.sim
+
 MAX_STEPS = 8
 PER_EPISODE_KEYS = {"seed", "outcome", "steps", "interventions", "first_intervention",
                     "min_margin"}

@@ -23,6 +23,8 @@ from envs.dubins import (
 )
 from envs.dubins_hj import HJGrid, solve_hj
 
+pytestmark = pytest.mark.sim
+
 CFG = DubinsConfig()
 NO_SLIP = CFG.no_slip()
 

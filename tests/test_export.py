@@ -29,6 +29,8 @@ from training.export import (
 )
 from training.toy import build_toy
 
+pytestmark = pytest.mark.train
+
 ROOT = Path(__file__).resolve().parents[1]
 TOY = ROOT / "exported_models" / "toy"
 F, A = 6, 2

@@ -27,6 +27,8 @@ from envs.globe_shelf import (
 )
 from training.franka_data import CollectConfig, collect, load_split
 
+pytestmark = pytest.mark.train
+
 OPEN = np.array([0, 0, 0, 0, 0, 0, 1.0], dtype=np.float32)
 
 

@@ -6,11 +6,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
 
 from envs.dubins import DubinsConfig, render_state
 from service.protocol import decode_array, encode_array
 from tests.conftest import step_body
+
+pytestmark = pytest.mark.sim
 
 
 def _dubins_step(client: TestClient, eid: str, t: int, filt: str, x: float) -> dict:

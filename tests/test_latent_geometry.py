@@ -9,6 +9,8 @@ import pytest
 
 from training.latent_geometry import main, nearest
 
+pytestmark = pytest.mark.train
+
 
 def test_nearest_matches_brute_force() -> None:
     rng = np.random.default_rng(0)

@@ -13,6 +13,8 @@ from torch import nn
 from training.margin import MarginFitConfig, fit_margin, graded_target
 from training.value import ValueLearner, ValueTrainConfig, train_value
 
+pytestmark = pytest.mark.train
+
 
 def test_graded_target_is_signed_and_saturates() -> None:
     d = np.array([-1.0, -0.25, 0.0, 0.1, 0.25, 0.5, 3.0])

@@ -7,11 +7,14 @@ import sys
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from clients.oracle import ball_min, run_oracle
 from envs.dubins import DubinsConfig
 from envs.dubins_hj import solve_hj
 from tests.conftest import ROOT
+
+pytestmark = pytest.mark.sim
 
 
 def test_ball_min_is_below_the_centre_and_zero_radius_is_the_centre() -> None:

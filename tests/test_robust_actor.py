@@ -13,6 +13,8 @@ from torch import Tensor, nn
 from training.robust_actor import RobustActorConfig, train_robust_actor, worst_offset
 from training.value import ValueLearner, ValueTrainConfig
 
+pytestmark = pytest.mark.train
+
 
 class Cliff(nn.Module):
     """V = tanh(3 (||z|| - 1)): an obstacle disc with a nearly flat safe plateau around it, as a

@@ -125,6 +125,7 @@ def test_service_process_never_imports_torch() -> None:
     assert r.returncode == 0, r.stdout + r.stderr
 
 
+@pytest.mark.venv
 @pytest.mark.timeout(900)
 def test_service_extra_alone_installs_and_serves(tmp_path_factory: pytest.TempPathFactory) -> None:
     """A venv with `pip install .[service]` only: no torch to import, and the service works."""

@@ -9,12 +9,15 @@ from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
+import pytest
 import torch
 
 from service.bundle import Bundle
 from tests.conftest import ROOT
 from training.quality import auroc, binary_scores
 from training.world_model import load_world_model
+
+pytestmark = pytest.mark.train
 
 
 def test_tiny_pipeline_makes_a_loadable_bundle(dubins_tiny_bundle: Path) -> None:

@@ -29,6 +29,8 @@ from training.world_model import (
     load_world_model,
 )
 
+pytestmark = pytest.mark.train
+
 
 def test_tiny_pipeline_makes_a_loadable_bundle(franka_tiny_bundle: Path) -> None:
     m = Bundle.load(franka_tiny_bundle).manifest

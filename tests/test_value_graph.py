@@ -14,6 +14,8 @@ from torch import nn
 from training.export import MLP, ValueAndGrad, export_onnx, parity_check
 from training.value_graph import build_value_and_grad, parse_blocks
 
+pytestmark = pytest.mark.train
+
 F = 10
 LAYOUTS = {
     "layernorm-silu": {"activation": "silu", "layer_norm": True},

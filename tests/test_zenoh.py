@@ -539,6 +539,7 @@ def test_drive_cli_refuses_bad_zenoh_arguments(
     assert e.value.code == 2 and message in capsys.readouterr().err
 
 
+@pytest.mark.sim
 def test_drive_without_a_zenoh_service_is_one_clear_line(
         capsys: pytest.CaptureFixture[str]) -> None:
     rc = drive.main(["--env", "dubins", "--filter", "none", "--episodes", "1", "--quiet",
