@@ -1,10 +1,12 @@
 """docker-compose.yml without a Docker engine: it validates against the Compose specification
-(../shared/compose-spec.json), and every entry point it names exists: Dockerfiles and what they
-copy, the modules run with `python -m`, the bundles, and the flags (parsed by the real parsers).
+(the schema's copy in docker/compose-spec.schema.json, docker/README.md gives its source), and
+every entry point it names exists: Dockerfiles and what they copy (and what that imports), the
+modules run with `python -m`, the bundles, and the flags (parsed by the real parsers).
 """
 
 from __future__ import annotations
 
+import ast
 import json
 import re
 import shlex
@@ -21,7 +23,7 @@ from service import __main__ as service_cli
 from tests.conftest import ROOT
 
 COMPOSE = ROOT / "docker-compose.yml"
-SPEC = ROOT.parent / "shared" / "compose-spec.json"
+SPEC = ROOT / "docker" / "compose-spec.schema.json"
 ROUTER = "tcp/zenoh:7447"
 
 
@@ -55,6 +57,15 @@ def in_profile(svc: dict[str, Any]) -> bool:
     return bool(svc.get("profiles"))
 
 
+def copies(df: Path) -> list[str]:
+    """The sources of a Dockerfile's COPY lines (from the build context)."""
+    copied = []
+    for line in df.read_text().splitlines():
+        if line.startswith("COPY ") and "--from" not in line:
+            copied += line.split()[1:-1]
+    return copied
+
+
 def test_validates_against_the_compose_spec(compose: dict[str, Any]) -> None:
     schema = json.loads(SPEC.read_text())
     v = jsonschema.Draft7Validator(schema)
@@ -83,11 +94,7 @@ def test_dockerfiles_and_what_they_copy_exist(compose: dict[str, Any]) -> None:
             continue
         df = dockerfile(svc)
         assert df.is_file(), f"{name}: {df} missing"
-        text = df.read_text()
-        copied = []
-        for line in text.splitlines():
-            if line.startswith("COPY ") and "--from" not in line:
-                copied += line.split()[1:-1]
+        copied = copies(df)
         assert copied, f"{name}: {df.name} copies nothing"
         for src in copied:
             assert (ROOT / src).exists(), f"{df.name} copies {src}, which does not exist"
@@ -97,6 +104,31 @@ def test_dockerfiles_and_what_they_copy_exist(compose: dict[str, Any]) -> None:
             for src in copied:
                 assert any(src.rstrip("/") == a or src.startswith(a + "/") for a in allowed), (
                     f"{ignore.name} hides {src}")
+
+
+def test_an_image_carries_what_its_python_files_import(compose: dict[str, Any]) -> None:
+    """An image that copies single files of a package (the sim images take service/protocol.py,
+    not the runtime) must copy every module of ours that those files import."""
+    ours = ("service", "clients", "envs", "training", "benchmarks")
+    for name, svc in services(compose).items():
+        if "build" not in svc:
+            continue
+        copied = copies(dockerfile(svc))
+        folders = [c.rstrip("/") + "/" for c in copied if (ROOT / c).is_dir()]
+
+        def present(rel: str, copied: list[str] = copied, folders: list[str] = folders) -> bool:
+            return rel in copied or any(rel.startswith(f) for f in folders)
+
+        for src in [c for c in copied if c.endswith(".py")]:
+            for node in ast.walk(ast.parse((ROOT / src).read_text())):
+                if not isinstance(node, ast.ImportFrom | ast.Import):
+                    continue
+                mods = [node.module] if isinstance(node, ast.ImportFrom) else [
+                    a.name for a in node.names]
+                for mod in [m for m in mods if m and m.split(".")[0] in ours]:
+                    rel = mod.replace(".", "/")
+                    rel = f"{rel}/__init__.py" if (ROOT / rel).is_dir() else f"{rel}.py"
+                    assert present(rel), f"{name}: {src} imports {mod}, the image lacks {rel}"
 
 
 def test_images_carry_no_torch() -> None:
