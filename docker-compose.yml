@@ -1,4 +1,4 @@
-# The containerised simulation demo (DESIGN section 1): a zenoh router, the Skeptic service
+# The containerised simulation demo (docs/design.md, The house): a zenoh router, the Skeptic service
 # (an image without torch) and a Dubins simulator driving episodes at 15 Hz through the router.
 #
 #   docker compose up --build --abort-on-container-exit --exit-code-from sim-dubins

@@ -16,8 +16,9 @@ validate, filter; not the audit write) is kept beside them, and a tenth lane tim
 the wire encode/parse work, is timed on its own (interleaved too), so a missed target can be
 attributed.
 
-The DESIGN section 7 targets checked: pessimistic p50 <= 10 ms in process, HTTP adds <= 2 ms p50
-(HTTP p50 - in-process p50, every filter), pessimistic / latentsafe <= 1.5 (p50, in process).
+The targets checked (docs/design.md, Targets): pessimistic p50 <= 10 ms in process, HTTP adds
+<= 2 ms p50 (HTTP p50 - in-process p50, every filter), pessimistic / latentsafe <= 1.5 (p50, in
+process).
 """
 
 from __future__ import annotations
@@ -567,7 +568,7 @@ def render_markdown(res: dict[str, Any]) -> str:
                    f"{_ms(res['http_floor_ms'])} ms (p50 / p99).")
     out.append(f"\npessimistic / latentsafe (p50, in process): "
                f"{res['ratio_pessimistic_latentsafe_p50']:.2f}x\n")
-    out.append("| DESIGN section 7 target | measured | holds |")
+    out.append("| target (docs/design.md, Targets) | measured | holds |")
     out.append("| --- | --- | --- |")
     t = res["targets"]
     out.append(f"| pessimistic p50 <= 10 ms in process | {t['pessimistic_p50_ms']['value']:.2f} ms "

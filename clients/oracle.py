@@ -1,7 +1,7 @@
 r"""`python -m clients.oracle`: what a perfect safety value could do in the Dubins zone.
 
 A privileged filter on the grid HJ value of the nominal dynamics (envs/dubins_hj.py) with the
-pessimistic rule of DESIGN section 2 in world coordinates: intervene when
+pessimistic rule of docs/design.md (The algorithm) in world coordinates: intervene when
 min V_HJ over a disc of radius rho around the predicted next position <= eps, then steer with the
 grid's safest action. rho stands for the physical reach of the latent ball (q_max divided by the
 latent's scale per unit of position), eps for delta in the margin's units. It separates what the

@@ -2,7 +2,7 @@
 
 The step body is read and parsed by hand rather than by FastAPI's model binding, so that the
 same parser serves JSON and msgpack (and zenoh), oversized bodies are cut off while streaming, and
-every refusal has the one error body of DESIGN section 4. The step handler is `async` and runs
+every refusal has the one error body of docs/design.md. The step handler is `async` and runs
 the filter inline: the work is a few milliseconds of CPU under one lock, and a thread-pool hop
 would cost more than it frees.
 """
@@ -66,7 +66,7 @@ class ServiceConfig:
     """PGD warm start; None takes the bundle's default."""
     seed: int = 0
     start_radius: float | None = None
-    """Radius before ACI's quantile is finite (None: q_max, as DESIGN says)."""
+    """Radius before ACI's quantile is finite (None: q_max, as docs/design.md says)."""
     intra_op_threads: int = 1
     fsync: bool = False
     http: bool = True

@@ -1,4 +1,4 @@
-"""Per-episode state and the sequencing rules of DESIGN section 4.
+"""Per-episode state and the sequencing rules of the wire protocol (docs/design.md).
 
 t = last + 1 steps; t = last answers the stored response again (ACI is never updated twice);
 t < last is refused (409); t > last + 1 is a gap (re-anchor, no error recorded, `gap`); an unknown

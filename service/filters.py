@@ -1,4 +1,4 @@
-"""The per-step filter of DESIGN section 2: observe, ACI, predict, value, decide.
+"""The per-step filter of docs/design.md (The algorithm): observe, ACI, predict, value, decide.
 
 `SafetyFilter.step` is a pure function of the episode's filter state: it returns the decision and a
 new state and never mutates its input, so a step that fails half-way (or a request that is
@@ -33,7 +33,7 @@ class FilterSettings:
     ood_threshold: float | None = None
     ood_penalty: float = 1.0
     start_radius: float | None = None
-    """Radius while ACI's quantile is still +inf (an episode's first steps): None is DESIGN's
+    """Radius while ACI's quantile is still +inf (an episode's first steps): None is the design's
     q_max. An operator override, for measuring the conservative start (docs/results/franka.md)."""
 
     @classmethod

@@ -1,7 +1,7 @@
 """The world model as the filter sees it: typed calls on a verified bundle's networks.
 
 Each method takes and returns one episode's vectors (no batch axis) and hides the batch axis the
-ONNX graphs carry, so the filter reads like the algorithm in DESIGN section 2.
+ONNX graphs carry, so the filter reads like the algorithm in docs/design.md.
 """
 
 from __future__ import annotations

@@ -85,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m training", description="Build Skeptic bundles (manifest + ONNX files)."
     )
     sub = parser.add_subparsers(dest="bundle", metavar="BUNDLE", required=True)
-    _add_bundle(sub, "toy", "the analytic toy bundle (DESIGN section 3)", _toy)
+    _add_bundle(sub, "toy", "the analytic toy bundle (docs/design.md, The bundle)", _toy)
     d = _add_bundle(sub, "dubins", "the Dubins car bundle: collect, world model, value, "
                     "calibrate, quality, export (each stage resumable)", _dubins)
     _add_pipeline_options(d, "dubins")

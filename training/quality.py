@@ -131,9 +131,9 @@ ValueFn = Callable[[Tensor], Tensor]
 
 def trajectory_q_max(errors: list[np.ndarray], alpha_traj: float,
                      alpha_cal: float) -> tuple[float, list[float]]:
-    """Trajectory-level conformal calibration (DESIGN section 2), shared by q_max and ACoFi's
-    cap: Q_i = the (1 - alpha_traj) quantile of each trajectory's scores, the cap = the
-    ceil((N + 1)(1 - alpha_cal))-th smallest Q_i. Returns (cap, Q_i)."""
+    """Trajectory-level conformal calibration (docs/design.md, Calibrating q_max), shared by
+    q_max and ACoFi's cap: Q_i = the (1 - alpha_traj) quantile of each trajectory's scores, the
+    cap = the ceil((N + 1)(1 - alpha_cal))-th smallest Q_i. Returns (cap, Q_i)."""
     from service.aci import conformal_quantile
 
     q_i = [conformal_quantile(e.tolist(), alpha_traj) for e in errors if len(e)]

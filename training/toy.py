@@ -1,4 +1,5 @@
-"""The analytic toy bundle (DESIGN section 3): a point in the plane, an obstacle at the unit disc.
+"""The analytic toy bundle (docs/design.md, The bundle): a point in the plane, an obstacle at the
+unit disc.
 
 The latent is the state itself and every network has a closed form, so the filter's numbers can be
 checked exactly: V(s) = ||s|| - 1, and the worst value over the ball of radius r around s' is
