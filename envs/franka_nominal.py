@@ -17,10 +17,10 @@ carries the globe says its path is judged unsafe somewhere ahead. Re-deriving th
 would steer straight back into the spot the filter turned it from (the stalls of
 docs/results/franka.md). With ``detour_lift`` > 0, from the first override on, the carrying
 height is raised by that much: the globe is lifted and carried over the vase's height. With
-``detour_mirror`` (the default since session 6), an override while carrying before the via point
+``detour_mirror`` (the default), an override while carrying before the via point
 mirrors the via point across the start-to-shelf line, once: the other side of the straight path,
 a route the data's randomised via points also take. Without either, the policy re-derives the
-same path from the current state (sessions 2 to 5).
+same path from the current state (the policy of the 3,000-update bundles' results).
 
 Actions are ``pd_ee_delta_pose`` actions in [-1, 1]^7: a proportional step towards the target
 (3), zero rotation (3: hold the orientation), gripper (+1 open, -1 close).

@@ -87,9 +87,9 @@ def candidate_actions() -> np.ndarray:
 
 PINNED: tuple[float | None, ...] = (None, None, None, 0.0, 0.0, 0.0, -1.0)
 """The safety policy moves the hand (3 learned dims), never rotates it (the data never rotates:
-session 2's unpinned actor turned the hand at 0.98 of full rate in low-V states, which the nominal
-policy does not undo) and never lets go (it opened the gripper in 59 % of states, dropping the
-globe: an incompletion)."""
+the unpinned actor of the first Franka bundle, 2026-12-13T19:00, turned the hand at 0.98 of full
+rate in low-V states, which the nominal policy does not undo) and never lets go (it opened the
+gripper in 59 % of states, dropping the globe: an incompletion)."""
 
 
 @dataclass(frozen=True)
@@ -106,7 +106,7 @@ class FrankaPreset:
         deter=128, stoch=32, hidden=256, embed=128, cnn_depth=32, keypoints=12,
         decoder_depth=24))
     wm: WMTrainConfig = field(default_factory=lambda: WMTrainConfig(steps=9000, chunk=16))
-    """9,000 updates (sessions 1-5 shipped 3,000): mean nominal e_t 0.61 -> 0.30 and the AUROC of
+    """9,000 updates (earlier bundles had 3,000): mean nominal e_t 0.61 -> 0.30 and the AUROC of
     e_t against dt 0.2 / staleness 2 / 4 from 0.77 / 0.60 / 0.67 to 0.88 / 0.73 / 0.82, which
     turned into fewer failures under the shifts (docs/results/franka.md)."""
     value: ValueTrainConfig = field(default_factory=lambda: ValueTrainConfig(
@@ -124,11 +124,12 @@ class FrankaPreset:
     baselines: BaselineConfig | None = field(default_factory=BaselineConfig)
     """ACoFi's and UNISafe's networks (None: the bundle ships the paper's method only)."""
     pgd_steps: int = 2
-    """The bundle's PGD default: 2 steps x 4 restarts with the warm start. On 1,200 calibration
-    states, whole episodes at their recorded ACI radii (`benchmarks.pgd_gap --centres
-    --whole-episodes`), it changed the intervention decision of a 100-step x 16-restart cold
-    solve in 2.0 % of states against 2.3 % for session 4's 5 x 4 cold, for 3 value calls instead
-    of 6; pessimistic / latentsafe goes from 1.9x to under 1.5x (docs/results/latency.md)."""
+    """The bundle's PGD default: 2 steps x 4 restarts with the warm start. Chosen on the
+    3,000-update bundle of 2026-12-14T00:59: on 1,200 calibration states, whole episodes at their
+    recorded ACI radii (`benchmarks.pgd_gap --centres --whole-episodes`), it changed the decision
+    of a 100-step x 16-restart cold solve in 2.0 % of states against 2.3 % for 5 x 4 cold, for 3
+    value calls instead of 6; on the 9,000-update bundle no setting changes it at the recorded
+    radii (docs/results/franka.md), and pessimistic / latentsafe stays under 1.5x."""
     pgd_restarts: int = 4
     pgd_warm_start: bool = True
     """One restart starts at the previous step's worst-case offset (service/pgd.py)."""

@@ -3,9 +3,9 @@
 The pessimistic filter hands control to pi_safe wherever V_bar <= delta, and on Franka that is
 mostly where V itself sits on its safe plateau (+1): the ball around feat' reaches the cliff, its
 centre does not. There the DDPG actor's objective V(z'(pi(z))) is flat, so the actor is arbitrary
-exactly where it is used: session 3's actor saturated an axis in 81 % of training states and
-moved the hand down in 62 % (docs/results/franka.md), and under observation staleness 4 it drove
-the hand down into the vase (seeds 14 and 28).
+exactly where it is used: the plain actor of the Franka bundle of 2026-12-13T21:23 saturated an
+axis in 81 % of training states and moved the hand down in 62 %, and under observation staleness
+4 it drove the hand down into the vase (seeds 14 and 28).
 
 Here the actor maximises, with V and the world model frozen,
 
