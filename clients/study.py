@@ -9,9 +9,10 @@ distribution and under the transition-scale and staleness shifts (`--conditions`
 
 Writes OUT/<env>_table.md, OUT/<env>_results.csv, OUT/<env>_results.json and
 OUT/<env>_rollout.png (one shifted episode, pessimistic beside latentsafe from the same start; a
-seed where latentsafe fails if there is one). Episodes are driven by clients.drive's runner, so the
-service options are drive's: --url, --bundle or --zenoh ENDPOINT, and --rate HZ for a control
-loop with deadlines (each run's JSON then reports deadline_misses and latency_ms).
+seed where latentsafe fails if there is one). Episodes are driven by the drivers' episode loop
+(clients/episode.py), and the service options are drive's (clients/options.py): --url, --bundle
+or --zenoh ENDPOINT, and --rate HZ for a control loop with deadlines (each run's JSON then
+reports deadline_misses and latency_ms).
 """
 
 from __future__ import annotations

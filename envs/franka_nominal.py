@@ -72,9 +72,9 @@ class NominalConfig:
     """TCP height to retreat to after the release."""
     detour_lift: float = 0.0
     """Raise of the carrying height (m) after a safety override while carrying; 0 (the default)
-    keeps the height. 0.08 puts the globe's bottom 4.5 cm above the vase's top (0.11): measured in
-    franka.md, it turns latentsafe's late interventions into successes but not pessimistic's
-    stalls, since the data never carried high."""
+    keeps the height. 0.08 puts the globe's bottom 4.5 cm above the vase's top (0.11): measured on
+    the 3,000-update Franka bundle, it turned latentsafe's late interventions into successes but
+    not pessimistic's stalls, since the data never carried high."""
     detour_mirror: bool = True
     """After a safety override while carrying, before the via point: mirror the via point across
     the start-to-shelf line (once per episode). The mirrored point lies in the data's via range.

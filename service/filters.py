@@ -34,7 +34,7 @@ class FilterSettings:
     ood_penalty: float = 1.0
     start_radius: float | None = None
     """Radius while ACI's quantile is still +inf (an episode's first steps): None is the design's
-    q_max. An operator override, for measuring the conservative start (docs/results/franka.md)."""
+    q_max. An operator override, for measuring the conservative start."""
 
     @classmethod
     def from_defaults(
