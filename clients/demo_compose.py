@@ -23,6 +23,7 @@ from clients.launch import ServiceProcess, free_port
 from clients.options import ZENOH_PATHS
 from clients.transport import FALLBACKS, TransportError
 from service.protocol import FILTERS
+from service.wire import KEY_ROOT
 
 DEFAULT_BUNDLE = Path("exported_models/dubins")
 
@@ -97,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, TimeoutError) as e:
         print(f"error: could not start the service on {a.bundle}: {e}", file=sys.stderr)
         return 1
-    print(f"service: zenoh peer on {svc.endpoint} (no HTTP), key space skeptic/{a.robot}/",
+    print(f"service: zenoh peer on {svc.endpoint} (no HTTP), key space {KEY_ROOT}/{a.robot}/",
           flush=True)
     args = ["--env", "dubins", "--zenoh", svc.endpoint, "--robot", a.robot,
             "--zenoh-path", a.zenoh_path, "--rate", str(a.rate), "--fallback", a.fallback,
