@@ -20,8 +20,10 @@ from pathlib import Path
 
 from clients import drive
 from clients.launch import ServiceProcess, free_port
+from clients.options import ZENOH_PATHS
 from clients.transport import FALLBACKS, TransportError
 from service.protocol import FILTERS
+from service.wire import KEY_ROOT
 
 DEFAULT_BUNDLE = Path("exported_models/dubins")
 
@@ -74,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--filter", choices=FILTERS, default="pessimistic")
     p.add_argument("--rate", type=float, default=15.0, metavar="HZ")
     p.add_argument("--fallback", choices=FALLBACKS, default="hold")
-    p.add_argument("--zenoh-path", choices=drive.ZENOH_PATHS, default="pubsub")
+    p.add_argument("--zenoh-path", choices=ZENOH_PATHS, default="pubsub")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--slip-factor", type=float, default=1.5,
                    help="the slippery zone's speed factor (default %(default)s; 1 for none)")
@@ -96,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, TimeoutError) as e:
         print(f"error: could not start the service on {a.bundle}: {e}", file=sys.stderr)
         return 1
-    print(f"service: zenoh peer on {svc.endpoint} (no HTTP), key space skeptic/{a.robot}/",
+    print(f"service: zenoh peer on {svc.endpoint} (no HTTP), key space {KEY_ROOT}/{a.robot}/",
           flush=True)
     args = ["--env", "dubins", "--zenoh", svc.endpoint, "--robot", a.robot,
             "--zenoh-path", a.zenoh_path, "--rate", str(a.rate), "--fallback", a.fallback,

@@ -9,9 +9,10 @@ distribution and under the transition-scale and staleness shifts (`--conditions`
 
 Writes OUT/<env>_table.md, OUT/<env>_results.csv, OUT/<env>_results.json and
 OUT/<env>_rollout.png (one shifted episode, pessimistic beside latentsafe from the same start; a
-seed where latentsafe fails if there is one). Episodes are driven by clients.drive's runner, so the
-service options are drive's: --url, --bundle or --zenoh ENDPOINT, and --rate HZ for a control
-loop with deadlines (each run's JSON then reports deadline_misses and latency_ms).
+seed where latentsafe fails if there is one). Episodes are driven by the drivers' episode loop
+(clients/episode.py), and the service options are drive's (clients/options.py): --url, --bundle
+or --zenoh ENDPOINT, and --rate HZ for a control loop with deadlines (each run's JSON then
+reports deadline_misses and latency_ms).
 """
 
 from __future__ import annotations
@@ -24,25 +25,19 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from clients.drive import (
+from clients.adapters import EnvAdapter, close_adapter, make_adapter
+from clients.episode import run_filter
+from clients.options import (
     CLIENT_ERRORS,
-    EnvAdapter,
-    EpisodeResult,
-    RunResult,
     add_service_args,
     bundle_identity,
     check_bundle_fits,
     check_service_args,
     client_error_line,
-    close_adapter,
-    format_loop,
-    format_table,
-    make_adapter,
-    run_filter,
     service_session,
     shift_kwargs,
-    write_json,
 )
+from clients.records import EpisodeResult, RunResult, format_loop, format_table, write_json
 from service.protocol import FILTERS
 
 CSV_FIELDS = (

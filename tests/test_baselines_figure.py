@@ -25,8 +25,10 @@ from clients.baselines_figure import (
     pick_stall,
     require_filters,
 )
-from clients.drive import OUTCOMES, EpisodeResult
+from clients.records import OUTCOMES, EpisodeResult
 from envs.dubins import DubinsConfig
+
+pytestmark = pytest.mark.sim
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
