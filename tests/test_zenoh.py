@@ -407,6 +407,35 @@ def test_a_refusal_is_raised_not_hidden() -> None:
         _run(loop, 2)
 
 
+def test_an_overloaded_refusal_falls_back_and_a_first_step_retries() -> None:
+    class Busy(FakeTransport):
+        """Refuses t in `busy` as overloaded, the first step's first two tries too."""
+
+        def __init__(self, busy: set[int]) -> None:
+            super().__init__()
+            self.busy, self.first_tries = busy, 0
+
+        def submit(self, request: Mapping[str, Any]) -> Pending:
+            t = int(request["t"])
+            if t == 0:
+                self.first_tries += 1
+            if t in self.busy or (t == 0 and self.first_tries <= 2):
+                self.sent.append(dict(request))
+                p = Pending()
+                p.set_error(ServiceError(503, "overloaded", "at capacity", None))
+                return p
+            return super().submit(request)
+
+    fake = Busy(busy={2})
+    loop = RateLoop(fake, rate_hz=100.0)
+    ticks = _run(loop, 4)
+    assert [t.missed for t in ticks] == [False, False, True, False]
+    assert fake.first_tries == 3 and loop.stats.refusals == 3
+    np.testing.assert_allclose(ticks[2].action, fake.answer(1)["action"])  # held
+    np.testing.assert_allclose(fake.sent[-1]["executed_action"], fake.answer(1)["action"])
+    assert loop.stats.to_json()["refusals"] == 3
+
+
 def test_loop_keeps_the_rate() -> None:
     loop = RateLoop(FakeTransport(), rate_hz=50.0)
     t0 = time.perf_counter()

@@ -16,7 +16,9 @@ Fallbacks (`fallback=`):
 
 The first step of an episode has no deadline: the robot does not move before the filter has
 answered once (it also pays the connection's warm-up). A transport failure after that (no route,
-no answer at all) is handled like a miss; a refusal by the service (ServiceError) is raised.
+no answer at all) is handled like a miss, and so is a 503 `overloaded` refusal (the service at
+capacity refuses at once rather than answer late; the first step retries it for a while); any
+other refusal by the service (ServiceError) is raised.
 Without a rate (`rate_hz=None`) the loop runs as fast as the service answers, with no deadlines.
 """
 
@@ -29,12 +31,19 @@ from typing import Any
 
 import numpy as np
 
+from clients.http import ServiceError
 from clients.transport.base import Pending, Transport, TransportError, latency_summary
 
 FALLBACKS: tuple[str, ...] = ("hold", "zero")
 OVERRUN_SLACK_S = 1e-3
 """A tick that starts later than this after its slot counts as an overrun (the loop fell behind:
 the environment step plus the answer took longer than the period)."""
+FIRST_STEP_TRIES = 20
+"""How often an episode's first step is sent again while the service refuses it as overloaded."""
+
+
+def _overloaded(e: Exception) -> bool:
+    return isinstance(e, ServiceError) and e.status == 503 and e.code == "overloaded"
 
 
 @dataclass
@@ -60,6 +69,8 @@ class LoopStats:
     """Answers that arrived after their deadline (discarded)."""
     lost_answers: int = 0
     """Missed requests never answered, or answered with an error, by the end of the episode."""
+    refusals: int = 0
+    """Steps the service refused as overloaded (the fallback was applied)."""
     transport_errors: int = 0
     overruns: int = 0
     latencies_ms: list[float] = field(default_factory=list)
@@ -71,7 +82,8 @@ class LoopStats:
     def to_json(self) -> dict[str, Any]:
         return {"rate_hz": self.rate_hz, "fallback": self.fallback, "steps": self.steps,
                 "deadline_misses": self.deadline_misses, "late_answers": self.late_answers,
-                "lost_answers": self.lost_answers, "transport_errors": self.transport_errors,
+                "lost_answers": self.lost_answers, "refusals": self.refusals,
+                "transport_errors": self.transport_errors,
                 "overruns": self.overruns, "latency_ms": self.latency()}
 
 
@@ -157,6 +169,11 @@ class RateLoop:
         except TransportError:
             self.stats.transport_errors += 1
             pending = None  # type: ignore[assignment]
+        except ServiceError as e:
+            if not _overloaded(e):
+                raise
+            self.stats.refusals += 1
+            pending = None  # type: ignore[assignment]
         if response is None:
             self.stats.deadline_misses += 1
             if pending is not None:
@@ -172,7 +189,15 @@ class RateLoop:
         if count:
             self.stats.steps += 1
         t0 = self.clock()
-        response = self.transport.step(req, timeout=self.first_timeout)
+        for attempt in range(FIRST_STEP_TRIES):
+            try:
+                response = self.transport.step(req, timeout=self.first_timeout)
+                break
+            except ServiceError as e:
+                if not _overloaded(e) or attempt == FIRST_STEP_TRIES - 1:
+                    raise
+                self.stats.refusals += 1
+                self.sleep(self.period or 0.05)
         latency = (self.clock() - t0) * 1000.0
         self.stats.latencies_ms.append(latency)
         return self._accept(t, response, latency)
