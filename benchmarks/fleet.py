@@ -1,0 +1,1082 @@
+r"""`python -m benchmarks.fleet`: a fleet of robots stepping one service at a fixed rate.
+
+    python -m benchmarks.fleet --bundle exported_models/dubins --robots 8 16 32 64 128 \
+        --rate 15 --transport http --seconds 20 --filter pessimistic --json dubins_http.json
+    python -m benchmarks.fleet plot dubins_http.json dubins_zenoh.json --out fleet.png
+
+Each robot is its own episode and sends one step per tick at `--rate` Hz; a level runs N robots
+for `--warmup` seconds (not counted) and then `--seconds` (counted), and the levels run one
+after another with fresh episode ids. Without `--url` the generator starts `python -m service`
+itself (clients.launch.ServiceProcess; more arguments with `--service-arg`).
+
+Why it is built this way. The generator shares a 2-core machine with the service it measures, so
+it must cost little, and it must not let a slow service slow it down into flattering numbers:
+
+- Scheduled ticks (no coordinated omission). Robot i has a fixed phase in the period, drawn
+  uniformly (seeded), and its k-th tick is due at start + phase_i + k / rate whatever happened
+  before. Latency runs from that due time, not from when the request left, so queueing in the
+  service (or in the generator) is always in the figure. A robot keeps at most one request in
+  flight, as a control loop does: a tick that comes while its previous step is unanswered is
+  not sent and is a missed deadline, and an answer later than one period after its tick is a
+  miss too. The next step carries the next t (t = 0, 1, 2, ... per robot), so the service sees
+  no gaps.
+- Pre-built bodies. Each robot's msgpack request is encoded once, with `t` as a fixed-width
+  uint32 (0xce and 4 big-endian bytes; msgpack readers accept the non-minimal form), so a step
+  patches 4 bytes instead of encoding 25 KB of images.
+- Raw sockets, one thread. HTTP is one keep-alive socket per robot multiplexed by `selectors` in
+  the main thread, reading only the status line and Content-Length of an answer (the body only
+  of a refusal, to count its code): an HTTP client library costs more CPU per request than the
+  service's own parsing. zenoh is one session; its callbacks only time-stamp and enqueue, and
+  the main thread does all the accounting.
+
+Per level it records the service's CPU (psutil: its process and children, cpu time over wall
+time) and RSS, the generator's own CPU and the load average: on a shared machine they say how
+far the numbers are the code's and how far the machine's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import json
+import math
+import os
+import select
+import selectors
+import shlex
+import socket
+import struct
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+import msgpack
+import numpy as np
+import orjson
+
+from benchmarks.step_latency import machine_info, random_action, random_observation
+from service.bundle import Manifest, read_manifest
+from service.protocol import FILTERS, MSGPACK_TYPE, encode_array
+from service.wire import KEY_ROOT, ROUTE_STEP, Keys, episode_route
+
+TRANSPORTS: tuple[str, ...] = ("http", "zenoh")
+ZENOH_PATHS: tuple[str, ...] = ("query", "pubsub")
+ZENOH_KEYS: tuple[str, ...] = ("shared", "per-robot")
+"""shared: every robot on skeptic/<robot>/...; per-robot: robot i on skeptic/r<i>/..., for a
+service started with `--robot '*'` (serving skeptic/*/...)."""
+FLEET_ROBOT = "*"
+"""What `--robot` the service gets for per-robot keys."""
+_UINT32 = 0xCE
+_CLOCK = time.perf_counter
+
+
+# --------------------------------------------------------------------------------------------
+# Pre-built request bodies
+
+
+@dataclass
+class PatchedBody:
+    """Bytes built once, with a fixed-width msgpack uint32 `t` at `t_offset` to patch per step."""
+
+    data: bytearray
+    t_offset: int
+    """Index of the first of the four big-endian bytes of t (just after the 0xce marker)."""
+
+    def set_t(self, t: int) -> None:
+        struct.pack_into(">I", self.data, self.t_offset, t)
+
+    def t(self) -> int:
+        return int(struct.unpack_from(">I", self.data, self.t_offset)[0])
+
+
+def _map_header(n: int) -> bytes:
+    if n < 16:
+        return bytes([0x80 | n])
+    if n < 1 << 16:
+        return b"\xde" + struct.pack(">H", n)
+    return b"\xdf" + struct.pack(">I", n)
+
+
+def build_step_body(request: dict[str, Any]) -> PatchedBody:
+    """The msgpack of `request` (a map, keys in order) with its `t` as 0xce + 4 bytes."""
+    t = request["t"]
+    if not isinstance(t, int) or not 0 <= t < 1 << 32:
+        raise ValueError(f"t = {t!r} does not fit a msgpack uint32")
+    out = bytearray(_map_header(len(request)))
+    offset = -1
+    for k, v in request.items():
+        out += msgpack.packb(k, use_bin_type=True)
+        if k == "t":
+            out.append(_UINT32)
+            offset = len(out)
+            out += struct.pack(">I", t)
+        else:
+            out += msgpack.packb(v, use_bin_type=True)
+    return PatchedBody(out, offset)
+
+
+def http_step_request(host: str, body: PatchedBody) -> PatchedBody:
+    """A whole keep-alive `POST /step` (head and msgpack body); Content-Length never changes."""
+    head = (f"POST {ROUTE_STEP} HTTP/1.1\r\nHost: {host}\r\nContent-Type: {MSGPACK_TYPE}\r\n"
+            f"Accept: {MSGPACK_TYPE}\r\nContent-Length: {len(body.data)}\r\n\r\n").encode()
+    return PatchedBody(bytearray(head) + body.data, len(head) + body.t_offset)
+
+
+def robot_request(manifest: Manifest, episode_id: str, rng: np.random.Generator,
+                  filter_name: str | None) -> dict[str, Any]:
+    """A valid step for the manifest, t = 0: observation and nominal action drawn once."""
+    obs = random_observation(manifest, rng)
+    req: dict[str, Any] = {
+        "episode_id": episode_id,
+        "t": 0,
+        "observation": {k: encode_array(v, binary=True) for k, v in obs.items()},
+        "nominal_action": random_action(manifest, rng).astype(float).reshape(-1).tolist(),
+    }
+    if filter_name is not None:
+        req["filter"] = filter_name
+    return req
+
+
+def parse_response_head(buf: bytes | bytearray) -> tuple[int, int, int] | None:
+    """(status, body start, body end) of the first whole HTTP response in `buf`, None while it is
+    incomplete. Reads only the status line and Content-Length (the service never chunks)."""
+    head_end = buf.find(b"\r\n\r\n")
+    if head_end < 0:
+        return None
+    head = bytes(buf[:head_end]).lower()
+    if not head.startswith(b"http/1."):
+        raise ValueError(f"not an HTTP/1.x response: {head[:40]!r}")
+    status = int(head[9:12])
+    i = head.find(b"\r\ncontent-length:")
+    if i < 0:
+        if b"\r\ntransfer-encoding:" in head:
+            raise ValueError("chunked responses are not read here")
+        length = 0
+    else:
+        j = head.find(b"\r\n", i + 2)
+        length = int(head[i + 17:j if j >= 0 else len(head)])
+    start = head_end + 4
+    end = start + length
+    return (status, start, end) if len(buf) >= end else None
+
+
+def error_code(body: bytes | bytearray) -> str:
+    """The `error.code` of the service's error body, or what made it unreadable."""
+    try:
+        data = orjson.loads(bytes(body))
+        return str(data["error"]["code"])
+    except (orjson.JSONDecodeError, KeyError, TypeError):
+        return "unreadable_error_body"
+
+
+# --------------------------------------------------------------------------------------------
+# Schedule and accounting: pure, fed with explicit times
+
+
+def tick_schedule(phases: Sequence[float], period: float, start: float,
+                  end: float) -> Iterator[tuple[float, int]]:
+    """(due time, robot) in time order: robot i's ticks fall at start + phases[i] + k * period,
+    for every k with a due time before `end` (phases in [0, period))."""
+    order = sorted(range(len(phases)), key=lambda i: (phases[i], i))
+    k = 0
+    while True:
+        base = start + k * period
+        for i in order:
+            due = base + phases[i]
+            if due >= end:
+                return
+            yield due, i
+        k += 1
+
+
+@dataclass
+class Outstanding:
+    t: int
+    due: float
+    counted: bool
+    """The tick fell in the measured window."""
+
+
+def _pct(xs: Sequence[float], q: float) -> float | None:
+    return float(np.percentile(np.asarray(xs), q)) if len(xs) else None
+
+
+class Ledger:
+    """One level's bookkeeping. Every call names its time, so synthetic schedules test it.
+
+    A tick in the window [window[0], window[1]) is counted; it is missed if it is not sent
+    (the robot's previous request is outstanding), if its answer is an error or never comes, or
+    if the answer comes later than one period after the tick.
+    """
+
+    def __init__(self, robots: int, period: float, window: tuple[float, float]) -> None:
+        self.robots = robots
+        self.period = period
+        self.window = window
+        self.outstanding: list[Outstanding | None] = [None] * robots
+        self.next_t = [0] * robots
+        self.ticks = self.sent = self.skipped = self.late = self.unanswered = 0
+        self.answered_total = 0
+        """Every 200 answer of the level, warm-up included: what the service should count."""
+        self.stray = 0
+        self.latencies: list[float] = []
+        self.send_lag: list[float] = []
+        self.refusals: collections.Counter[str] = collections.Counter()
+        self.errors: collections.Counter[str] = collections.Counter()
+
+    def busy(self) -> int:
+        return sum(o is not None for o in self.outstanding)
+
+    def tick(self, robot: int, due: float, now: float | None = None) -> int | None:
+        """The t to send at this tick, or None (counted a miss) while a request is outstanding."""
+        counted = self.window[0] <= due < self.window[1]
+        self.ticks += counted
+        if self.outstanding[robot] is not None:
+            self.skipped += counted
+            return None
+        t = self.next_t[robot]
+        self.next_t[robot] = t + 1
+        self.outstanding[robot] = Outstanding(t, due, counted)
+        if counted:
+            self.sent += 1
+            if now is not None:
+                self.send_lag.append(now - due)
+        return t
+
+    def _settle(self, robot: int, t: int) -> Outstanding | None:
+        o = self.outstanding[robot]
+        if o is None or o.t != t:
+            return None
+        self.outstanding[robot] = None
+        return o
+
+    def answer(self, robot: int, t: int, arrived: float, status: int = 200,
+               code: str | None = None) -> bool:
+        """An answer to robot's step t: 200, 503 (a refusal, by code) or another error."""
+        o = self._settle(robot, t)
+        if o is None:
+            self.stray += 1
+            return False
+        self.answered_total += status == 200
+        if o.counted:
+            if status == 200:
+                lat = arrived - o.due
+                self.latencies.append(lat)
+                self.late += lat > self.period
+            elif status == 503:
+                self.refusals[code or "unknown"] += 1
+            else:
+                self.errors[code or f"http_{status}"] += 1
+        return True
+
+    def lost(self, robot: int, t: int, reason: str) -> bool:
+        """Robot's step t ended without an answer (timeout, closed connection); a no-op when it
+        was answered already (zenoh finalises a query after its reply)."""
+        o = self._settle(robot, t)
+        if o is None:
+            return False
+        if o.counted:
+            self.errors[reason] += 1
+        return True
+
+    def expired(self, now: float, timeout: float) -> list[tuple[int, int]]:
+        """(robot, t) of requests outstanding for longer than `timeout` after their tick."""
+        return [(i, o.t) for i, o in enumerate(self.outstanding)
+                if o is not None and now - o.due > timeout]
+
+    def finish(self) -> None:
+        """The level is over: what is still outstanding is unanswered."""
+        for i, o in enumerate(self.outstanding):
+            if o is not None:
+                self.unanswered += o.counted
+                self.outstanding[i] = None
+
+    @property
+    def failed(self) -> int:
+        return sum(self.refusals.values()) + sum(self.errors.values())
+
+    @property
+    def missed(self) -> int:
+        return self.skipped + self.late + self.failed + self.unanswered
+
+    def summary(self, seconds: float) -> dict[str, Any]:
+        ms = [x * 1e3 for x in self.latencies]
+        lag = [x * 1e3 for x in self.send_lag]
+        return {
+            "robots": self.robots,
+            "ticks": self.ticks,
+            "sent": self.sent,
+            "answered": len(ms),
+            "steps_per_s": len(ms) / seconds if seconds > 0 else None,
+            "latency_ms": {"p50": _pct(ms, 50), "p99": _pct(ms, 99),
+                           "max": max(ms) if ms else None,
+                           "mean": float(np.mean(ms)) if ms else None},
+            "missed": {"count": self.missed,
+                       "pct": 100.0 * self.missed / self.ticks if self.ticks else None,
+                       "not_sent": self.skipped, "late": self.late, "failed": self.failed,
+                       "unanswered": self.unanswered},
+            "refusals": dict(self.refusals),
+            "errors": dict(self.errors),
+            "stray_answers": self.stray,
+            "answered_total": self.answered_total,
+            "send_lag_ms": {"p50": _pct(lag, 50), "p99": _pct(lag, 99),
+                            "max": max(lag) if lag else None},
+        }
+
+
+# --------------------------------------------------------------------------------------------
+# Transports: send a robot's step, deliver answers to the ledger
+
+
+class Driver:
+    """How a level reaches the service. `wait` blocks up to `seconds` delivering answers."""
+
+    def send(self, robot: int, t: int) -> None:
+        raise NotImplementedError
+
+    def collect(self) -> None:
+        """Deliver what has arrived, without blocking."""
+        self.wait(0.0)
+
+    def wait(self, seconds: float) -> None:
+        raise NotImplementedError
+
+    def abandon(self, robot: int) -> None:
+        """The robot's outstanding request was given up (its answer must not be matched)."""
+
+    def close(self) -> None:
+        pass
+
+
+class _Conn:
+    __slots__ = ("inbuf", "out", "req", "robot", "sock")
+
+    def __init__(self, robot: int, req: PatchedBody) -> None:
+        self.robot = robot
+        self.req = req
+        self.sock: socket.socket | None = None
+        self.inbuf = bytearray()
+        self.out: memoryview | None = None
+
+
+class HttpDriver(Driver):
+    """One keep-alive socket per robot, all multiplexed by one selector in the calling thread."""
+
+    def __init__(self, url: str, bodies: Sequence[PatchedBody], ledger: Ledger) -> None:
+        u = urlsplit(url)
+        if u.scheme != "http" or u.hostname is None:
+            raise ValueError(f"{url!r}: only plain http://HOST:PORT is measured")
+        self.addr = (u.hostname, u.port or 80)
+        host = f"{u.hostname}:{self.addr[1]}"
+        self.ledger = ledger
+        self.sel = selectors.DefaultSelector()
+        self.by_fd: dict[int, _Conn] = {}
+        self.conns = [_Conn(i, http_step_request(host, b)) for i, b in enumerate(bodies)]
+        for c in self.conns:
+            self._connect(c)
+
+    def _connect(self, c: _Conn) -> None:
+        s = socket.create_connection(self.addr, timeout=10.0)
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        s.setblocking(False)
+        c.sock, c.inbuf, c.out = s, bytearray(), None
+        self.sel.register(s, selectors.EVENT_READ, c)
+        self.by_fd[s.fileno()] = c
+
+    def _drop(self, c: _Conn) -> None:
+        if c.sock is not None:
+            self.by_fd.pop(c.sock.fileno(), None)
+            with contextlib.suppress(KeyError, ValueError):
+                self.sel.unregister(c.sock)
+            c.sock.close()
+            c.sock = None
+
+    def _reconnect(self, c: _Conn, reason: str) -> None:
+        o = self.ledger.outstanding[c.robot]
+        if o is not None:
+            self.ledger.lost(c.robot, o.t, reason)
+        self._drop(c)
+        self._connect(c)
+
+    def send(self, robot: int, t: int) -> None:
+        c = self.conns[robot]
+        c.req.set_t(t)
+        view = memoryview(c.req.data)
+        assert c.sock is not None
+        try:
+            n = c.sock.send(view)
+        except BlockingIOError:
+            n = 0
+        except OSError:
+            self._reconnect(c, "connection_error")
+            return
+        if n < len(view):
+            c.out = view[n:]
+            self.sel.modify(c.sock, selectors.EVENT_READ | selectors.EVENT_WRITE, c)
+
+    def abandon(self, robot: int) -> None:
+        c = self.conns[robot]  # a late answer would be read as the next step's: start afresh
+        self._drop(c)
+        self._connect(c)
+
+    def wait(self, seconds: float) -> None:
+        """epoll rounds its timeout up to whole milliseconds, which would make every tick up to
+        1 ms late: wait with it to within a millisecond, and the rest with select(2)."""
+        end = _CLOCK() + seconds
+        if seconds > 1e-3:
+            events = self.sel.select(seconds - 1e-3)
+            for key, mask in events:
+                self._ready(key.data, mask & selectors.EVENT_READ, mask & selectors.EVENT_WRITE)
+            if events:
+                return
+        left = max(end - _CLOCK(), 0.0)
+        if seconds <= 0.0:
+            for key, mask in self.sel.select(0):
+                self._ready(key.data, mask & selectors.EVENT_READ, mask & selectors.EVENT_WRITE)
+            return
+        socks = [c.sock for c in self.conns if c.sock is not None]
+        writers = [c.sock for c in self.conns if c.sock is not None and c.out is not None]
+        r, w, _ = select.select(socks, writers, [], left)
+        for s in w:
+            self._ready(self.by_fd[s.fileno()], False, True)
+        for s in r:
+            self._ready(self.by_fd[s.fileno()], True, False)
+
+    def _ready(self, c: _Conn, readable: int | bool, writable: int | bool) -> None:
+        if writable and c.out is not None:
+            self._write_more(c)
+        if readable and c.sock is not None:
+            self._read(c)
+
+    def _write_more(self, c: _Conn) -> None:
+        assert c.sock is not None and c.out is not None
+        try:
+            n = c.sock.send(c.out)
+        except BlockingIOError:
+            return
+        except OSError:
+            self._reconnect(c, "connection_error")
+            return
+        c.out = c.out[n:] if n < len(c.out) else None
+        if c.out is None:
+            self.sel.modify(c.sock, selectors.EVENT_READ, c)
+
+    def _read(self, c: _Conn) -> None:
+        assert c.sock is not None
+        try:
+            chunk = c.sock.recv(1 << 18)
+        except BlockingIOError:
+            return
+        except OSError:
+            chunk = b""
+        now = _CLOCK()
+        if not chunk:
+            self._reconnect(c, "connection_closed")
+            return
+        c.inbuf += chunk
+        while True:
+            try:
+                head = parse_response_head(c.inbuf)
+            except ValueError:
+                self._reconnect(c, "bad_response")
+                return
+            if head is None:
+                return
+            status, start, end = head
+            code = None if status == 200 else error_code(c.inbuf[start:end])
+            del c.inbuf[:end]
+            o = self.ledger.outstanding[c.robot]
+            if o is None:
+                self.ledger.stray += 1
+            else:
+                self.ledger.answer(c.robot, o.t, now, status, code)
+
+    def close(self) -> None:
+        for c in self.conns:
+            self._drop(c)
+        self.sel.close()
+
+
+class ZenohDriver(Driver):
+    """One session; `get` on each robot's step key, or put on its request key and match the
+    answer on the action key by (episode_id, t). Callbacks time-stamp and enqueue only."""
+
+    def __init__(self, session: Any, path: str, keys: Sequence[Keys], episode_ids: Sequence[str],
+                 bodies: Sequence[PatchedBody], ledger: Ledger, timeout: float,
+                 action_key: str) -> None:
+        import zenoh
+
+        self._zenoh = zenoh
+        self.session = session
+        self.path = path
+        self.keys = keys
+        self.bodies = bodies
+        self.ledger = ledger
+        self.timeout = timeout
+        self.inbox: collections.deque[tuple[int, int, float | None, int, str | None]] = (
+            collections.deque())
+        self.unmatched = 0
+        self.robot_of = {e: i for i, e in enumerate(episode_ids)}
+        self.publishers: list[Any] = []
+        self.subscriber = None
+        if path == "pubsub":
+            by_key: dict[str, Any] = {}
+            for k in keys:
+                if k.request not in by_key:
+                    by_key[k.request] = session.declare_publisher(
+                        k.request, encoding=MSGPACK_TYPE, express=True)
+                self.publishers.append(by_key[k.request])
+            self.subscriber = session.declare_subscriber(action_key, self._on_action)
+
+    # zenoh threads ---------------------------------------------------------------------------
+
+    def _on_reply(self, robot: int, t: int, reply: Any) -> None:
+        now = _CLOCK()
+        if reply.ok is not None:
+            self.inbox.append((robot, t, now, 200, None))
+            return
+        raw = reply.err.payload.to_bytes()
+        try:
+            body = orjson.loads(raw)
+            status, code = int(body.get("status", 500)), str(body["error"]["code"])
+        except (orjson.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError):
+            status, code = 500, "unreadable_error_body"
+        self.inbox.append((robot, t, now, status, code))
+
+    def _on_final(self, robot: int, t: int) -> None:
+        self.inbox.append((robot, t, None, 0, "no_answer"))
+
+    def _on_action(self, sample: Any) -> None:
+        now = _CLOCK()
+        raw = sample.payload.to_bytes()
+        try:
+            if raw[:1] == b"{":
+                body = orjson.loads(raw)
+                status, code = int(body.get("status", 500)), str(body["error"]["code"])
+            else:
+                body = msgpack.unpackb(raw, raw=False)
+                status, code = 200, None
+            robot, t = self.robot_of[body["episode_id"]], int(body["t"])
+        except Exception:  # not ours, or an error body without ids: the timeout settles it
+            self.unmatched += 1
+            return
+        self.inbox.append((robot, t, now, status, code))
+
+    # main thread -----------------------------------------------------------------------------
+
+    def send(self, robot: int, t: int) -> None:
+        body = self.bodies[robot]
+        body.set_t(t)
+        payload = bytes(body.data)
+        if self.path == "pubsub":
+            self.publishers[robot].put(payload)
+            return
+        handler = self._zenoh.handlers.Callback(partial(self._on_reply, robot, t),
+                                                partial(self._on_final, robot, t))
+        self.session.get(self.keys[robot].step, handler, payload=payload,
+                         encoding=MSGPACK_TYPE, timeout=self.timeout, express=True)
+
+    def wait(self, seconds: float) -> None:
+        if seconds > 0:
+            time.sleep(seconds)
+        while self.inbox:
+            robot, t, arrived, status, code = self.inbox.popleft()
+            if arrived is None:
+                self.ledger.lost(robot, t, code or "no_answer")
+            else:
+                self.ledger.answer(robot, t, arrived, status, code)
+
+    def close(self) -> None:
+        for p in {id(p): p for p in self.publishers}.values():
+            with contextlib.suppress(Exception):
+                p.undeclare()
+        if self.subscriber is not None:
+            with contextlib.suppress(Exception):
+                self.subscriber.undeclare()
+
+
+def drive(driver: Driver, ledger: Ledger, schedule: Iterator[tuple[float, int]], *,
+          marks: Sequence[tuple[float, Callable[[], None]]], drain_until: Callable[[], float],
+          timeout: float, clock: Callable[[], float] = _CLOCK) -> None:
+    """Fire every tick when it is due, run each mark (time, action) once its time has come,
+    then wait for the outstanding answers until `drain_until()` (called once the ticks and
+    marks are done). Requests older than `timeout` are given up."""
+    pending = sorted(marks, key=lambda m: m[0])
+    nxt = next(schedule, None)
+    drain_end: float | None = None
+    last_scan = clock()
+    while True:
+        now = clock()
+        while pending and pending[0][0] <= now:
+            pending.pop(0)[1]()
+        if nxt is not None and nxt[0] <= now:
+            driver.collect()  # a robot whose answer is in has to be free for its tick
+            while nxt is not None and nxt[0] <= now:
+                due, robot = nxt
+                t = ledger.tick(robot, due, now)
+                if t is not None:
+                    driver.send(robot, t)
+                nxt = next(schedule, None)
+                now = clock()
+            continue
+        if now - last_scan > min(0.5, timeout / 2):
+            last_scan = now
+            for robot, t in ledger.expired(now, timeout):
+                ledger.lost(robot, t, "timeout")
+                driver.abandon(robot)
+        if nxt is None and not pending:
+            if drain_end is None:
+                drain_end = drain_until()
+            if not ledger.busy() or now >= drain_end:
+                return
+            driver.wait(min(0.05, drain_end - now))
+            continue
+        wakes = [x[0] for x in (nxt, pending[0] if pending else None) if x is not None]
+        driver.wait(min(wakes) - now)
+
+
+# --------------------------------------------------------------------------------------------
+# Measuring the service process
+
+
+class ProcessProbe:
+    """CPU seconds (process, live children, waited-for children) and RSS of a pid tree."""
+
+    def __init__(self, pid: int | None) -> None:
+        import psutil
+
+        self._psutil = psutil
+        self.proc = psutil.Process(pid) if pid is not None else None
+
+    def sample(self) -> tuple[float, float] | None:
+        if self.proc is None:
+            return None
+        ps = self._psutil
+        try:
+            procs = [self.proc, *self.proc.children(recursive=True)]
+            cpu, rss = 0.0, 0
+            for i, p in enumerate(procs):
+                with contextlib.suppress(ps.NoSuchProcess):
+                    ct = p.cpu_times()
+                    cpu += ct.user + ct.system
+                    if i == 0:
+                        cpu += ct.children_user + ct.children_system
+                    rss += p.memory_info().rss
+            return cpu, rss / 2**20
+        except ps.NoSuchProcess:
+            return None
+
+
+def find_listening_pid(port: int) -> int | None:
+    """The pid listening on a TCP port here (for `--url` without `--service-pid`), if visible."""
+    import psutil
+
+    with contextlib.suppress(psutil.Error, OSError):
+        for c in psutil.net_connections(kind="tcp"):
+            if c.status == psutil.CONN_LISTEN and c.laddr and c.laddr.port == port and c.pid:
+                return int(c.pid)
+    return None
+
+
+# --------------------------------------------------------------------------------------------
+# A run
+
+
+@dataclass
+class FleetConfig:
+    bundle: Path
+    robots: tuple[int, ...] = (8, 16, 32, 64, 128)
+    rate: float = 15.0
+    transport: str = "http"
+    seconds: float = 20.0
+    warmup: float = 2.0
+    filter: str | None = "pessimistic"
+    url: str | None = None
+    service_args: tuple[str, ...] = ()
+    service_pid: int | None = None
+    zenoh_endpoint: str | None = None
+    """Where the service's zenoh listens (with --url); started services get a free port."""
+    zenoh_path: str = "query"
+    zenoh_keys: str = "shared"
+    zenoh_robot: str = "robot"
+    zenoh_mode: str = "peer"
+    seed: int = 0
+    timeout: float = 10.0
+    """A request unanswered this long after its tick is given up (an error, `timeout`)."""
+    drain: float = 15.0
+    """After the window, wait this long at most for the outstanding answers."""
+    episode_prefix: str = ""
+    """Episode ids are <prefix>-<level>-<i>; empty: `fleet-` and a token of the start time."""
+    label: str | None = None
+    quiet: bool = False
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.rate
+
+
+@dataclass
+class Service:
+    url: str
+    pid: int | None
+    zenoh_endpoint: str | None
+    cmd: list[str] | None = None
+    external: bool = False
+    log_tail: collections.deque[str] = field(default_factory=lambda: collections.deque(maxlen=40))
+
+
+def _drain_output(proc: Any, tail: collections.deque[str]) -> None:
+    """Read the service's stdout so that a chatty service never blocks on a full pipe."""
+    for line in iter(proc.stdout.readline, b""):
+        tail.append(line.decode(errors="replace").rstrip())
+
+
+def robot_keys(config: FleetConfig, n: int) -> list[Keys]:
+    if config.zenoh_keys == "shared":
+        return [Keys.for_robot(config.zenoh_robot)] * n
+    return [Keys.for_robot(f"r{i}") for i in range(n)]
+
+
+def _zenoh_session(config: FleetConfig, endpoint: str, health_key: str) -> Any:
+    """A session connected to the service, checked by a health query answered over it."""
+    import zenoh
+
+    from clients.transport.zenoh import client_config
+
+    session = zenoh.open(client_config([endpoint], mode=config.zenoh_mode))
+    deadline = time.monotonic() + 20.0
+    while time.monotonic() < deadline:
+        for reply in session.get(health_key, timeout=2.0):
+            if reply.ok is not None:
+                return session
+        time.sleep(0.2)
+    session.close()
+    raise TimeoutError(f"no answer on {health_key} via {endpoint} within 20 s")
+
+
+def _control_plane(url: str) -> Any:
+    import httpx
+
+    return httpx.Client(base_url=url, timeout=30.0)
+
+
+def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int, level: int,
+              prefix: str, session: Any, http: Any) -> dict[str, Any]:
+    """One level: n robots, warm-up then the measured window, then the service's own count."""
+    rng = np.random.default_rng([config.seed, level, n])
+    period = config.period
+    ids = [f"{prefix}-{level}-{i}" for i in range(n)]
+    bodies = [build_step_body(robot_request(manifest, e, np.random.default_rng(
+        [config.seed, level, n, i]), config.filter)) for i, e in enumerate(ids)]
+    phases = rng.uniform(0.0, period, size=n).tolist()
+    probe = ProcessProbe(service.pid)
+    driver: Driver
+    ledger = Ledger(n, period, (0.0, 0.0))
+    if config.transport == "http":
+        driver = HttpDriver(service.url, bodies, ledger)
+    else:
+        action = (f"{KEY_ROOT}/*/action" if config.zenoh_keys == "per-robot"
+                  else Keys.for_robot(config.zenoh_robot).action)
+        driver = ZenohDriver(session, config.zenoh_path, robot_keys(config, n), ids, bodies,
+                             ledger, config.timeout, action)
+    t0 = _CLOCK() + 0.3
+    w0, w1 = t0 + config.warmup, t0 + config.warmup + config.seconds
+    ledger.window = (w0, w1)
+    samples: dict[str, Any] = {}
+
+    def mark(name: str) -> Callable[[], None]:
+        def take() -> None:
+            samples[name] = (_CLOCK(), time.process_time(), probe.sample(), os.getloadavg())
+        return take
+
+    try:
+        drive(driver, ledger, tick_schedule(phases, period, t0, w1),
+              marks=[(w0, mark("start")), (w1, mark("end"))],
+              drain_until=lambda: _CLOCK() + config.drain, timeout=config.timeout)
+        driver.collect()
+    finally:
+        driver.close()
+    ledger.finish()
+    (c0, g0, s0, l0), (c1, g1, s1, l1) = samples["start"], samples["end"]
+    wall = c1 - c0
+    row = ledger.summary(config.seconds)
+    row.update({
+        "level": level,
+        "window_s": wall,
+        "service_cpu_cores": (s1[0] - s0[0]) / wall if s0 and s1 else None,
+        "service_rss_mb": {"start": s0[1] if s0 else None, "end": s1[1] if s1 else None},
+        "generator_cpu_cores": (g1 - g0) / wall,
+        "loadavg": {"start": list(l0), "end": list(l1)},
+        "unmatched_answers": getattr(driver, "unmatched", 0),
+    })
+    counted = 0
+    for e in ids:
+        r = http.get(episode_route(e))
+        if r.status_code == 200:
+            counted += int(r.json()["steps"])
+            http.post(episode_route(e, end=True))
+    row["service_steps"] = counted
+    return row
+
+
+def format_row(r: dict[str, Any]) -> str:
+    lat, miss = r["latency_ms"], r["missed"]
+
+    def ms(x: float | None) -> str:
+        return "-" if x is None else f"{x:.1f}"
+
+    def cnt(d: dict[str, int]) -> str:
+        return ",".join(f"{k}:{v}" for k, v in sorted(d.items())) or "0"
+
+    cores = r["service_cpu_cores"]
+    rss = r["service_rss_mb"]
+    pct = miss["pct"]
+    return (f"robots {r['robots']:>4}  {r['steps_per_s'] or 0:7.1f} steps/s  "
+            f"p50 {ms(lat['p50'])}  p99 {ms(lat['p99'])}  max {ms(lat['max'])} ms  "
+            f"missed {miss['count']} ({'-' if pct is None else f'{pct:.1f}'}%)  "
+            f"refused {cnt(r['refusals'])}  errors {cnt(r['errors'])}  "
+            f"service {'-' if cores is None else f'{cores:.2f}'} cores "
+            f"RSS {ms(rss['start'])}->{ms(rss['end'])} MB  "
+            f"generator {r['generator_cpu_cores']:.2f} cores  "
+            f"load {r['loadavg']['end'][0]:.2f}")
+
+
+def start_service(config: FleetConfig) -> tuple[Service, Any]:
+    """The service under test: the one at --url, or a `python -m service` started here."""
+    if config.url is not None:
+        port = urlsplit(config.url).port or 80
+        pid = config.service_pid or find_listening_pid(port)
+        return Service(config.url.rstrip("/"), pid, config.zenoh_endpoint, external=True), None
+    from clients.launch import ServiceProcess, free_port
+
+    args = list(config.service_args)
+    if not any(a.split("=")[0] == "--max-episodes" for a in args):
+        args += ["--max-episodes", str(max(256, 2 * max(config.robots)))]
+    endpoint = None
+    if config.transport == "zenoh":
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        robot = FLEET_ROBOT if config.zenoh_keys == "per-robot" else config.zenoh_robot
+        args += ["--zenoh-listen", endpoint, "--robot", robot]
+    proc = ServiceProcess(config.bundle, extra_args=args).start()
+    svc = Service(proc.url, proc.proc.pid if proc.proc else None, endpoint, cmd=proc.cmd)
+    if proc.proc is not None and proc.proc.stdout is not None:
+        threading.Thread(target=_drain_output, args=(proc.proc, svc.log_tail),
+                         daemon=True).start()
+    return svc, proc
+
+
+def run_fleet(config: FleetConfig, command: str | None = None) -> dict[str, Any]:
+    """Every level in turn against one service; the result `--json` writes."""
+    manifest = read_manifest(config.bundle)
+    machine = machine_info()
+    prefix = config.episode_prefix or f"fleet-{int(time.time() * 1000) % 36**6:x}"
+    service, proc = start_service(config)
+    session = None
+    http = _control_plane(service.url)
+    levels: list[dict[str, Any]] = []
+    try:
+        if config.transport == "zenoh":
+            if service.zenoh_endpoint is None:
+                raise ValueError("--transport zenoh with --url needs --zenoh-endpoint")
+            session = _zenoh_session(config, service.zenoh_endpoint,
+                                     robot_keys(config, 1)[0].health)
+        for level, n in enumerate(config.robots):
+            row = run_level(config, manifest, service, n, level, prefix, session, http)
+            levels.append(row)
+            if not config.quiet:
+                print(format_row(row), flush=True)
+        model = http.get("/model").json()
+    finally:
+        http.close()
+        if session is not None:
+            session.close()
+        if proc is not None:
+            proc.stop()
+    return {
+        "label": config.label,
+        "command": command,
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
+        "bundle": {"path": str(config.bundle), "name": model.get("name"),
+                   "version": model.get("version"),
+                   "effective": model.get("effective")},
+        "service": {"url": service.url, "cmd": service.cmd, "external": service.external,
+                    "zenoh_endpoint": service.zenoh_endpoint, "pid_measured": service.pid},
+        "machine": machine | {"loadavg_end": list(os.getloadavg())},
+        "deadline_ms": 1e3 * config.period,
+        "levels": levels,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Plot
+
+
+def default_label(res: dict[str, Any]) -> str:
+    c = res.get("config", {})
+    name = res.get("bundle", {}).get("name") or Path(str(c.get("bundle", "?"))).name
+    transport = c.get("transport", "?")
+    if transport == "zenoh":
+        transport += f" {c.get('zenoh_path', '')}".rstrip()
+    return res.get("label") or f"{name} {transport}"
+
+
+def plot(results: Sequence[dict[str, Any]], out: Path, labels: Sequence[str] | None = None,
+         title: str | None = None) -> Path:
+    """p99 latency and missed deadlines against robots (log x), one line per result."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    robots: set[int] = set()
+    deadlines: set[float] = set()
+    for k, res in enumerate(results):
+        label = labels[k] if labels and k < len(labels) else default_label(res)
+        lv = res["levels"]
+        xs = [r["robots"] for r in lv]
+        robots.update(xs)
+        deadlines.add(float(res.get("deadline_ms", 1e3 / res["config"]["rate"])))
+        p99 = [r["latency_ms"]["p99"] if r["latency_ms"]["p99"] is not None else math.nan
+               for r in lv]
+        miss = [r["missed"]["pct"] if r["missed"]["pct"] is not None else math.nan for r in lv]
+        ax1.plot(xs, p99, marker="o", label=label)
+        ax2.plot(xs, miss, marker="o", label=label)
+    for d in sorted(deadlines):
+        ax1.axhline(d, color="grey", ls="--", lw=1)
+        ax1.annotate(f"deadline {d:.1f} ms", (min(robots), d), textcoords="offset points",
+                     xytext=(2, 3), fontsize=8, color="grey")
+    ticks = sorted(robots)
+    for ax, ylab in ((ax1, "p99 latency from the tick (ms)"), (ax2, "missed deadlines (%)")):
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(ticks)
+        ax.set_xticklabels([str(x) for x in ticks])
+        ax.set_xlabel("robots")
+        ax.set_ylabel(ylab)
+        ax.grid(True, which="both", alpha=0.3)
+    ax1.set_yscale("log")
+    ax2.set_ylim(-2, 102)
+    ax2.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=130)
+    plt.close(fig)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = FleetConfig(bundle=Path("."))
+    p = argparse.ArgumentParser(prog="python -m benchmarks.fleet", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--bundle", type=Path, required=True)
+    p.add_argument("--robots", type=int, nargs="+", default=list(d.robots),
+                   help="fleet sizes, one level each, in this order")
+    p.add_argument("--rate", type=float, default=d.rate, metavar="HZ")
+    p.add_argument("--transport", choices=TRANSPORTS, default=d.transport)
+    p.add_argument("--seconds", type=float, default=d.seconds, help="measured seconds per level")
+    p.add_argument("--warmup", type=float, default=d.warmup, help="unmeasured seconds first")
+    p.add_argument("--filter", choices=FILTERS, default=d.filter,
+                   help="the filter each episode asks for")
+    p.add_argument("--url", default=None, help="measure this running service instead of "
+                   "starting one")
+    p.add_argument("--service-pid", type=int, default=None,
+                   help="pid whose CPU and RSS are measured (with --url; default: the process "
+                        "listening on the URL's port)")
+    p.add_argument("--service-arg", action="append", default=[], dest="service_args",
+                   metavar="ARG", help="passed to the started service (repeatable; write "
+                                       "--service-arg=--threads=1 for dashed values)")
+    z = p.add_argument_group("zenoh")
+    z.add_argument("--zenoh-endpoint", default=None, metavar="tcp/HOST:PORT",
+                   help="the service's --zenoh-listen (needed with --url)")
+    z.add_argument("--zenoh-path", choices=ZENOH_PATHS, default=d.zenoh_path,
+                   help="query: a get on the step key; pubsub: put on request, answer on action")
+    z.add_argument("--zenoh-keys", choices=ZENOH_KEYS, default=d.zenoh_keys,
+                   help="shared: all robots on skeptic/<robot>/...; per-robot: skeptic/r<i>/... "
+                        "(a service started with --robot '*')")
+    z.add_argument("--zenoh-robot", default=d.zenoh_robot, help="the shared key space's name")
+    z.add_argument("--zenoh-mode", choices=("peer", "client"), default=d.zenoh_mode)
+    p.add_argument("--timeout", type=float, default=d.timeout,
+                   help="give a request up this many seconds after its tick")
+    p.add_argument("--drain", type=float, default=d.drain,
+                   help="seconds to wait for outstanding answers after a level")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--episode-prefix", default=d.episode_prefix)
+    p.add_argument("--label", default=None, help="the run's name in plots")
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--plot", type=Path, default=None, metavar="OUT.png")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def build_plot_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.fleet plot",
+                                description="p99 and missed deadlines of fleet runs, together.")
+    p.add_argument("results", type=Path, nargs="+", help="--json files of fleet runs")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--labels", nargs="+", default=None, help="one per file (default: from each)")
+    p.add_argument("--title", default=None)
+    return p
+
+
+def config_from_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> FleetConfig:
+    if not (a.bundle / "manifest.json").is_file():
+        p.error(f"--bundle {a.bundle} is not a bundle folder (no manifest.json)")
+    if not (math.isfinite(a.rate) and a.rate > 0) or not a.seconds > 0 or a.warmup < 0:
+        p.error("--rate and --seconds must be > 0, --warmup >= 0")
+    if any(n < 1 for n in a.robots):
+        p.error("--robots must be >= 1")
+    if a.url is not None and a.service_args:
+        p.error("--service-arg configures a started service; it does not apply with --url")
+    if a.transport == "zenoh" and a.url is not None and a.zenoh_endpoint is None:
+        p.error("--transport zenoh with --url needs --zenoh-endpoint")
+    if a.timeout <= 0 or a.drain < 0:
+        p.error("--timeout must be > 0, --drain >= 0")
+    return FleetConfig(
+        bundle=a.bundle, robots=tuple(a.robots), rate=a.rate, transport=a.transport,
+        seconds=a.seconds, warmup=a.warmup, filter=a.filter, url=a.url,
+        service_args=tuple(a.service_args), service_pid=a.service_pid,
+        zenoh_endpoint=a.zenoh_endpoint, zenoh_path=a.zenoh_path, zenoh_keys=a.zenoh_keys,
+        zenoh_robot=a.zenoh_robot, zenoh_mode=a.zenoh_mode, seed=a.seed, timeout=a.timeout,
+        drain=a.drain, episode_prefix=a.episode_prefix, label=a.label, quiet=a.quiet)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["plot"]:
+        a = build_plot_parser().parse_args(argv[1:])
+        runs = [json.loads(f.read_text()) for f in a.results]
+        print(f"wrote {plot(runs, a.out, a.labels, a.title)}")
+        return 0
+    p = build_parser()
+    a = p.parse_args(argv)
+    config = config_from_args(p, a)
+    command = shlex.join(["python", "-m", "benchmarks.fleet", *argv])
+    try:
+        res = run_fleet(config, command)
+    except (RuntimeError, TimeoutError, OSError) as e:  # the service did not start or answer
+        print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    if a.json is not None:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps(res, indent=2) + "\n")
+        print(f"wrote {a.json}")
+    if a.plot is not None:
+        print(f"wrote {plot([res], a.plot)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,218 @@
+"""The fleet load generator: its pre-built bodies, its latency and miss accounting (pure, on
+synthetic schedules) and one tiny live run per transport against the toy bundle, where the
+service's own count of answered steps must equal the generator's. No timed assertions."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import httpx
+import msgpack
+import numpy as np
+import pytest
+
+from benchmarks import fleet
+from benchmarks.fleet import (
+    Ledger,
+    build_step_body,
+    http_step_request,
+    parse_response_head,
+    robot_request,
+    tick_schedule,
+)
+from clients.launch import ServiceProcess, free_port
+from service.bundle import read_manifest
+from service.protocol import MSGPACK_TYPE, parse_step_request
+from service.validation import check_step
+from tests.conftest import TOY
+
+T_VALUES = (0, 1, 127, 128, 255, 65535, 65536, 123456789, 2**32 - 1)
+
+
+def _request() -> dict:
+    m = read_manifest(TOY)
+    return robot_request(m, "fleet-x-0-3", np.random.default_rng(0), "pessimistic")
+
+
+def test_the_fixed_width_body_round_trips_to_the_request_for_every_t() -> None:
+    req = _request()
+    body = build_step_body(req)
+    size = len(body.data)
+    assert body.data[body.t_offset - 1] == 0xCE  # the uint32 marker, whatever t is
+    m = read_manifest(TOY)
+    for t in T_VALUES:
+        body.set_t(t)
+        assert len(body.data) == size and body.t() == t
+        raw = bytes(body.data)
+        assert msgpack.unpackb(raw, raw=False) == {**req, "t": t}
+        parsed = parse_step_request(raw, MSGPACK_TYPE)  # what the service reads
+        assert parsed.t == t and parsed.episode_id == req["episode_id"]
+        assert parsed.filter == "pessimistic"
+        check_step(parsed, m)  # a valid step for the bundle, not merely valid msgpack
+    assert msgpack.packb({**req, "t": 5}, use_bin_type=True) != bytes(body.data)  # not minimal
+
+
+def test_t_outside_uint32_is_refused() -> None:
+    for t in (-1, 2**32):
+        with pytest.raises(ValueError):
+            build_step_body({**_request(), "t": t})
+
+
+def test_the_http_request_patches_t_inside_the_body_and_declares_its_length() -> None:
+    body = build_step_body(_request())
+    req = http_step_request("127.0.0.1:9", body)
+    for t in (0, 7, 70000):
+        req.set_t(t)
+        head, _, payload = bytes(req.data).partition(b"\r\n\r\n")
+        assert head.startswith(b"POST /step HTTP/1.1\r\n")
+        length = int(re.search(rb"Content-Length: (\d+)", head).group(1))  # type: ignore[union-attr]
+        assert length == len(payload)
+        assert msgpack.unpackb(payload, raw=False)["t"] == t
+
+
+def test_response_heads_are_found_only_when_whole() -> None:
+    a = b"HTTP/1.1 200 OK\r\ncontent-type: application/msgpack\r\ncontent-length: 3\r\n\r\nabc"
+    b = (b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 13\r\n\r\n"
+         b'{"error":{}}\n')
+    assert parse_response_head(a[:-1]) is None
+    assert parse_response_head(a[:20]) is None
+    status, start, end = parse_response_head(a + b)  # type: ignore[misc]
+    assert (status, a[start:end], end) == (200, b"abc", len(a))
+    status, start, end = parse_response_head((a + b)[end:])  # type: ignore[misc]
+    assert status == 503 and end == len(b)
+    with pytest.raises(ValueError):
+        parse_response_head(b"HTTP/1.1 200 OK\r\ntransfer-encoding: chunked\r\n\r\n")
+
+
+def test_error_codes_are_read_from_the_error_body() -> None:
+    assert fleet.error_code(b'{"error": {"code": "overloaded", "message": "x"}}') == "overloaded"
+    assert fleet.error_code(b"<html>") == "unreadable_error_body"
+
+
+def test_ticks_follow_each_robots_phase_in_time_order() -> None:
+    phases, period = [0.05, 0.0, 0.09], 0.1
+    ticks = list(tick_schedule(phases, period, 10.0, 10.35))
+    times = [t for t, _ in ticks]
+    assert times == sorted(times) and all(10.0 <= t < 10.35 for t in times)
+    for i, ph in enumerate(phases):
+        mine = [t for t, r in ticks if r == i]
+        assert len(mine) == (4 if ph < 0.05 else 3)
+        assert np.allclose(np.diff(mine), period)
+        assert mine[0] == pytest.approx(10.0 + ph)
+
+
+def test_a_late_answer_is_a_miss_and_a_tick_while_outstanding_is_not_sent() -> None:
+    led = Ledger(robots=1, period=0.1, window=(0.0, 1.0))
+    assert led.tick(0, 0.0) == 0
+    assert led.answer(0, 0, 0.04)             # 40 ms: on time
+    assert led.tick(0, 0.1) == 1
+    assert led.answer(0, 1, 0.25)             # 150 ms after its tick: late
+    assert led.tick(0, 0.3) == 2
+    assert led.tick(0, 0.4) is None           # step 2 still outstanding: not sent, missed
+    assert led.tick(0, 0.5) is None
+    assert led.answer(0, 2, 0.52)             # 220 ms: late as well
+    assert led.tick(0, 0.6) == 3              # the next t, not the tick count
+    assert led.answer(0, 3, 0.6999)
+    s = led.summary(seconds=1.0)
+    assert s["ticks"] == 6 and s["sent"] == 4 and s["answered"] == 4
+    assert s["missed"] == {"count": 4, "pct": pytest.approx(400 / 6), "not_sent": 2, "late": 2,
+                           "failed": 0, "unanswered": 0}
+    assert s["latency_ms"]["max"] == pytest.approx(220.0)
+    assert s["latency_ms"]["p50"] == pytest.approx((99.9 + 150.0) / 2)
+    assert s["steps_per_s"] == pytest.approx(4.0)
+
+
+def test_latency_runs_from_the_tick_not_from_the_send() -> None:
+    led = Ledger(robots=1, period=0.1, window=(0.0, 1.0))
+    assert led.tick(0, 0.2, now=0.27) == 0    # the generator itself was 70 ms late
+    led.answer(0, 0, 0.33)
+    s = led.summary(1.0)
+    assert s["latency_ms"]["p50"] == pytest.approx(130.0)
+    assert s["missed"]["late"] == 1
+    assert s["send_lag_ms"]["max"] == pytest.approx(70.0)
+
+
+def test_warm_up_ticks_are_sent_but_not_counted_and_failures_are_misses_by_code() -> None:
+    led = Ledger(robots=3, period=0.1, window=(1.0, 2.0))
+    assert led.tick(0, 0.5) == 0 and led.answer(0, 0, 0.9)         # warm-up
+    assert led.tick(0, 1.0) == 1 and led.answer(0, 1, 1.01, 503, "overloaded")
+    assert led.tick(1, 1.0) == 0 and led.answer(1, 0, 1.02, 503, "too_many_episodes")
+    assert led.tick(2, 1.0) == 0 and led.answer(2, 0, 1.03, 422, "invalid_request")
+    assert led.tick(0, 1.1) == 2 and led.lost(0, 2, "timeout")
+    assert not led.lost(0, 2, "no_answer")                         # settled already
+    assert not led.answer(0, 2, 1.2)                               # a stray answer
+    assert led.tick(1, 1.9) == 1                                   # never answered
+    assert led.tick(2, 2.0) == 1                                   # after the window
+    led.finish()
+    s = led.summary(1.0)
+    assert s["ticks"] == 5 and s["answered"] == 0 and s["answered_total"] == 1
+    assert s["refusals"] == {"overloaded": 1, "too_many_episodes": 1}
+    assert s["errors"] == {"invalid_request": 1, "timeout": 1}
+    assert s["missed"]["failed"] == 4 and s["missed"]["unanswered"] == 1
+    assert s["missed"]["count"] == 5 and s["stray_answers"] == 1
+
+
+def test_requests_outstanding_past_the_timeout_are_reported() -> None:
+    led = Ledger(robots=2, period=0.1, window=(0.0, 10.0))
+    led.tick(0, 0.0)
+    led.tick(1, 0.05)
+    led.answer(1, 0, 0.06)
+    assert led.expired(now=2.0, timeout=1.0) == [(0, 0)]
+    assert led.expired(now=0.5, timeout=1.0) == []
+
+
+# ---- live, against the toy bundle ----------------------------------------------------------
+
+
+def _steps_in_metrics(url: str) -> float:
+    text = httpx.get(url + "/metrics").text
+    return sum(float(v) for kind, v in re.findall(
+        r'^skeptic_steps_total\{[^}]*kind="(\w+)"[^}]*\} (\S+)$', text, re.M) if kind != "retry")
+
+
+def _check_levels(res: dict) -> None:
+    assert [r["robots"] for r in res["levels"]] == [2]
+    for r in res["levels"]:
+        assert r["answered"] > 0 and r["ticks"] >= r["sent"] >= r["answered"]
+        assert r["answered_total"] >= r["answered"]
+        assert r["service_steps"] == r["answered_total"]  # the service counted what we saw
+        assert r["stray_answers"] == 0 and r["errors"] == {}
+        assert len(r["loadavg"]["end"]) == 3
+
+
+@pytest.mark.timeout(180)
+def test_live_http_run_started_by_the_generator(tmp_path: Path) -> None:
+    out = tmp_path / "http.json"
+    assert fleet.main(["--bundle", str(TOY), "--robots", "2", "--seconds", "2", "--warmup",
+                       "0.5", "--transport", "http", "--json", str(out), "--quiet",
+                       "--episode-prefix", "fleet-test"]) == 0
+    res = json.loads(out.read_text())
+    _check_levels(res)
+    r = res["levels"][0]
+    assert r["service_cpu_cores"] is not None and r["service_rss_mb"]["end"] > 0
+    assert res["command"].startswith("python -m benchmarks.fleet --bundle")
+    fig = tmp_path / "fig.png"
+    assert fleet.main(["plot", str(out), str(out), "--labels", "a", "b", "--out", str(fig)]) == 0
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.timeout(180)
+def test_live_zenoh_runs_match_the_services_metrics(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with ServiceProcess(TOY, extra_args=["--zenoh-listen", endpoint]) as svc:
+        assert _steps_in_metrics(svc.url) == 0
+        totals = 0
+        for path in ("query", "pubsub"):
+            out = tmp_path / f"{path}.json"
+            assert fleet.main(["--bundle", str(TOY), "--robots", "2", "--seconds", "2",
+                               "--warmup", "0.5", "--transport", "zenoh", "--zenoh-path", path,
+                               "--url", svc.url, "--zenoh-endpoint", endpoint,
+                               "--episode-prefix", f"fleet-{path}", "--json", str(out),
+                               "--quiet"]) == 0
+            res = json.loads(out.read_text())
+            _check_levels(res)
+            totals += res["levels"][0]["answered_total"]
+        assert _steps_in_metrics(svc.url) == totals
+        assert httpx.get(svc.url + "/health/ready").json()["episodes"] == 0  # all were ended
