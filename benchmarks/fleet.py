@@ -674,6 +674,16 @@ class ProcessProbe:
             return None
 
 
+def cpu_pressure() -> float | None:
+    """Linux PSI `some avg10` of the CPU: the share of the last 10 s in which some runnable task
+    waited for a core (how contended the shared machine was), None where there is no PSI."""
+    try:
+        line = Path("/proc/pressure/cpu").read_text().splitlines()[0]
+        return float(line.split("avg10=")[1].split()[0])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def find_listening_pid(port: int) -> int | None:
     """The pid listening on a TCP port here (for `--url` without `--service-pid`), if visible."""
     import psutil
@@ -793,7 +803,8 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
 
     def mark(name: str) -> Callable[[], None]:
         def take() -> None:
-            samples[name] = (_CLOCK(), time.process_time(), probe.sample(), os.getloadavg())
+            samples[name] = (_CLOCK(), time.process_time(), probe.sample(), os.getloadavg(),
+                             cpu_pressure())
         return take
 
     try:
@@ -804,7 +815,7 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
     finally:
         driver.close()
     ledger.finish()
-    (c0, g0, s0, l0), (c1, g1, s1, l1) = samples["start"], samples["end"]
+    (c0, g0, s0, l0, p0), (c1, g1, s1, l1, p1) = samples["start"], samples["end"]
     wall = c1 - c0
     row = ledger.summary(config.seconds)
     row.update({
@@ -814,6 +825,7 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
         "service_rss_mb": {"start": s0[1] if s0 else None, "end": s1[1] if s1 else None},
         "generator_cpu_cores": (g1 - g0) / wall,
         "loadavg": {"start": list(l0), "end": list(l1)},
+        "cpu_pressure_some_avg10": {"start": p0, "end": p1},
         "unmatched_answers": getattr(driver, "unmatched", 0),
     })
     counted = 0
