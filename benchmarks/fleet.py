@@ -202,6 +202,8 @@ class Outstanding:
     due: float
     counted: bool
     """The tick fell in the measured window."""
+    sent: float | None = None
+    """When the request left (None in synthetic schedules that do not say)."""
 
 
 def _pct(xs: Sequence[float], q: float) -> float | None:
@@ -228,6 +230,8 @@ class Ledger:
         self.stray = 0
         self.latencies: list[float] = []
         self.send_lag: list[float] = []
+        self.refusal_rtt: list[float] = []
+        """Request sent to refusal received, for each 503: how cheap a refusal is."""
         self.refusals: collections.Counter[str] = collections.Counter()
         self.errors: collections.Counter[str] = collections.Counter()
 
@@ -243,7 +247,7 @@ class Ledger:
             return None
         t = self.next_t[robot]
         self.next_t[robot] = t + 1
-        self.outstanding[robot] = Outstanding(t, due, counted)
+        self.outstanding[robot] = Outstanding(t, due, counted, now)
         if counted:
             self.sent += 1
             if now is not None:
@@ -272,6 +276,8 @@ class Ledger:
                 self.late += lat > self.period
             elif status == 503:
                 self.refusals[code or "unknown"] += 1
+                if o.sent is not None:
+                    self.refusal_rtt.append(arrived - o.sent)
             else:
                 self.errors[code or f"http_{status}"] += 1
         return True
@@ -309,6 +315,7 @@ class Ledger:
     def summary(self, seconds: float) -> dict[str, Any]:
         ms = [x * 1e3 for x in self.latencies]
         lag = [x * 1e3 for x in self.send_lag]
+        rtt = [x * 1e3 for x in self.refusal_rtt]
         return {
             "robots": self.robots,
             "ticks": self.ticks,
@@ -323,6 +330,8 @@ class Ledger:
                        "not_sent": self.skipped, "late": self.late, "failed": self.failed,
                        "unanswered": self.unanswered},
             "refusals": dict(self.refusals),
+            "refusal_ms": {"p50": _pct(rtt, 50), "p99": _pct(rtt, 99),
+                           "max": max(rtt) if rtt else None},
             "errors": dict(self.errors),
             "stray_answers": self.stray,
             "answered_total": self.answered_total,
@@ -853,7 +862,9 @@ def format_row(r: dict[str, Any]) -> str:
     return (f"robots {r['robots']:>4}  {r['steps_per_s'] or 0:7.1f} steps/s  "
             f"p50 {ms(lat['p50'])}  p99 {ms(lat['p99'])}  max {ms(lat['max'])} ms  "
             f"missed {miss['count']} ({'-' if pct is None else f'{pct:.1f}'}%)  "
-            f"refused {cnt(r['refusals'])}  errors {cnt(r['errors'])}  "
+            f"refused {cnt(r['refusals'])}"
+            + (f" (in p99 {ms(r['refusal_ms']['p99'])} ms)" if r["refusals"] else "")
+            + f"  errors {cnt(r['errors'])}  "
             f"service {'-' if cores is None else f'{cores:.2f}'} cores "
             f"RSS {ms(rss['start'])}->{ms(rss['end'])} MB  "
             f"generator {r['generator_cpu_cores']:.2f} cores  "
