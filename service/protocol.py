@@ -5,6 +5,10 @@ orjson only (orjson: a Franka request's JSON is encoded in 2 us instead of 70 an
 instead of 33, a tenth of a millisecond of the HTTP budget). Arrays travel as nested lists, or as
 {"dtype", "shape", "data"} with base64 data in JSON and raw bytes in msgpack (images are 12 KiB
 raw and four times that as a JSON list).
+
+Every body, over HTTP or zenoh, goes through `decode_body`, which refuses (a ProtocolError, never
+another exception) what the rest of the service could not carry through to an encoded response:
+see its docstring for the rules and benchmarks/decode_cost.py for what they cost.
 """
 
 from __future__ import annotations
@@ -12,7 +16,10 @@ from __future__ import annotations
 import base64
 import json
 import math
-from collections.abc import Mapping
+import re
+from array import array
+from collections.abc import Mapping, Sequence
+from itertools import chain
 from typing import Any, Literal
 
 import numpy as np
@@ -111,9 +118,13 @@ class ErrorBody(_Model):
 
 
 def decode_array(payload: Any, field: str) -> np.ndarray:
-    """Turn a wire array into numpy, refusing ragged, non-numeric and non-finite data (422)."""
+    """Turn a wire array into numpy, refusing ragged, non-numeric and non-finite data (422).
+
+    Rank and size are checked before numpy sees the data: at most MAX_RANK dimensions (422) and
+    MAX_ELEMENTS elements (413), so no shape can make numpy allocate, overflow or raise."""
     if isinstance(payload, EncodedArray | Mapping):
         enc = payload if isinstance(payload, EncodedArray) else _encoded(payload, field)
+        _check_shape(enc.shape, field)
         raw = enc.data
         if isinstance(raw, str):
             try:
@@ -121,8 +132,6 @@ def decode_array(payload: Any, field: str) -> np.ndarray:
             except ValueError as e:
                 raise ProtocolError(422, "invalid_array", f"bad base64 data: {e}", field) from e
         dtype = np.dtype(_WIRE_DTYPES[enc.dtype])
-        if any(d < 0 for d in enc.shape):
-            raise ProtocolError(422, "invalid_array", "negative dimension in shape", field)
         if len(raw) != math.prod(enc.shape) * dtype.itemsize:
             raise ProtocolError(
                 422,
@@ -134,17 +143,45 @@ def decode_array(payload: Any, field: str) -> np.ndarray:
     else:
         if isinstance(payload, bool | str | bytes) or payload is None:
             raise ProtocolError(422, "invalid_array", "expected an array of numbers", field)
+        _check_rank(payload, field)
         try:
             arr = np.asarray(payload, dtype=np.float64)
-        except (ValueError, TypeError) as e:
+        except (ValueError, TypeError, OverflowError) as e:
             raise ProtocolError(
                 422, "invalid_array", "expected a rectangular array of numbers", field
             ) from e
+        if arr.ndim > MAX_RANK:  # a ragged list numpy still read as deeper than its first items
+            raise ProtocolError(422, "invalid_array", f"more than {MAX_RANK} dimensions", field)
         if _has_bool(payload):
             raise ProtocolError(422, "invalid_array", "booleans are not numbers here", field)
     if arr.dtype.kind == "f" and not np.isfinite(arr).all():
         raise ProtocolError(422, "non_finite", "NaN or infinity in array", field)
     return arr
+
+
+def _check_shape(shape: Sequence[int], field: str) -> None:
+    """A packed array's declared shape, bounded before any product or reshape."""
+    if len(shape) > MAX_RANK:
+        raise ProtocolError(422, "invalid_array", f"{len(shape)} dimensions, at most {MAX_RANK}",
+                            field)
+    if any(d < 0 for d in shape):
+        raise ProtocolError(422, "invalid_array", "negative dimension in shape", field)
+    n = 1
+    for d in shape:  # each dimension bounded too: [0, 2**62, 2**62] has 0 elements
+        n *= d
+        if d > MAX_ELEMENTS or n > MAX_ELEMENTS:
+            raise ProtocolError(413, "too_large", f"shape of more than {MAX_ELEMENTS} elements",
+                                field)
+
+
+def _check_rank(payload: Any, field: str) -> None:
+    """Nested lists' rank, read down the first items (numpy refuses ragged ones after)."""
+    x, rank = payload, 0
+    while isinstance(x, list | tuple):
+        rank += 1
+        if rank > MAX_RANK:
+            raise ProtocolError(422, "invalid_array", f"more than {MAX_RANK} dimensions", field)
+        x = x[0] if x else None
 
 
 def _has_bool(x: Any) -> bool:
@@ -197,30 +234,215 @@ def parse_step_request(body: bytes, content_type: str | None) -> StepRequest:
 
 
 def decode_body(body: bytes, content_type: str | None) -> Any:
+    """Bytes to Python data with one strict parser per media type, or a ProtocolError.
+
+    JSON is RFC 8259 UTF-8 parsed by orjson alone: what it refuses is refused (a byte-order
+    mark, UTF-16/32, invalid UTF-8: 400), with NaN, Infinity and numbers that overflow a double
+    named as the 422 non_finite, and integer literals too long for a double as a 422. msgpack is
+    parsed by msgpack, ext types refused. Both then pass the same checks (`_check_tree`): depth
+    at most MAX_DEPTH (400), at most MAX_ELEMENTS values (413), integers inside int64 and finite
+    floats (422), no duplicate keys (400); so whatever is decoded can be validated, filtered,
+    encoded and logged without a RecursionError, an OverflowError or a giant allocation.
+    """
+    if isinstance(body, bytearray | memoryview):
+        body = bytes(body)
     kind = (content_type or JSON_TYPE).split(";")[0].strip().lower()
     if kind in (MSGPACK_TYPE, "application/x-msgpack"):
-        import msgpack
-
-        try:
-            return msgpack.unpackb(body, raw=False, strict_map_key=True)
-        except Exception as e:  # msgpack raises several unrelated types
-            raise ProtocolError(400, "malformed_body", f"body is not valid msgpack: {e}") from e
+        data = _msgpack_loads(body)
+        _check_tree(data, json_floats=False)
+        return data
     if kind not in (JSON_TYPE, "text/json") and not kind.endswith("+json"):
         raise ProtocolError(415, "unsupported_media_type", f"content type {kind!r} is not accepted")
+    return _json_loads(body)
+
+
+MAX_DEPTH = 32
+"""Nesting of objects and arrays; a step request needs 6 (an image as nested lists)."""
+MAX_RANK = 8
+"""Dimensions of one array, nested lists or the packed form's shape."""
+MAX_ELEMENTS = 1 << 22
+"""Values in one body (list items and object members), and elements of one packed array."""
+INT64_MIN, INT64_MAX = -(1 << 63), (1 << 63) - 1
+_BIG = 2.0**63
+_LIST = frozenset([list])
+_INERT = frozenset([str, bytes, bool, type(None)])
+"""Leaves with nothing to check."""
+_BOMS = (b"\xef\xbb\xbf", b"\xfe\xff", b"\xff\xfe", b"\x00\x00\xfe\xff")
+_NUMBER_TOKEN = re.compile(r"-?[0-9]+(\.[0-9]*)?([eE][-+]?[0-9]*)?")
+
+
+def _json_loads(body: bytes | str) -> Any:
+    raw = body.encode() if isinstance(body, str) else body
+    if raw.startswith(_BOMS) or b"\x00" in raw[:4]:
+        raise ProtocolError(400, "malformed_body", "the body is not UTF-8 JSON (RFC 8259 section "
+                            "8.1: no byte-order mark, no UTF-16 or UTF-32)")
     try:
-        return orjson.loads(body)
-    except orjson.JSONDecodeError:
-        pass  # not strict UTF-8 RFC 8259 JSON: the stdlib parser decides, and names NaN a 422
+        data = orjson.loads(raw)
+    except orjson.JSONDecodeError as e:
+        raise _json_refusal(e) from None
+    members, big_floats = _check_tree(data, json_floats=True)
+    # Every member's key is followed by one ':' outside strings, and orjson keeps one member of
+    # each duplicate key: so as many ':' bytes as members means no duplicate. More ':' bytes
+    # (a duplicate, or a ':' inside a string) or a float beyond int64 (maybe an integer literal
+    # orjson rounded) send the body to the exact check.
+    if _colons(raw) != members or big_floats:
+        _exact_json_check(raw)
+    return data
+
+
+def _colons(raw: bytes) -> int:
+    """':' bytes in the body; numpy counts 33 KB in ~5 us, bytes.count in ~10 (one byte a cycle)."""
+    return int(np.count_nonzero(np.frombuffer(raw, dtype=np.uint8) == 0x3A))
+
+
+def _json_refusal(e: orjson.JSONDecodeError) -> ProtocolError:
+    """orjson's refusal as the service's: the literal at the error names the 422s."""
+    msg, doc, pos = str(e), e.doc if isinstance(e.doc, str) else "", e.pos
+    if msg.startswith("depth limit exceeded"):
+        return ProtocolError(400, "too_deep", f"nesting deeper than {MAX_DEPTH} levels")
+    if msg.startswith("number is infinity"):
+        m = _NUMBER_TOKEN.match(doc, pos)
+        token = m.group(0) if m else ""
+        if m and not m.group(1) and not m.group(2):
+            return ProtocolError(422, "invalid_request",
+                                 f"integer of {len(token.lstrip('-'))} digits is outside int64")
+        return ProtocolError(422, "non_finite", f"{token[:40] or 'a number'} overflows a double")
+    if doc.startswith(("NaN", "Infinity"), pos):
+        name = "NaN" if doc.startswith("NaN", pos) else "Infinity"
+        return ProtocolError(422, "non_finite", f"{name} is not a number this service accepts")
+    return ProtocolError(400, "malformed_body", f"body is not valid JSON (RFC 8259, UTF-8): {msg}")
+
+
+def _exact_json_check(raw: bytes) -> None:
+    """The slow path, for a body orjson accepted and `_check_tree` bounded: reparse with exact
+    integers and every member seen, refuse duplicate keys and integers outside int64. The stdlib
+    parser only refuses here; what it would accept beyond orjson never gets this far."""
     try:
-        return json.loads(body, parse_constant=_reject_constant)
+        exact = json.loads(raw, object_pairs_hook=_unique_pairs)
     except ProtocolError:
         raise
-    except (ValueError, UnicodeDecodeError) as e:
-        raise ProtocolError(400, "malformed_body", f"body is not valid JSON: {e}") from e
+    except (ValueError, RecursionError) as e:  # cannot happen for a body orjson accepted
+        raise ProtocolError(400, "malformed_body", f"body is not valid JSON: {e}") from None
+    _check_tree(exact, json_floats=False)
 
 
-def _reject_constant(name: str) -> float:
-    raise ProtocolError(422, "non_finite", f"{name} is not a number this service accepts")
+def _unique_pairs(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
+    d = dict(pairs)
+    if len(d) != len(pairs):
+        seen: set[Any] = set()
+        for k, _ in pairs:
+            if k in seen:
+                raise ProtocolError(400, "duplicate_key",
+                                    f"key {str(k)[:64]!r} appears more than once")
+            seen.add(k)
+    return d
+
+
+def _refuse_ext(code: int, data: bytes) -> Any:
+    raise ProtocolError(400, "malformed_body", f"msgpack extension type {code} is not accepted")
+
+
+def _msgpack_loads(body: bytes) -> Any:
+    import msgpack
+
+    try:
+        # lengths are bounded by the body's (msgpack's default): no header allocates more
+        return msgpack.unpackb(body, raw=False, strict_map_key=True,
+                               object_pairs_hook=_unique_pairs, ext_hook=_refuse_ext)
+    except ProtocolError:
+        raise
+    except msgpack.StackError:
+        raise ProtocolError(400, "too_deep", f"nesting deeper than {MAX_DEPTH} levels") from None
+    except Exception as e:  # msgpack raises several unrelated types
+        raise ProtocolError(400, "malformed_body", f"body is not valid msgpack: {e}") from None
+
+
+def _check_tree(root: Any, *, json_floats: bool) -> tuple[int, bool]:
+    """Bound what a parser built, iteratively (no recursion to exhaust): depth, value count,
+    int64 range, finite floats, known leaf types. Returns the number of object members and
+    whether a float beyond int64 was seen (json_floats: orjson turns integer literals beyond
+    64 bits into floats, so such a float may have been an integer)."""
+    members = values = 0
+    big = False
+    t = type(root)
+    if t is not dict and t is not list:
+        return 0, _check_leaf(root, t, None, json_floats)
+    stack: list[tuple[Any, int, str | None]] = [(root, 1, None)]
+    while stack:
+        node, depth, field = stack.pop()
+        if depth > MAX_DEPTH:
+            raise ProtocolError(400, "too_deep", f"nesting deeper than {MAX_DEPTH} levels", field)
+        values += len(node)
+        if values > MAX_ELEMENTS:
+            raise ProtocolError(413, "too_large", f"more than {MAX_ELEMENTS} values", field)
+        if type(node) is dict:
+            members += len(node)
+            for k, v in node.items():
+                t = type(v)
+                if t in _INERT:
+                    continue
+                f = str(k) if field is None else (f"{field}.{k}" if depth == 2 else field)
+                if t is dict or t is list:
+                    stack.append((v, depth + 1, f))
+                else:
+                    big |= _check_leaf(v, t, f, json_floats)
+            continue
+        if _plain_numbers(node):
+            continue
+        kinds = set(map(type, node))
+        if kinds == _LIST:  # one level of nested lists at once: a 64x64x3 image is 3 steps
+            stack.append((list(chain.from_iterable(node)), depth + 1, field))
+            continue
+        for v in node:
+            t = type(v)
+            if t in _INERT:
+                continue
+            if t is dict or t is list:
+                stack.append((v, depth + 1, field))
+            else:
+                big |= _check_leaf(v, t, field, json_floats)
+    return members, big
+
+
+def _plain_numbers(node: list[Any]) -> bool:
+    """A list of numbers, finite and inside int64, checked at C speed, since an image as nested
+    lists is 10^4 numbers: `array('q')` takes only ints inside int64, `array('d')` only numbers,
+    then numpy bounds them; a short list is quicker with sum, min and max. False sends the list
+    item by item (which finds what is wrong)."""
+    if len(node) <= 64:
+        try:  # sum first: it refuses a non-number at once, where min would compare lists
+            return math.isfinite(sum(node)) and min(node, default=0) > -_BIG and max(
+                node, default=0) < _BIG
+        except (TypeError, OverflowError):
+            return False
+    try:
+        array("q", node)
+        return True
+    except OverflowError:
+        return False
+    except TypeError:
+        pass  # floats, or not numbers
+    try:
+        a = np.frombuffer(array("d", node), dtype=np.float64)
+    except (TypeError, OverflowError):
+        return False
+    return bool((np.abs(a) < _BIG).all())  # False for NaN and infinities too
+
+
+def _check_leaf(v: Any, t: type, field: str | None, json_floats: bool) -> bool:
+    if t is int:
+        if not INT64_MIN <= v <= INT64_MAX:
+            shown = str(v) if v.bit_length() <= 128 else f"of {v.bit_length()} bits"
+            raise ProtocolError(422, "invalid_request", f"integer {shown} is outside int64", field)
+        return False
+    if t is float:
+        if not math.isfinite(v):
+            raise ProtocolError(422, "non_finite", "NaN or infinity", field)
+        return json_floats and abs(v) >= _BIG
+    if t not in _INERT:
+        raise ProtocolError(400, "malformed_body", f"values of type {t.__name__} are not "
+                            "accepted", field)
+    return False
 
 
 _SNIFFED = ("", "zenoh/bytes", "zenoh/string", "text/plain", "application/octet-stream")

@@ -1,0 +1,119 @@
+"""What the service's body decoder costs per request, alone: bytes in, checked StepRequest out.
+
+`python -m benchmarks.decode_cost --bundle PATH [--reps 2000] [--seed 0] [--json OUT]`
+
+The strict decoder (service/protocol.py) adds checks to every body: encoding, nesting depth,
+element count, integer range, duplicate keys. This times them where they run, on one valid
+random request of the bundle in four forms (JSON with base64-packed arrays, msgpack with raw
+bytes, and both with nested lists), interleaved round robin so machine noise lands on all forms
+alike: `decode_body` (the parse and the structural checks) and `parse_step_request` followed by
+`check_step` (everything before the filter runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.step_latency import random_action, random_observation, stats
+from service.bundle import Manifest, read_manifest
+from service.protocol import (
+    JSON_TYPE,
+    MSGPACK_TYPE,
+    decode_body,
+    encode_array,
+    encode_body,
+    parse_step_request,
+)
+from service.validation import check_step
+
+
+@dataclass(frozen=True)
+class DecodeCostConfig:
+    bundle: Path
+    reps: int = 2000
+    seed: int = 0
+    json_out: Path | None = None
+
+
+def bodies(manifest: Manifest, seed: int) -> dict[str, tuple[bytes, str]]:
+    """One valid request in the four forms a client may send, with its content type."""
+    rng = np.random.default_rng(seed)
+    obs = random_observation(manifest, rng)
+    nominal = random_action(manifest, rng).astype(float).tolist()
+
+    def doc(packed: bool, binary: bool) -> dict[str, Any]:
+        o = {k: encode_array(v, binary=binary) if packed else v.tolist() for k, v in obs.items()}
+        return {"episode_id": "bench", "t": 1, "filter": "pessimistic", "observation": o,
+                "nominal_action": nominal}
+
+    return {
+        "JSON, base64 arrays": (encode_body(doc(True, False)), JSON_TYPE),
+        "msgpack, raw-byte arrays": (encode_body(doc(True, True), MSGPACK_TYPE), MSGPACK_TYPE),
+        "JSON, nested lists": (encode_body(doc(False, False)), JSON_TYPE),
+        "msgpack, nested lists": (encode_body(doc(False, True), MSGPACK_TYPE), MSGPACK_TYPE),
+    }
+
+
+def measure(cfg: DecodeCostConfig) -> dict[str, Any]:
+    manifest = read_manifest(cfg.bundle)
+    forms = bodies(manifest, cfg.seed)
+    calls: dict[str, Callable[[], object]] = {}
+    for form, (raw, ctype) in forms.items():
+        calls[f"decode_body ({form})"] = lambda raw=raw, ctype=ctype: decode_body(raw, ctype)
+        calls[f"parse + check_step ({form})"] = (
+            lambda raw=raw, ctype=ctype: check_step(parse_step_request(raw, ctype), manifest))
+    names = list(calls)
+    times: dict[str, list[float]] = {n: [] for n in names}
+    for fn in calls.values():
+        for _ in range(20):
+            fn()
+    for i in range(cfg.reps):
+        for j in range(len(names)):
+            name = names[(i + j) % len(names)]
+            t0 = time.perf_counter()
+            calls[name]()
+            times[name].append((time.perf_counter() - t0) * 1e6)
+    return {
+        "bundle": f"{manifest.name} {manifest.version}",
+        "reps": cfg.reps,
+        "unit": "us",
+        "body_bytes": {form: len(raw) for form, (raw, _) in forms.items()},
+        "timings": {n: stats(v) for n, v in times.items()},
+    }
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.decode_cost",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("--bundle", type=Path, required=True)
+    p.add_argument("--reps", type=int, default=DecodeCostConfig.reps)
+    p.add_argument("--seed", type=int, default=DecodeCostConfig.seed)
+    p.add_argument("--json", type=Path, default=None, dest="json_out")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    res = measure(DecodeCostConfig(bundle=a.bundle, reps=a.reps, seed=a.seed,
+                                   json_out=a.json_out))
+    print(f"{res['bundle']}: {res['reps']} reps each, microseconds")
+    for form, n in res["body_bytes"].items():
+        print(f"  body {form}: {n:,d} B")
+    for name, s in res["timings"].items():
+        print(f"  {name:<48} p50 {s['p50']:8.1f}  p99 {s['p99']:8.1f}")
+    if a.json_out:
+        a.json_out.write_text(json.dumps(res, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
