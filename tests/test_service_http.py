@@ -12,7 +12,14 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.audit import read_audit
-from service.protocol import JSON_TYPE, StepResponse, decode_body, encode_array, encode_body
+from service.protocol import (
+    JSON_TYPE,
+    ProtocolError,
+    StepResponse,
+    decode_body,
+    encode_array,
+    encode_body,
+)
 from tests.conftest import step_body
 
 
@@ -126,16 +133,19 @@ def test_base64_array_in_json(client: TestClient) -> None:
 
 
 def test_json_codec_agrees_with_the_standard_library() -> None:
-    """orjson does the work; what it encodes and decodes is what json would, and what its
-    stricter grammar refuses the stdlib parser still decides (UTF-16, NaN). One difference:
-    integers beyond 64 bits parse as floats, so such a `t` is refused (below)."""
+    """orjson does the work; what it encodes and decodes is what json would. What its
+    stricter grammar refuses stays refused (UTF-16: RFC 8259 JSON is UTF-8), and integers
+    beyond int64 are refused rather than read as floats (tests/test_protocol_strict.py)."""
     doc = {"a": [1, 2.5, -0.0, 1e-300, 2**53 + 1], "s": "caf\u00e9 \u2713", "n": None, "b": True,
            "nested": {"x": [[1.0], []]}, "img": encode_array(np.arange(12, dtype=np.uint8))}
     raw = encode_body(doc)
     assert json.loads(raw) == doc and decode_body(raw, JSON_TYPE) == doc
-    assert decode_body(json.dumps(doc).encode("utf-16"), JSON_TYPE) == doc
-    (big,) = decode_body(b"[18446744073709551616]", JSON_TYPE)
-    assert isinstance(big, float) and big == 2.0**64
+    with pytest.raises(ProtocolError) as utf16:
+        decode_body(json.dumps(doc).encode("utf-16"), JSON_TYPE)
+    assert (utf16.value.status, utf16.value.code) == (400, "malformed_body")
+    with pytest.raises(ProtocolError) as big:
+        decode_body(b"[18446744073709551616]", JSON_TYPE)
+    assert big.value.status == 422
     for value in (float("nan"), float("inf"), -float("inf")):
         with pytest.raises(ValueError, match="not JSON compliant"):
             encode_body({"diagnostics": {"value": [0.0, value]}})
