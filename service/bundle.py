@@ -5,6 +5,11 @@ first; everything else is checked against it (sha256 and the ONNX input/output s
 single inference runs, so a service never filters with networks it was not told about.
 `training.export` writes this schema; the service reads it. It is defined here, once.
 
+Against tampering (service/signature.py): the bundle's digest is the sha256 of the manifest bytes
+as read, and with a trusted key the loader refuses a bundle whose detached ``manifest.sig`` is
+missing, malformed or does not verify over that digest. The manifest is read once, and the bytes
+hashed are the bytes parsed. Without a key a bundle loads as before, with ``verified`` False.
+
 Network roles and their tensors (every tensor has a leading batch axis named ``batch``):
 
 - ``encoder``:   one input per observation name  -> ``embed`` [B, E]
@@ -33,15 +38,24 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from service.aci import ACIConfig
+from service.signature import (
+    MANIFEST_NAME,
+    SignatureError,
+    load_public_key,
+    manifest_digest,
+    verify,
+)
+
+if TYPE_CHECKING:
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
 FORMAT_VERSION = 1
-MANIFEST_NAME = "manifest.json"
 BATCH = "batch"
 
 REQUIRED_ROLES = ("encoder", "dynamics", "posterior", "value", "policy")
@@ -274,13 +288,26 @@ def sha256_file(path: Path) -> str:
 
 
 def read_manifest(bundle_dir: Path | str) -> Manifest:
+    return _parse_manifest(*_read_manifest_bytes(bundle_dir))
+
+
+def _read_manifest_bytes(bundle_dir: Path | str) -> tuple[Path, bytes]:
     path = Path(bundle_dir) / MANIFEST_NAME
     if not path.is_file():
         raise BundleError(f"{path}: no manifest.json in the bundle folder")
+    return path, path.read_bytes()
+
+
+def _parse_manifest(path: Path, raw: bytes) -> Manifest:
     try:
-        return Manifest.model_validate_json(path.read_text())
+        return Manifest.model_validate_json(raw)
     except ValueError as e:
         raise BundleError(f"{path}: invalid manifest: {e}") from e
+
+
+def bundle_digest(bundle_dir: Path | str) -> str:
+    """The digest a loaded Bundle reports, from a folder: sha256 of manifest.json as stored."""
+    return manifest_digest(_read_manifest_bytes(bundle_dir)[1])
 
 
 def write_manifest(bundle_dir: Path | str, manifest: Manifest) -> Path:
@@ -304,7 +331,7 @@ class SessionOptions:
     optimization: Literal["all", "extended", "basic", "disabled"] = "all"
 
 
-def _ort_session(path: Path, opts: SessionOptions) -> Any:
+def _ort_session(model: Path | bytes, opts: SessionOptions) -> Any:
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -321,7 +348,8 @@ def _ort_session(path: Path, opts: SessionOptions) -> Any:
     so.add_session_config_entry("session.intra_op.allow_spinning", spin)
     so.add_session_config_entry("session.inter_op.allow_spinning", spin)
     so.log_severity_level = 3
-    return ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
+    source = model if isinstance(model, bytes) else str(model)
+    return ort.InferenceSession(source, sess_options=so, providers=["CPUExecutionProvider"])
 
 
 def _ort_specs(args: Sequence[Any]) -> list[TensorSpec]:
@@ -356,12 +384,19 @@ def _compare(role: str, kind: str, want: list[TensorSpec], got: list[TensorSpec]
 
 
 class Bundle:
-    """A verified bundle: its manifest and one onnxruntime session per network role."""
+    """A verified bundle: its manifest and one onnxruntime session per network role.
 
-    def __init__(self, root: Path, manifest: Manifest, sessions: Mapping[str, Any]) -> None:
+    ``digest`` is the sha256 of the manifest bytes it was loaded from (hex); ``verified`` says
+    whether its signature was checked against a trusted key (``signer``: that key's id)."""
+
+    def __init__(self, root: Path, manifest: Manifest, sessions: Mapping[str, Any], *,
+                 digest: str, verified: bool = False, signer: str | None = None) -> None:
         self.root = root
         self.manifest = manifest
         self.sessions = dict(sessions)
+        self.digest = digest
+        self.verified = verified
+        self.signer = signer
 
     @property
     def name(self) -> str:
@@ -378,21 +413,37 @@ class Bundle:
         return self.sessions[role].run(None, feeds)
 
     @classmethod
-    def load(cls, bundle_dir: Path | str, options: SessionOptions | None = None) -> Bundle:
-        """Load and verify: hashes, then IO signatures; refuse naming every difference."""
+    def load(
+        cls,
+        bundle_dir: Path | str,
+        options: SessionOptions | None = None,
+        trusted_key: Ed25519PublicKey | Path | str | None = None,
+    ) -> Bundle:
+        """Load and verify: the signature (with a trusted key: a PEM path or a key), then
+        hashes, then IO signatures; refuse naming every difference."""
         root = Path(bundle_dir).resolve()
-        manifest = read_manifest(root)
+        path, raw = _read_manifest_bytes(root)
+        digest = manifest_digest(raw)
+        signer = None
+        if trusted_key is not None:
+            try:
+                signer = verify(root, digest, load_public_key(trusted_key)).key_id
+            except SignatureError as e:
+                raise BundleError(f"bundle {root} is refused: {e}") from None
+        manifest = _parse_manifest(path, raw)
         opts = options or SessionOptions()
         problems: list[str] = []
+        blobs: dict[str, bytes] = {}  # hashed and handed to onnxruntime: one read, no swap between
         for role, net in manifest.networks.items():
             path = root / net.file
             if not path.is_file():
                 problems.append(f"{role}: file {net.file} is missing")
                 continue
-            digest = sha256_file(path)
-            if digest != net.sha256:
+            blobs[role] = path.read_bytes()
+            file_hash = hashlib.sha256(blobs[role]).hexdigest()
+            if file_hash != net.sha256:
                 problems.append(
-                    f"{role}: sha256 of {net.file} is {digest[:12]}..., manifest says "
+                    f"{role}: sha256 of {net.file} is {file_hash[:12]}..., manifest says "
                     f"{net.sha256[:12]}..."
                 )
         if problems:
@@ -406,7 +457,7 @@ class Bundle:
             for kind, listed, want in pairs:
                 problems += [f"manifest {p}" for p in _compare(role, kind, want, listed)]
             try:
-                sess = _ort_session(root / net.file, opts)
+                sess = _ort_session(blobs.pop(role), opts)
             except Exception as e:  # onnxruntime raises its own exception types
                 problems.append(f"{role}: onnxruntime cannot load {net.file}: {e}")
                 continue
@@ -415,4 +466,5 @@ class Bundle:
             sessions[role] = sess
         if problems:
             raise BundleError(f"bundle {root} does not match its manifest: " + "; ".join(problems))
-        return cls(root, manifest, sessions)
+        return cls(root, manifest, sessions, digest=digest, verified=signer is not None,
+                   signer=signer)

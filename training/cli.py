@@ -1,7 +1,9 @@
 """Command line for building bundles: ``python -m training <bundle> [--out DIR]``.
 
 One subcommand per bundle so later bundles (dubins, franka) plug in beside ``toy`` with their own
-options; argparse rejects an unknown one with the list of known ones.
+options; argparse rejects an unknown one with the list of known ones. Two more sign bundles
+(training/signing.py): ``keygen --out DIR`` writes an ed25519 key pair, ``sign --bundle DIR --key
+PRIVATE.pem`` writes the bundle's detached manifest.sig.
 """
 
 from __future__ import annotations
@@ -80,9 +82,50 @@ def _add_pipeline_options(p: argparse.ArgumentParser, name: str) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
 
 
+def _keygen(args: argparse.Namespace) -> int:
+    from training.signing import generate_keypair
+
+    try:
+        pair = generate_keypair(args.out, args.name)
+    except FileExistsError as e:
+        raise SystemExit(f"error: {e}") from None
+    print(f"key {pair.key_id}: private {pair.private} (mode 0600, keep it out of the "
+          f"repository), public {pair.public}")
+    return 0
+
+
+def _sign(args: argparse.Namespace) -> int:
+    from service.bundle import BundleError
+    from training.signing import sign_bundle
+
+    try:
+        sig = sign_bundle(args.bundle, args.key)
+    except (BundleError, ValueError) as e:
+        raise SystemExit(f"error: {e}") from None
+    print(f"signed {args.bundle}: manifest sha256 {sig.digest}, key {sig.key_id}")
+    return 0
+
+
+def _add_signing(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    k = sub.add_parser("keygen", help="write an ed25519 key pair for signing bundles",
+                       description="Write NAME.pem (private, mode 0600) and NAME.pub (public "
+                                   "PEM) in --out; existing files are never overwritten.")
+    k.add_argument("--out", type=Path, required=True, help="folder for the two key files")
+    k.add_argument("--name", default="skeptic-bundles", help="file stem (default: %(default)s)")
+    k.set_defaults(run=_keygen)
+    s = sub.add_parser("sign", help="write a bundle's manifest.sig (detached ed25519 signature)",
+                       description="Sign the sha256 of DIR/manifest.json with PRIVATE.pem and "
+                                   "write DIR/manifest.sig; the bundle is then loaded with the "
+                                   "public key as a check.")
+    s.add_argument("--bundle", type=Path, required=True, metavar="DIR")
+    s.add_argument("--key", type=Path, required=True, metavar="PRIVATE.pem")
+    s.set_defaults(run=_sign)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m training", description="Build Skeptic bundles (manifest + ONNX files)."
+        prog="python -m training",
+        description="Build Skeptic bundles (manifest + ONNX files), and sign them.",
     )
     sub = parser.add_subparsers(dest="bundle", metavar="BUNDLE", required=True)
     _add_bundle(sub, "toy", "the analytic toy bundle (DESIGN section 3)", _toy)
@@ -98,6 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="world-model updates (default: the preset's); use a fresh --work and "
                         "--out, since every later stage depends on the world model (a work "
                         "folder trained toward another count is refused)")
+    _add_signing(sub)
     return parser
 
 
@@ -116,9 +160,11 @@ def summary(out_dir: Path, manifest: Manifest) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if hasattr(args, "run"):  # keygen, sign: no torch needed
+        return int(args.run(args))
     from training.world_model import CheckpointMismatchError
 
-    args = build_parser().parse_args(argv)
     try:
         manifest = args.build(args)
     except CheckpointMismatchError as err:

@@ -43,6 +43,7 @@ from service.bundle import (
     sha256_file,
     write_manifest,
 )
+from service.signature import SIGNATURE_NAME
 from training.value_graph import build_value_and_grad
 
 __all__ = [
@@ -567,10 +568,11 @@ def _check_example(role: str, example: Sequence[Tensor], specs: Sequence[TensorS
 
 
 def copy_bundle(src: Path | str, dst: Path | str) -> Path:
-    """Copy a bundle folder (manifest and ONNX files only), e.g. to tamper with it in a test."""
+    """Copy a bundle folder (manifest, its signature if any, and ONNX files only), e.g. to
+    tamper with it in a test."""
     src, dst = Path(src), Path(dst)
     dst.mkdir(parents=True, exist_ok=True)
     for p in src.iterdir():
-        if p.is_file() and (p.name == MANIFEST_NAME or p.suffix == ".onnx"):
+        if p.is_file() and (p.name in (MANIFEST_NAME, SIGNATURE_NAME) or p.suffix == ".onnx"):
             shutil.copy2(p, dst / p.name)
     return dst
