@@ -1,21 +1,28 @@
 """What the service's body decoder costs per request, alone: bytes in, checked StepRequest out.
 
-`python -m benchmarks.decode_cost --bundle PATH [--reps 2000] [--seed 0] [--json OUT]`
+`python -m benchmarks.decode_cost --bundle PATH [--reps 2000] [--seed 0] [--baseline REV]
+[--json OUT]`
 
 The strict decoder (service/protocol.py) adds checks to every body: encoding, nesting depth,
 element count, integer range, duplicate keys. This times them where they run, on one valid
 random request of the bundle in four forms (JSON with base64-packed arrays, msgpack with raw
 bytes, and both with nested lists), interleaved round robin so machine noise lands on all forms
-alike: `decode_body` (the parse and the structural checks) and `parse_step_request` followed by
-`check_step` (everything before the filter runs).
+alike: `decode_body` (the parse and the structural checks), `parse_step_request` (and the pydantic
+model), and that followed by `check_step` (everything before the filter runs). With --baseline,
+service/protocol.py as of a git revision is timed in the same loop (its decode_body and
+parse_step_request), so a change to the decoder is measured against the previous one under the
+same machine load.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
+import subprocess
 import sys
 import time
+import types
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,7 +48,22 @@ class DecodeCostConfig:
     bundle: Path
     reps: int = 2000
     seed: int = 0
+    baseline: str | None = None
+    """A git revision whose service/protocol.py is timed beside the current one."""
     json_out: Path | None = None
+
+
+def protocol_at(rev: str) -> types.ModuleType:
+    """service/protocol.py as of a git revision, as a module of its own."""
+    root = Path(__file__).resolve().parents[1]
+    src = subprocess.run(["git", "show", f"{rev}:service/protocol.py"], cwd=root, check=True,
+                         capture_output=True, text=True).stdout
+    spec = importlib.util.spec_from_loader(f"protocol_at_{rev}", loader=None)
+    assert spec is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # pydantic resolves the module's annotations through it
+    exec(compile(src, f"{rev}:service/protocol.py", "exec"), mod.__dict__)
+    return mod
 
 
 def bodies(manifest: Manifest, seed: int) -> dict[str, tuple[bytes, str]]:
@@ -67,8 +89,16 @@ def measure(cfg: DecodeCostConfig) -> dict[str, Any]:
     manifest = read_manifest(cfg.bundle)
     forms = bodies(manifest, cfg.seed)
     calls: dict[str, Callable[[], object]] = {}
+    old = protocol_at(cfg.baseline) if cfg.baseline else None
     for form, (raw, ctype) in forms.items():
         calls[f"decode_body ({form})"] = lambda raw=raw, ctype=ctype: decode_body(raw, ctype)
+        calls[f"parse_step_request ({form})"] = (
+            lambda raw=raw, ctype=ctype: parse_step_request(raw, ctype))
+        if old is not None:
+            calls[f"decode_body at {cfg.baseline} ({form})"] = (
+                lambda raw=raw, ctype=ctype: old.decode_body(raw, ctype))
+            calls[f"parse_step_request at {cfg.baseline} ({form})"] = (
+                lambda raw=raw, ctype=ctype: old.parse_step_request(raw, ctype))
         calls[f"parse + check_step ({form})"] = (
             lambda raw=raw, ctype=ctype: check_step(parse_step_request(raw, ctype), manifest))
     names = list(calls)
@@ -85,6 +115,7 @@ def measure(cfg: DecodeCostConfig) -> dict[str, Any]:
     return {
         "bundle": f"{manifest.name} {manifest.version}",
         "reps": cfg.reps,
+        "baseline": cfg.baseline,
         "unit": "us",
         "body_bytes": {form: len(raw) for form, (raw, _) in forms.items()},
         "timings": {n: stats(v) for n, v in times.items()},
@@ -97,6 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bundle", type=Path, required=True)
     p.add_argument("--reps", type=int, default=DecodeCostConfig.reps)
     p.add_argument("--seed", type=int, default=DecodeCostConfig.seed)
+    p.add_argument("--baseline", default=None, metavar="REV",
+                   help="also time service/protocol.py as of this git revision")
     p.add_argument("--json", type=Path, default=None, dest="json_out")
     return p
 
@@ -104,12 +137,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     res = measure(DecodeCostConfig(bundle=a.bundle, reps=a.reps, seed=a.seed,
-                                   json_out=a.json_out))
+                                   baseline=a.baseline, json_out=a.json_out))
     print(f"{res['bundle']}: {res['reps']} reps each, microseconds")
     for form, n in res["body_bytes"].items():
         print(f"  body {form}: {n:,d} B")
     for name, s in res["timings"].items():
-        print(f"  {name:<48} p50 {s['p50']:8.1f}  p99 {s['p99']:8.1f}")
+        print(f"  {name:<62} p50 {s['p50']:8.1f}  p99 {s['p99']:8.1f}")
     if a.json_out:
         a.json_out.write_text(json.dumps(res, indent=2) + "\n")
     return 0
