@@ -265,6 +265,8 @@ MAX_ELEMENTS = 1 << 22
 INT64_MIN, INT64_MAX = -(1 << 63), (1 << 63) - 1
 _BIG = 2.0**63
 _LIST = frozenset([list])
+_CONTAINERS = frozenset([list, dict])
+_CHECKED = frozenset([int, float])
 _INERT = frozenset([str, bytes, bool, type(None)])
 """Leaves with nothing to check."""
 _BOMS = (b"\xef\xbb\xbf", b"\xfe\xff", b"\xff\xfe", b"\x00\x00\xfe\xff")
@@ -372,6 +374,10 @@ def _check_tree(root: Any, *, json_floats: bool) -> tuple[int, bool]:
         node, depth, field = stack.pop()
         if depth > MAX_DEPTH:
             raise ProtocolError(400, "too_deep", f"nesting deeper than {MAX_DEPTH} levels", field)
+        if type(node) is dict and len(node) > 64:  # not a request's: its values as one list
+            members += len(node)
+            stack.append((list(node.values()), depth, field))
+            continue
         values += len(node)
         if values > MAX_ELEMENTS:
             raise ProtocolError(413, "too_large", f"more than {MAX_ELEMENTS} values", field)
@@ -389,18 +395,32 @@ def _check_tree(root: Any, *, json_floats: bool) -> tuple[int, bool]:
             continue
         if _plain_numbers(node):
             continue
+        # A list's items by kind, each kind at once: its nested lists flattened into one node
+        # (a 64x64x3 image is 3 steps), its objects' values likewise, its numbers checked
+        # together, so a body of a million small items costs a few C passes, not a million
+        # trips round this loop.
         kinds = set(map(type, node))
-        if kinds == _LIST:  # one level of nested lists at once: a 64x64x3 image is 3 steps
-            stack.append((list(chain.from_iterable(node)), depth + 1, field))
-            continue
-        for v in node:
-            t = type(v)
-            if t in _INERT:
-                continue
-            if t is dict or t is list:
-                stack.append((v, depth + 1, field))
-            else:
-                big |= _check_leaf(v, t, field, json_floats)
+        if list in kinds:
+            lists = node if kinds == _LIST else [v for v in node if type(v) is list]
+            stack.append((list(chain.from_iterable(lists)), depth + 1, field))
+        if dict in kinds:
+            dicts = [v for v in node if type(v) is dict]
+            if depth + 1 > MAX_DEPTH:
+                raise ProtocolError(400, "too_deep", f"nesting deeper than {MAX_DEPTH} levels",
+                                    field)
+            n = sum(map(len, dicts))
+            members += n
+            if n:
+                # the objects' members, one node at the objects' depth; values counts them
+                stack.append((list(chain.from_iterable(map(dict.values, dicts))), depth + 1,
+                              field))
+        if kinds & _CHECKED:
+            nums = [v for v in node if type(v) in _CHECKED]
+            if not _plain_numbers(nums):
+                for v in nums:
+                    big |= _check_leaf(v, type(v), field, json_floats)
+        for t in kinds - _CHECKED - _INERT - _CONTAINERS:
+            _check_leaf(None, t, field, json_floats)  # refuses the unknown type
     return members, big
 
 

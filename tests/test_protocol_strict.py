@@ -201,6 +201,53 @@ def test_element_count_is_bounded(ctype: str) -> None:
     assert decode_body(body[:1] + b"0]" if ctype == J else p([0]), ctype) == [0]
 
 
+def _deep_objects(depth: int) -> bytes:
+    return b'[{"a": ' * (depth // 2) + b"1" + b"}]" * (depth // 2)
+
+
+HIDDEN: dict[str, tuple[bytes, int, str]] = {
+    "int-in-list-of-objects": (b'[{"a": 1}, {"b": [1, 9223372036854775808]}]', 422,
+                               "invalid_request"),
+    "int-in-mixed-list": (b'[{}, 1, "x", null, [2, [18446744073709551615]]]', 422,
+                          "invalid_request"),
+    "float-int-in-mixed-list": (b'[{}, 1.5, 18446744073709551616, true]', 422,
+                                "invalid_request"),
+    "int-in-big-object": (b"{" + b", ".join(b'"k%d": %d' % (i, i) for i in range(100))
+                          + b', "z": [9223372036854775808]}', 422, "invalid_request"),
+    "duplicate-in-big-object": (b"{" + b", ".join(b'"k%d": %d' % (i, i % 7) for i in range(100))
+                                + b', "k5": 0}', 400, "duplicate_key"),
+    "duplicate-in-list-of-objects": (b'[{"a": 1}, {"b": 1, "b": 2}]', 400, "duplicate_key"),
+    "deep-through-objects": (_deep_objects(MAX_DEPTH + 2), 400, "too_deep"),
+    "deep-empty-objects": (b"[" * MAX_DEPTH + b"{}" + b"]" * MAX_DEPTH, 400, "too_deep"),
+    "deep-mixed": (b"[1, {}, " + b"[" * MAX_DEPTH + b"]" * MAX_DEPTH + b"]", 400, "too_deep"),
+}
+
+
+@pytest.mark.parametrize("name", list(HIDDEN))
+def test_refusals_are_found_wherever_they_hide(name: str) -> None:
+    """The checks batch a list's items by kind; each kind must still be checked everywhere."""
+    body, status, code = HIDDEN[name]
+    with pytest.raises(ProtocolError) as e:
+        decode_body(body, J)
+    assert (e.value.status, e.value.code) == (status, code), e.value.message
+    doc = json.loads(body)
+    # the same document as msgpack is refused alike (where msgpack can carry it: no duplicate
+    # keys through packb, no integer beyond 64 bits)
+    if code != "duplicate_key" and name != "float-int-in-mixed-list":
+        with pytest.raises(ProtocolError) as e:
+            decode_body(p(doc), M)
+        assert (e.value.status, e.value.code) == (status, code), e.value.message
+
+
+def test_element_count_reaches_through_objects() -> None:
+    n = MAX_ELEMENTS // 2 + 1
+    body = p([{"a": 0}] * n)  # n objects and n members: 2n values
+    with pytest.raises(ProtocolError) as e:
+        decode_body(body, M)
+    assert (e.value.status, e.value.code) == (413, "too_large")
+    assert len(decode_body(p([{"a": 0}] * 1000), M)) == 1000
+
+
 PACKED_REFUSALS: dict[str, tuple[dict[str, Any], int]] = {
     "rank-65-shape": ({"dtype": "uint8", "shape": [1] * 65, "data": ""}, 422),
     "rank-9-shape": ({"dtype": "uint8", "shape": [1] * (MAX_RANK + 1), "data": "AA=="}, 422),
