@@ -1,7 +1,7 @@
 """What the service's body decoder costs per request, alone: bytes in, checked StepRequest out.
 
 `python -m benchmarks.decode_cost --bundle PATH [--reps 2000] [--seed 0] [--baseline REV]
-[--json OUT]`
+[--hostile REPS] [--json OUT]`
 
 The strict decoder (service/protocol.py) adds checks to every body: encoding, nesting depth,
 element count, integer range, duplicate keys. This times them where they run, on one valid
@@ -11,12 +11,14 @@ alike: `decode_body` (the parse and the structural checks), `parse_step_request`
 model), and that followed by `check_step` (everything before the filter runs). With --baseline,
 service/protocol.py as of a git revision is timed in the same loop (its decode_body and
 parse_step_request), so a change to the decoder is measured against the previous one under the
-same machine load.
+same machine load. --hostile times 4 MB bodies of tiny items (the most work per byte), orjson
+alone against decode_body.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import json
 import subprocess
@@ -34,6 +36,7 @@ from benchmarks.step_latency import random_action, random_observation, stats
 from service.bundle import Manifest, read_manifest
 from service.protocol import (
     JSON_TYPE,
+    MAX_BODY_BYTES,
     MSGPACK_TYPE,
     decode_body,
     encode_array,
@@ -122,6 +125,41 @@ def measure(cfg: DecodeCostConfig) -> dict[str, Any]:
     }
 
 
+def hostile_bodies(size: int = MAX_BODY_BYTES) -> dict[str, bytes]:
+    """Bodies of the largest accepted size made of the smallest items: what an attacker sends to
+    make the decoder work hardest per byte."""
+    return {
+        "list of {}": b"[" + b"{}," * (size // 3 - 1) + b"{}]",
+        "list of {} and 1": b"[" + b"{},1," * (size // 5 - 1) + b"{}]",
+        "list of []": b"[" + b"[]," * (size // 3 - 1) + b"[]]",
+        "list of 0": b"[" + b"0," * (size // 2 - 1) + b"0]",
+        "list of {\"a\":0}": b"[" + b'{"a":0},' * (size // 8 - 1) + b'{"a":0}]',
+        "object of 340k keys": b"{" + b",".join(b'"k%d":0' % i for i in range(size // 12)) + b"}",
+        "strings with ':'": b"[" + b'":",' * (size // 4 - 1) + b'":"]',
+    }
+
+
+def measure_hostile(reps: int) -> dict[str, dict[str, float]]:
+    """orjson.loads alone against decode_body (orjson plus the checks), ms, interleaved."""
+    import orjson
+
+    from service.protocol import ProtocolError
+
+    def decode(raw: bytes) -> None:
+        with contextlib.suppress(ProtocolError):
+            decode_body(raw, JSON_TYPE)
+
+    bodies_ = hostile_bodies()
+    times: dict[str, list[float]] = {}
+    for _ in range(reps):
+        for name, raw in bodies_.items():
+            for what, fn in (("orjson.loads", orjson.loads), ("decode_body", decode)):
+                t0 = time.perf_counter()
+                fn(raw)
+                times.setdefault(f"{what} ({name})", []).append((time.perf_counter() - t0) * 1e3)
+    return {n: stats(v) for n, v in times.items()}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m benchmarks.decode_cost",
                                 description=__doc__.split("\n\n")[0])
@@ -130,6 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=DecodeCostConfig.seed)
     p.add_argument("--baseline", default=None, metavar="REV",
                    help="also time service/protocol.py as of this git revision")
+    p.add_argument("--hostile", type=int, default=0, metavar="REPS",
+                   help="also time 4 MB JSON bodies of tiny items, REPS times each")
     p.add_argument("--json", type=Path, default=None, dest="json_out")
     return p
 
@@ -143,6 +183,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"  body {form}: {n:,d} B")
     for name, s in res["timings"].items():
         print(f"  {name:<62} p50 {s['p50']:8.1f}  p99 {s['p99']:8.1f}")
+    if a.hostile:
+        res["hostile_ms"] = measure_hostile(a.hostile)
+        print(f"hostile bodies of {MAX_BODY_BYTES:,d} B, {a.hostile} reps each, milliseconds")
+        for name, s in res["hostile_ms"].items():
+            print(f"  {name:<62} p50 {s['p50']:8.1f}  max {s['max']:8.1f}")
     if a.json_out:
         a.json_out.write_text(json.dumps(res, indent=2) + "\n")
     return 0

@@ -14,11 +14,13 @@ see its docstring for the rules and benchmarks/decode_cost.py for what they cost
 from __future__ import annotations
 
 import base64
+import gc
 import json
 import math
 import re
 from array import array
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from itertools import chain
 from typing import Any, Literal
 
@@ -279,7 +281,8 @@ def _json_loads(body: bytes | str) -> Any:
         raise ProtocolError(400, "malformed_body", "the body is not UTF-8 JSON (RFC 8259 section "
                             "8.1: no byte-order mark, no UTF-16 or UTF-32)")
     try:
-        data = orjson.loads(raw)
+        with _collector_paused():
+            data = orjson.loads(raw)
     except orjson.JSONDecodeError as e:
         raise _json_refusal(e) from None
     members, big_floats = _check_tree(data, json_floats=True)
@@ -290,6 +293,21 @@ def _json_loads(body: bytes | str) -> Any:
     if _colons(raw) != members or big_floats:
         _exact_json_check(raw)
     return data
+
+
+@contextmanager
+def _collector_paused() -> Iterator[None]:
+    """No cyclic garbage collection while a parser builds a tree (which has no cycles): else
+    the collector rescans the growing tree every 700 new containers, and 4 MB of `[[],[],...]`
+    parses in 1.2 s instead of 0.18. Restores the previous state; another thread's pause
+    overlapping this one at worst re-enables collection early."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 def _colons(raw: bytes) -> int:
@@ -349,8 +367,9 @@ def _msgpack_loads(body: bytes) -> Any:
 
     try:
         # lengths are bounded by the body's (msgpack's default): no header allocates more
-        return msgpack.unpackb(body, raw=False, strict_map_key=True,
-                               object_pairs_hook=_unique_pairs, ext_hook=_refuse_ext)
+        with _collector_paused():
+            return msgpack.unpackb(body, raw=False, strict_map_key=True,
+                                   object_pairs_hook=_unique_pairs, ext_hook=_refuse_ext)
     except ProtocolError:
         raise
     except msgpack.StackError:
