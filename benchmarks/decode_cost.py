@@ -1,7 +1,7 @@
 """What the service's body decoder costs per request, alone: bytes in, checked StepRequest out.
 
 `python -m benchmarks.decode_cost --bundle PATH [--reps 2000] [--seed 0] [--baseline REV]
-[--hostile REPS] [--json OUT]`
+[--clock cpu|wall] [--hostile REPS] [--json OUT]`
 
 The strict decoder (service/protocol.py) adds checks to every body: encoding, nesting depth,
 element count, integer range, duplicate keys. This times them where they run, on one valid
@@ -53,6 +53,7 @@ class DecodeCostConfig:
     seed: int = 0
     baseline: str | None = None
     """A git revision whose service/protocol.py is timed beside the current one."""
+    clock: str = "cpu"
     json_out: Path | None = None
 
 
@@ -88,7 +89,13 @@ def bodies(manifest: Manifest, seed: int) -> dict[str, tuple[bytes, str]]:
     }
 
 
+CLOCKS: dict[str, Callable[[], float]] = {"cpu": time.process_time, "wall": time.perf_counter}
+"""cpu (the default): this process's CPU time, which on a shared machine leaves out the time
+slices other processes take in the middle of a call; wall: elapsed time."""
+
+
 def measure(cfg: DecodeCostConfig) -> dict[str, Any]:
+    clock = CLOCKS[cfg.clock]
     manifest = read_manifest(cfg.bundle)
     forms = bodies(manifest, cfg.seed)
     calls: dict[str, Callable[[], object]] = {}
@@ -112,13 +119,14 @@ def measure(cfg: DecodeCostConfig) -> dict[str, Any]:
     for i in range(cfg.reps):
         for j in range(len(names)):
             name = names[(i + j) % len(names)]
-            t0 = time.perf_counter()
+            t0 = clock()
             calls[name]()
-            times[name].append((time.perf_counter() - t0) * 1e6)
+            times[name].append((clock() - t0) * 1e6)
     return {
         "bundle": f"{manifest.name} {manifest.version}",
         "reps": cfg.reps,
         "baseline": cfg.baseline,
+        "clock": cfg.clock,
         "unit": "us",
         "body_bytes": {form: len(raw) for form, (raw, _) in forms.items()},
         "timings": {n: stats(v) for n, v in times.items()},
@@ -139,7 +147,7 @@ def hostile_bodies(size: int = MAX_BODY_BYTES) -> dict[str, bytes]:
     }
 
 
-def measure_hostile(reps: int) -> dict[str, dict[str, float]]:
+def measure_hostile(reps: int, clock: Callable[[], float]) -> dict[str, dict[str, float]]:
     """orjson.loads alone against decode_body (orjson plus the checks), ms, interleaved."""
     import orjson
 
@@ -154,9 +162,9 @@ def measure_hostile(reps: int) -> dict[str, dict[str, float]]:
     for _ in range(reps):
         for name, raw in bodies_.items():
             for what, fn in (("orjson.loads", orjson.loads), ("decode_body", decode)):
-                t0 = time.perf_counter()
+                t0 = clock()
                 fn(raw)
-                times.setdefault(f"{what} ({name})", []).append((time.perf_counter() - t0) * 1e3)
+                times.setdefault(f"{what} ({name})", []).append((clock() - t0) * 1e3)
     return {n: stats(v) for n, v in times.items()}
 
 
@@ -168,6 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=DecodeCostConfig.seed)
     p.add_argument("--baseline", default=None, metavar="REV",
                    help="also time service/protocol.py as of this git revision")
+    p.add_argument("--clock", choices=sorted(CLOCKS), default=DecodeCostConfig.clock,
+                   help="cpu: process CPU time (default; robust to a shared machine); wall")
     p.add_argument("--hostile", type=int, default=0, metavar="REPS",
                    help="also time 4 MB JSON bodies of tiny items, REPS times each")
     p.add_argument("--json", type=Path, default=None, dest="json_out")
@@ -177,15 +187,16 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     res = measure(DecodeCostConfig(bundle=a.bundle, reps=a.reps, seed=a.seed,
-                                   baseline=a.baseline, json_out=a.json_out))
-    print(f"{res['bundle']}: {res['reps']} reps each, microseconds")
+                                   baseline=a.baseline, clock=a.clock, json_out=a.json_out))
+    print(f"{res['bundle']}: {res['reps']} reps each, microseconds ({a.clock} time)")
     for form, n in res["body_bytes"].items():
         print(f"  body {form}: {n:,d} B")
     for name, s in res["timings"].items():
         print(f"  {name:<62} p50 {s['p50']:8.1f}  p99 {s['p99']:8.1f}")
     if a.hostile:
-        res["hostile_ms"] = measure_hostile(a.hostile)
-        print(f"hostile bodies of {MAX_BODY_BYTES:,d} B, {a.hostile} reps each, milliseconds")
+        res["hostile_ms"] = measure_hostile(a.hostile, CLOCKS[a.clock])
+        print(f"hostile bodies of {MAX_BODY_BYTES:,d} B, {a.hostile} reps each, milliseconds "
+              f"({a.clock} time)")
         for name, s in res["hostile_ms"].items():
             print(f"  {name:<62} p50 {s['p50']:8.1f}  max {s['max']:8.1f}")
     if a.json_out:
