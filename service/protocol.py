@@ -19,8 +19,7 @@ import json
 import math
 import re
 from array import array
-from collections.abc import Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Mapping, Sequence
 from itertools import chain
 from typing import Any, Literal
 
@@ -271,6 +270,7 @@ _CONTAINERS = frozenset([list, dict])
 _CHECKED = frozenset([int, float])
 _INERT = frozenset([str, bytes, bool, type(None)])
 """Leaves with nothing to check."""
+_GC_PAUSE_BYTES = 1 << 18
 _BOMS = (b"\xef\xbb\xbf", b"\xfe\xff", b"\xff\xfe", b"\x00\x00\xfe\xff")
 _NUMBER_TOKEN = re.compile(r"-?[0-9]+(\.[0-9]*)?([eE][-+]?[0-9]*)?")
 
@@ -281,8 +281,7 @@ def _json_loads(body: bytes | str) -> Any:
         raise ProtocolError(400, "malformed_body", "the body is not UTF-8 JSON (RFC 8259 section "
                             "8.1: no byte-order mark, no UTF-16 or UTF-32)")
     try:
-        with _collector_paused():
-            data = orjson.loads(raw)
+        data = _without_gc(lambda: orjson.loads(raw), len(raw))
     except orjson.JSONDecodeError as e:
         raise _json_refusal(e) from None
     members, big_floats = _check_tree(data, json_floats=True)
@@ -295,19 +294,19 @@ def _json_loads(body: bytes | str) -> Any:
     return data
 
 
-@contextmanager
-def _collector_paused() -> Iterator[None]:
-    """No cyclic garbage collection while a parser builds a tree (which has no cycles): else
-    the collector rescans the growing tree every 700 new containers, and 4 MB of `[[],[],...]`
-    parses in 1.2 s instead of 0.18. Restores the previous state; another thread's pause
-    overlapping this one at worst re-enables collection early."""
-    was = gc.isenabled()
+def _without_gc(parse: Callable[[], Any], size: int) -> Any:
+    """Run a parser of a large body with cyclic garbage collection off: the tree it builds has
+    no cycles, and else the collector rescans the growing tree every 700 new containers (4 MB of
+    `[[],[],...]` parses in 1.8 s instead of 0.6). Small bodies (every real request) skip the
+    switch, which costs more than it saves there. Restores the previous state; another thread's
+    pause overlapping this one at worst re-enables collection early."""
+    if size < _GC_PAUSE_BYTES or not gc.isenabled():
+        return parse()
     gc.disable()
     try:
-        yield
+        return parse()
     finally:
-        if was:
-            gc.enable()
+        gc.enable()
 
 
 def _colons(raw: bytes) -> int:
@@ -367,9 +366,9 @@ def _msgpack_loads(body: bytes) -> Any:
 
     try:
         # lengths are bounded by the body's (msgpack's default): no header allocates more
-        with _collector_paused():
-            return msgpack.unpackb(body, raw=False, strict_map_key=True,
-                                   object_pairs_hook=_unique_pairs, ext_hook=_refuse_ext)
+        return _without_gc(lambda: msgpack.unpackb(
+            body, raw=False, strict_map_key=True, object_pairs_hook=_unique_pairs,
+            ext_hook=_refuse_ext), len(body))
     except ProtocolError:
         raise
     except msgpack.StackError:
@@ -393,25 +392,25 @@ def _check_tree(root: Any, *, json_floats: bool) -> tuple[int, bool]:
         node, depth, field = stack.pop()
         if depth > MAX_DEPTH:
             raise ProtocolError(400, "too_deep", f"nesting deeper than {MAX_DEPTH} levels", field)
-        if type(node) is dict and len(node) > 64:  # not a request's: its values as one list
-            members += len(node)
-            stack.append((list(node.values()), depth, field))
-            continue
-        values += len(node)
-        if values > MAX_ELEMENTS:
-            raise ProtocolError(413, "too_large", f"more than {MAX_ELEMENTS} values", field)
+        n = len(node)
         if type(node) is dict:
-            members += len(node)
+            members += n
+            if n > 64:  # not a request's object: its values as one list, counted there
+                stack.append((list(node.values()), depth, field))
+                continue
+            values += n
+            if values > MAX_ELEMENTS:
+                raise ProtocolError(413, "too_large", f"more than {MAX_ELEMENTS} values", field)
             for k, v in node.items():
                 t = type(v)
-                if t in _INERT:
-                    continue
-                f = str(k) if field is None else (f"{field}.{k}" if depth == 2 else field)
                 if t is dict or t is list:
-                    stack.append((v, depth + 1, f))
-                else:
-                    big |= _check_leaf(v, t, f, json_floats)
+                    stack.append((v, depth + 1, _child(field, k, depth)))
+                elif t not in _INERT:
+                    big |= _check_leaf(v, t, _child(field, k, depth), json_floats)
             continue
+        values += n
+        if values > MAX_ELEMENTS:
+            raise ProtocolError(413, "too_large", f"more than {MAX_ELEMENTS} values", field)
         if _plain_numbers(node):
             continue
         # A list's items by kind, each kind at once: its nested lists flattened into one node
@@ -427,9 +426,9 @@ def _check_tree(root: Any, *, json_floats: bool) -> tuple[int, bool]:
             if depth + 1 > MAX_DEPTH:
                 raise ProtocolError(400, "too_deep", f"nesting deeper than {MAX_DEPTH} levels",
                                     field)
-            n = sum(map(len, dicts))
-            members += n
-            if n:
+            m = sum(map(len, dicts))
+            members += m
+            if m:
                 # the objects' members, one node at the objects' depth; values counts them
                 stack.append((list(chain.from_iterable(map(dict.values, dicts))), depth + 1,
                               field))
@@ -443,17 +442,27 @@ def _check_tree(root: Any, *, json_floats: bool) -> tuple[int, bool]:
     return members, big
 
 
+def _child(field: str | None, key: Any, depth: int) -> str | None:
+    """The field an error names, as pydantic would: `t`, `observation.state`."""
+    if field is None:
+        return str(key)
+    return f"{field}.{key}" if depth == 2 else field
+
+
 def _plain_numbers(node: list[Any]) -> bool:
     """A list of numbers, finite and inside int64, checked at C speed, since an image as nested
     lists is 10^4 numbers: `array('q')` takes only ints inside int64, `array('d')` only numbers,
-    then numpy bounds them; a short list is quicker with sum, min and max. False sends the list
-    item by item (which finds what is wrong)."""
-    if len(node) <= 64:
-        try:  # sum first: it refuses a non-number at once, where min would compare lists
-            return math.isfinite(sum(node)) and min(node, default=0) > -_BIG and max(
-                node, default=0) < _BIG
-        except (TypeError, OverflowError):
-            return False
+    then numpy bounds them; a short list (an action, a shape) is quicker in a plain loop. False
+    sends the list item by item (which finds what is wrong)."""
+    if len(node) <= 32:
+        for x in node:
+            t = type(x)
+            if t is int:
+                if not INT64_MIN < x < INT64_MAX:
+                    return False
+            elif t is not float or not -_BIG < x < _BIG:  # False for NaN and infinities too
+                return False
+        return True
     try:
         array("q", node)
         return True
