@@ -6,9 +6,10 @@
 The strict decoder (service/protocol.py) adds checks to every body: encoding, nesting depth,
 element count, integer range, duplicate keys. This times them where they run, on one valid
 random request of the bundle in four forms (JSON with base64-packed arrays, msgpack with raw
-bytes, and both with nested lists), interleaved round robin so machine noise lands on all forms
-alike: `decode_body` (the parse and the structural checks), `parse_step_request` (and the pydantic
-model), and that followed by `check_step` (everything before the filter runs). With --baseline,
+bytes, and both with nested lists): `decode_body` (the parse and the structural checks),
+`parse_step_request` (and the pydantic model), and that followed by `check_step` (everything
+before the filter runs). All calls run interleaved, in a fresh seeded order every round, so
+machine noise and garbage collection land on all of them alike. With --baseline,
 service/protocol.py as of a git revision is timed in the same loop (its decode_body and
 parse_step_request), so a change to the decoder is measured against the previous one under the
 same machine load. --hostile times 4 MB bodies of tiny items (the most work per byte), orjson
@@ -21,6 +22,7 @@ import argparse
 import contextlib
 import importlib.util
 import json
+import random
 import subprocess
 import sys
 import time
@@ -116,9 +118,12 @@ def measure(cfg: DecodeCostConfig) -> dict[str, Any]:
     for fn in calls.values():
         for _ in range(20):
             fn()
-    for i in range(cfg.reps):
-        for j in range(len(names)):
-            name = names[(i + j) % len(names)]
+    rng = random.Random(cfg.seed)
+    for _ in range(cfg.reps):
+        # a fresh order every round: a call never always follows the same one, and so never
+        # always pays for the garbage collection a heavy predecessor's allocations trigger
+        rng.shuffle(names)
+        for name in names:
             t0 = clock()
             calls[name]()
             times[name].append((clock() - t0) * 1e6)
@@ -192,7 +197,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for form, n in res["body_bytes"].items():
         print(f"  body {form}: {n:,d} B")
     for name, s in res["timings"].items():
-        print(f"  {name:<62} p50 {s['p50']:8.1f}  p99 {s['p99']:8.1f}")
+        print(f"  {name:<62} p50 {s['p50']:8.1f}  p99 {s['p99']:8.1f}  min {s['min']:8.1f}")
     if a.hostile:
         res["hostile_ms"] = measure_hostile(a.hostile, CLOCKS[a.clock])
         print(f"hostile bodies of {MAX_BODY_BYTES:,d} B, {a.hostile} reps each, milliseconds "
