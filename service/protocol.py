@@ -451,9 +451,9 @@ def _child(field: str | None, key: Any, depth: int) -> str | None:
 
 def _plain_numbers(node: list[Any]) -> bool:
     """A list of numbers, finite and inside int64, checked at C speed, since an image as nested
-    lists is 10^4 numbers: `array('q')` takes only ints inside int64, `array('d')` only numbers,
-    then numpy bounds them; a short list (an action, a shape) is quicker in a plain loop. False
-    sends the list item by item (which finds what is wrong)."""
+    lists is 10^4 numbers: `bytes` takes only ints in [0, 255], `array('q')` only ints inside
+    int64, `array('d')` only numbers, then numpy bounds them; a short list (an action, a shape)
+    is quicker in a plain loop. False sends the list item by item (which finds what is wrong)."""
     if len(node) <= 32:
         for x in node:
             t = type(x)
@@ -463,6 +463,11 @@ def _plain_numbers(node: list[Any]) -> bool:
             elif t is not float or not -_BIG < x < _BIG:  # False for NaN and infinities too
                 return False
         return True
+    try:
+        bytes(node)  # ints in [0, 255]: an image, 4 times quicker than array('q')
+        return True
+    except (TypeError, ValueError):
+        pass
     try:
         array("q", node)
         return True

@@ -47,11 +47,6 @@ def manifest_digest(manifest_bytes: bytes) -> str:
     return hashlib.sha256(manifest_bytes).hexdigest()
 
 
-def bundle_digest(bundle_dir: Path | str) -> str:
-    """The digest of the bundle in a folder (of its manifest.json as stored)."""
-    return manifest_digest((Path(bundle_dir) / MANIFEST_NAME).read_bytes())
-
-
 def signed_message(digest: str) -> bytes:
     return SIGNED_CONTEXT + bytes.fromhex(digest)
 

@@ -217,6 +217,11 @@ HIDDEN: dict[str, tuple[bytes, int, str]] = {
     "duplicate-in-big-object": (b"{" + b", ".join(b'"k%d": %d' % (i, i % 7) for i in range(100))
                                 + b', "k5": 0}', 400, "duplicate_key"),
     "duplicate-in-list-of-objects": (b'[{"a": 1}, {"b": 1, "b": 2}]', 400, "duplicate_key"),
+    "pixel-list-then-2^63": (json.dumps([*range(256), 2**63]).encode(), 422, "invalid_request"),
+    "long-int-list-then-2^63": (json.dumps([*range(0, 10**6, 999), 2**63]).encode(), 422,
+                                "invalid_request"),
+    "long-float-list-then-int": (json.dumps([0.5] * 100 + [2**64 - 1]).encode(), 422,
+                                 "invalid_request"),
     "deep-through-objects": (_deep_objects(MAX_DEPTH + 2), 400, "too_deep"),
     "deep-empty-objects": (b"[" * MAX_DEPTH + b"{}" + b"]" * MAX_DEPTH, 400, "too_deep"),
     "deep-mixed": (b"[1, {}, " + b"[" * MAX_DEPTH + b"]" * MAX_DEPTH + b"]", 400, "too_deep"),
@@ -237,6 +242,14 @@ def test_refusals_are_found_wherever_they_hide(name: str) -> None:
         with pytest.raises(ProtocolError) as e:
             decode_body(p(doc), M)
         assert (e.value.status, e.value.code) == (status, code), e.value.message
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_floats_in_long_msgpack_lists(bad: float) -> None:
+    for doc in ([0.25] * 100 + [bad], [[1.0, 2.0]] * 50 + [[bad, 0.0]], [bad] + [1] * 40):
+        with pytest.raises(ProtocolError) as e:
+            decode_body(p({"x": doc}), M)
+        assert (e.value.status, e.value.code, e.value.field) == (422, "non_finite", "x")
 
 
 def test_element_count_reaches_through_objects() -> None:
