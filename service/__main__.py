@@ -63,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the PGD random starts")
     p.add_argument("--start-radius", type=float, default=None, metavar="R",
                    help="radius while ACI has no finite quantile yet (an episode's first "
-                        "steps; default: the bundle's q_max, as DESIGN section 2)")
+                        "steps; default: the bundle's q_max, as docs/design.md says)")
     p.add_argument("--threads", type=int, default=d.intra_op_threads,
                    help="onnxruntime intra-op threads per network")
     p.add_argument("--encoder-threads", type=int, default=d.encoder_threads,

@@ -1,0 +1,213 @@
+"""What the service's body decoder costs per request, alone: bytes in, checked StepRequest out.
+
+`python -m benchmarks.decode_cost --bundle PATH [--reps 2000] [--seed 0] [--baseline REV]
+[--clock cpu|wall] [--hostile REPS] [--json OUT]`
+
+The strict decoder (service/protocol.py) adds checks to every body: encoding, nesting depth,
+element count, integer range, duplicate keys. This times them where they run, on one valid
+random request of the bundle in four forms (JSON with base64-packed arrays, msgpack with raw
+bytes, and both with nested lists): `decode_body` (the parse and the structural checks),
+`parse_step_request` (and the pydantic model), and that followed by `check_step` (everything
+before the filter runs). All calls run interleaved, in a fresh seeded order every round, so
+machine noise and garbage collection land on all of them alike. With --baseline,
+service/protocol.py as of a git revision is timed in the same loop (its decode_body and
+parse_step_request), so a change to the decoder is measured against the previous one under the
+same machine load. --hostile times 4 MB bodies of tiny items (the most work per byte), orjson
+alone against decode_body.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib.util
+import json
+import random
+import subprocess
+import sys
+import time
+import types
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.step_latency import random_action, random_observation, stats
+from service.bundle import Manifest, read_manifest
+from service.protocol import (
+    JSON_TYPE,
+    MAX_BODY_BYTES,
+    MSGPACK_TYPE,
+    decode_body,
+    encode_array,
+    encode_body,
+    parse_step_request,
+)
+from service.validation import check_step
+
+
+@dataclass(frozen=True)
+class DecodeCostConfig:
+    bundle: Path
+    reps: int = 2000
+    seed: int = 0
+    baseline: str | None = None
+    """A git revision whose service/protocol.py is timed beside the current one."""
+    clock: str = "cpu"
+    json_out: Path | None = None
+
+
+def protocol_at(rev: str) -> types.ModuleType:
+    """service/protocol.py as of a git revision, as a module of its own."""
+    root = Path(__file__).resolve().parents[1]
+    src = subprocess.run(["git", "show", f"{rev}:service/protocol.py"], cwd=root, check=True,
+                         capture_output=True, text=True).stdout
+    spec = importlib.util.spec_from_loader(f"protocol_at_{rev}", loader=None)
+    assert spec is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # pydantic resolves the module's annotations through it
+    exec(compile(src, f"{rev}:service/protocol.py", "exec"), mod.__dict__)
+    return mod
+
+
+def bodies(manifest: Manifest, seed: int) -> dict[str, tuple[bytes, str]]:
+    """One valid request in the four forms a client may send, with its content type."""
+    rng = np.random.default_rng(seed)
+    obs = random_observation(manifest, rng)
+    nominal = random_action(manifest, rng).astype(float).tolist()
+
+    def doc(packed: bool, binary: bool) -> dict[str, Any]:
+        o = {k: encode_array(v, binary=binary) if packed else v.tolist() for k, v in obs.items()}
+        return {"episode_id": "bench", "t": 1, "filter": "pessimistic", "observation": o,
+                "nominal_action": nominal}
+
+    return {
+        "JSON, base64 arrays": (encode_body(doc(True, False)), JSON_TYPE),
+        "msgpack, raw-byte arrays": (encode_body(doc(True, True), MSGPACK_TYPE), MSGPACK_TYPE),
+        "JSON, nested lists": (encode_body(doc(False, False)), JSON_TYPE),
+        "msgpack, nested lists": (encode_body(doc(False, True), MSGPACK_TYPE), MSGPACK_TYPE),
+    }
+
+
+CLOCKS: dict[str, Callable[[], float]] = {"cpu": time.process_time, "wall": time.perf_counter}
+"""cpu (the default): this process's CPU time, which on a shared machine leaves out the time
+slices other processes take in the middle of a call; wall: elapsed time."""
+
+
+def measure(cfg: DecodeCostConfig) -> dict[str, Any]:
+    clock = CLOCKS[cfg.clock]
+    manifest = read_manifest(cfg.bundle)
+    forms = bodies(manifest, cfg.seed)
+    calls: dict[str, Callable[[], object]] = {}
+    old = protocol_at(cfg.baseline) if cfg.baseline else None
+    for form, (raw, ctype) in forms.items():
+        calls[f"decode_body ({form})"] = lambda raw=raw, ctype=ctype: decode_body(raw, ctype)
+        calls[f"parse_step_request ({form})"] = (
+            lambda raw=raw, ctype=ctype: parse_step_request(raw, ctype))
+        if old is not None:
+            calls[f"decode_body at {cfg.baseline} ({form})"] = (
+                lambda raw=raw, ctype=ctype: old.decode_body(raw, ctype))
+            calls[f"parse_step_request at {cfg.baseline} ({form})"] = (
+                lambda raw=raw, ctype=ctype: old.parse_step_request(raw, ctype))
+        calls[f"parse + check_step ({form})"] = (
+            lambda raw=raw, ctype=ctype: check_step(parse_step_request(raw, ctype), manifest))
+    names = list(calls)
+    times: dict[str, list[float]] = {n: [] for n in names}
+    for fn in calls.values():
+        for _ in range(20):
+            fn()
+    rng = random.Random(cfg.seed)
+    for _ in range(cfg.reps):
+        # a fresh order every round: a call never always follows the same one, and so never
+        # always pays for the garbage collection a heavy predecessor's allocations trigger
+        rng.shuffle(names)
+        for name in names:
+            t0 = clock()
+            calls[name]()
+            times[name].append((clock() - t0) * 1e6)
+    return {
+        "bundle": f"{manifest.name} {manifest.version}",
+        "reps": cfg.reps,
+        "baseline": cfg.baseline,
+        "clock": cfg.clock,
+        "unit": "us",
+        "body_bytes": {form: len(raw) for form, (raw, _) in forms.items()},
+        "timings": {n: stats(v) for n, v in times.items()},
+    }
+
+
+def hostile_bodies(size: int = MAX_BODY_BYTES) -> dict[str, bytes]:
+    """Bodies of the largest accepted size made of the smallest items: what an attacker sends to
+    make the decoder work hardest per byte."""
+    return {
+        "list of {}": b"[" + b"{}," * (size // 3 - 1) + b"{}]",
+        "list of {} and 1": b"[" + b"{},1," * (size // 5 - 1) + b"{}]",
+        "list of []": b"[" + b"[]," * (size // 3 - 1) + b"[]]",
+        "list of 0": b"[" + b"0," * (size // 2 - 1) + b"0]",
+        "list of {\"a\":0}": b"[" + b'{"a":0},' * (size // 8 - 1) + b'{"a":0}]',
+        "object of 340k keys": b"{" + b",".join(b'"k%d":0' % i for i in range(size // 12)) + b"}",
+        "strings with ':'": b"[" + b'":",' * (size // 4 - 1) + b'":"]',
+    }
+
+
+def measure_hostile(reps: int, clock: Callable[[], float]) -> dict[str, dict[str, float]]:
+    """orjson.loads alone against decode_body (orjson plus the checks), ms, interleaved."""
+    import orjson
+
+    from service.protocol import ProtocolError
+
+    def decode(raw: bytes) -> None:
+        with contextlib.suppress(ProtocolError):
+            decode_body(raw, JSON_TYPE)
+
+    bodies_ = hostile_bodies()
+    times: dict[str, list[float]] = {}
+    for _ in range(reps):
+        for name, raw in bodies_.items():
+            for what, fn in (("orjson.loads", orjson.loads), ("decode_body", decode)):
+                t0 = clock()
+                fn(raw)
+                times.setdefault(f"{what} ({name})", []).append((clock() - t0) * 1e3)
+    return {n: stats(v) for n, v in times.items()}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.decode_cost",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("--bundle", type=Path, required=True)
+    p.add_argument("--reps", type=int, default=DecodeCostConfig.reps)
+    p.add_argument("--seed", type=int, default=DecodeCostConfig.seed)
+    p.add_argument("--baseline", default=None, metavar="REV",
+                   help="also time service/protocol.py as of this git revision")
+    p.add_argument("--clock", choices=sorted(CLOCKS), default=DecodeCostConfig.clock,
+                   help="cpu: process CPU time (default; robust to a shared machine); wall")
+    p.add_argument("--hostile", type=int, default=0, metavar="REPS",
+                   help="also time 4 MB JSON bodies of tiny items, REPS times each")
+    p.add_argument("--json", type=Path, default=None, dest="json_out")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    res = measure(DecodeCostConfig(bundle=a.bundle, reps=a.reps, seed=a.seed,
+                                   baseline=a.baseline, clock=a.clock, json_out=a.json_out))
+    print(f"{res['bundle']}: {res['reps']} reps each, microseconds ({a.clock} time)")
+    for form, n in res["body_bytes"].items():
+        print(f"  body {form}: {n:,d} B")
+    for name, s in res["timings"].items():
+        print(f"  {name:<62} p50 {s['p50']:8.1f}  p99 {s['p99']:8.1f}  min {s['min']:8.1f}")
+    if a.hostile:
+        res["hostile_ms"] = measure_hostile(a.hostile, CLOCKS[a.clock])
+        print(f"hostile bodies of {MAX_BODY_BYTES:,d} B, {a.hostile} reps each, milliseconds "
+              f"({a.clock} time)")
+        for name, s in res["hostile_ms"].items():
+            print(f"  {name:<62} p50 {s['p50']:8.1f}  max {s['max']:8.1f}")
+    if a.json_out:
+        a.json_out.write_text(json.dumps(res, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
