@@ -40,6 +40,8 @@ services:
       - service
       - --bundle
       - exported_models/dubins
+      - --trusted-key
+      - exported_models/trusted_keys/skeptic-bundles.pub
       - --host
       - 0.0.0.0
       - --port
@@ -113,6 +115,8 @@ services:
       - service
       - --bundle
       - exported_models/franka
+      - --trusted-key
+      - exported_models/trusted_keys/skeptic-bundles.pub
       - --host
       - 0.0.0.0
       - --port

@@ -44,6 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m service", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bundle", type=Path, required=True, help="bundle folder (with manifest.json)")
+    p.add_argument("--trusted-key", type=Path, default=None, metavar="PEM",
+                   help="refuse a bundle whose manifest.sig does not verify against this "
+                        "ed25519 public key (committed bundles: "
+                        "exported_models/trusted_keys/skeptic-bundles.pub)")
     p.add_argument("--host", default=d.host, help="bind address (default: loopback only)")
     p.add_argument("--port", type=int, default=d.port)
     p.add_argument("--log-dir", type=Path, default=None, help="audit logs, one JSONL per episode")
@@ -138,7 +142,8 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
                 "not --zenoh-listen")
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
     return ServiceConfig(
-        bundle=a.bundle, host=a.host, port=a.port, log_dir=a.log_dir, filter=a.filter,
+        bundle=a.bundle, trusted_key=a.trusted_key, host=a.host, port=a.port, log_dir=a.log_dir,
+        filter=a.filter,
         token_file=a.token_file, ttl_seconds=a.ttl, max_episodes=a.max_episodes, delta=a.delta,
         pgd_steps=a.pgd_steps, pgd_restarts=a.pgd_restarts, warm_start=a.warm_start,
         seed=a.seed, start_radius=a.start_radius, intra_op_threads=a.threads, fsync=a.fsync,

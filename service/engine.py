@@ -131,6 +131,7 @@ class StepEngine:
         *,
         bundle_name: str,
         bundle_version: str,
+        bundle_digest: str = "",
         config: EngineConfig | None = None,
         audit: AuditLog | None = None,
         metrics: Metrics | None = None,
@@ -140,6 +141,7 @@ class StepEngine:
         self.store = store
         self.bundle_name = bundle_name
         self.bundle_version = bundle_version
+        self.bundle_digest = bundle_digest
         self.config = config or EngineConfig()
         self.audit = audit
         self.metrics = metrics or Metrics()
@@ -339,6 +341,7 @@ class StepEngine:
                 "latency_ms": (self.clock() - job.arrival) * 1e3,
                 "bundle": self.bundle_name,
                 "bundle_version": self.bundle_version,
+                "bundle_digest": self.bundle_digest,
             }
             try:
                 answers[i] = self._encode(response, job.reply_type)

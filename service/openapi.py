@@ -46,13 +46,16 @@ ERROR_SCHEMA: dict[str, Any] = {
     }},
 }
 STEP_ERRORS = {
-    "400": "malformed body (not UTF-8 JSON or msgpack, duplicate keys, too deep)",
+    "400": "malformed body: not UTF-8 JSON or msgpack (malformed_body), a key twice "
+           "(duplicate_key), nested too deep (too_deep)",
     "408": "the body did not arrive within the body timeout",
     "403": "the episode belongs to another client: its episode_secret is missing or wrong",
     "409": "t is behind the episode's last step, or a filter other than the episode's",
-    "413": "the body is larger than this bundle's largest valid step",
+    "413": "the body is larger than this bundle's largest valid step, or holds too many values "
+           "(too_large)",
     "415": "a content type other than JSON or msgpack",
-    "422": "a field does not match the bundle (name, shape, dtype, range, bounds, filter)",
+    "422": "a field does not match the bundle (name, shape, dtype, range, bounds, filter), a "
+           "number outside int64 or not finite (invalid_request, non_finite)",
     "503": "overloaded (the step would miss its deadline), or too many live episodes",
 }
 EPISODE_ERRORS = {"403": "the episode's secret is missing or wrong (X-Episode-Secret)",

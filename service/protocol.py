@@ -126,6 +126,8 @@ class StepResponse(_Model):
     """Server time from the body's arrival to the decision (parse, validate, filter)."""
     bundle: str
     bundle_version: str
+    bundle_digest: str = ""
+    """sha256 of the loaded bundle's manifest (which holds every network's hash)."""
 
 
 class EpisodeSummary(_Model):

@@ -41,6 +41,8 @@ class ServiceConfig:
     """Everything `python -m service` configures; defaults are the safe ones."""
 
     bundle: Path = Path("exported_models/toy")
+    trusted_key: Path | None = None
+    """Public key (PEM) the bundle's signature must verify against; None loads it unverified."""
     host: str = "127.0.0.1"
     port: int = 8000
     log_dir: Path | None = None
@@ -106,8 +108,12 @@ class Runtime:
             config.bundle,
             SessionOptions(intra_op_threads=config.intra_op_threads,
                            role_threads={"encoder": config.encoder_threads}),
+            trusted_key=config.trusted_key,
         )
         m = self.bundle.manifest
+        if not self.bundle.verified:
+            log.warning("bundle %s %s (digest %s) is unverified: no --trusted-key", m.name,
+                        m.version, self.bundle.digest[:16])
         settings = FilterSettings.from_defaults(
             m.filter,
             delta=config.delta,
@@ -136,6 +142,7 @@ class Runtime:
         )
         self.engine = StepEngine(
             self.filter, self.store, bundle_name=m.name, bundle_version=m.version,
+            bundle_digest=self.bundle.digest,
             config=EngineConfig(max_batch=config.max_batch, deadline_ms=config.deadline_ms),
             audit=self.audit, metrics=self.metrics,
         )
@@ -202,6 +209,9 @@ class Runtime:
             "version": m.version,
             "created": m.created,
             "git_revision": m.git_revision,
+            "digest": self.bundle.digest,
+            "verified": self.bundle.verified,
+            "signer": self.bundle.signer,
             "observation": {
                 o.name: {"shape": o.shape, "dtype": o.dtype, "low": o.low, "high": o.high}
                 for o in m.observation

@@ -168,3 +168,38 @@ def test_a_filter_other_than_the_episodes_is_refused(client: TestClient) -> None
     assert client.get("/episodes/f").json()["last_t"] == 0
     assert client.post("/step", json=step_body("f", 1, filter="latentsafe")).status_code == 200
     assert client.post("/step", json=step_body("f", 2)).status_code == 200  # None: the episode's
+
+
+KEY = TOY.parent / "trusted_keys" / "skeptic-bundles.pub"
+
+
+def test_a_service_given_the_key_serves_the_signed_bundle_and_names_its_digest(
+    make_client,  # type: ignore[no-untyped-def]
+) -> None:
+    from service.bundle import bundle_digest
+
+    client: TestClient = make_client(trusted_key=KEY)
+    info = client.get("/model").json()
+    assert info["verified"] is True and info["digest"] == bundle_digest(TOY)
+    r = client.post("/step", json=step_body("signed", 0)).json()
+    assert r["bundle_digest"] == info["digest"]
+    audit = read_episode(client.app.state.runtime.config.log_dir, "signed")
+    assert audit[0]["response"]["bundle_digest"] == info["digest"]
+
+
+def test_a_tampered_bundle_is_refused_by_a_service_given_the_key(tmp_path: Path) -> None:
+    import json
+    import shutil
+    import subprocess
+    import sys
+
+    bundle = tmp_path / "toy"
+    shutil.copytree(TOY, bundle)
+    m = json.loads((bundle / "manifest.json").read_text())
+    m["filter"]["delta"] = -1000.0
+    (bundle / "manifest.json").write_text(json.dumps(m))
+    r = subprocess.run([sys.executable, "-m", "service", "--bundle", str(bundle),
+                        "--trusted-key", str(KEY), "--port", str(free_port())],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "refused" in r.stderr and "changed after it was signed" in r.stderr, r.stderr
