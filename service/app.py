@@ -148,6 +148,10 @@ class StepRoute:
             raise ProtocolError(413, "too_large",
                                 f"body of {int(declared)} bytes exceeds {limit}")
         body = await self._read(receive, limit)
+        if b"deadline_ms" not in body:  # the default deadline: refuse before parsing
+            refusal = rt.engine.precheck()
+            if refusal is not None:
+                raise refusal
         ctype = headers.get(b"content-type", b"").decode("latin-1") or None
         accept = headers.get(b"accept", b"").decode("latin-1")
         reply = MSGPACK_TYPE if MSGPACK_TYPE in accept else JSON_TYPE
@@ -181,6 +185,23 @@ class StepRoute:
                 return b"".join(chunks)
 
 
+LAG_PERIOD = 0.005
+"""How often the event loop's lag is sampled."""
+
+
+async def _watch_loop_lag(runtime: Runtime) -> None:
+    """How late a timer fires is how long a request's next callback waits on the event loop:
+    the engine adds it to every step's predicted wait (a smoothed maximum: it rises at once and
+    decays over about 20 samples), so admission also sees a saturated event loop."""
+    loop = asyncio.get_running_loop()
+    engine = runtime.engine
+    while True:
+        t0 = loop.time()
+        await asyncio.sleep(LAG_PERIOD)
+        late = max(loop.time() - t0 - LAG_PERIOD, 0.0)
+        engine.front_lag = max(late, 0.95 * engine.front_lag + 0.05 * late)
+
+
 def _error(status: int, code: str, message: str, field: str | None = None) -> JSONResponse:
     return JSONResponse({"error": {"code": code, "message": message, "field": field}}, status,
                         headers={"Retry-After": "1"} if status == 503 else None)
@@ -191,7 +212,9 @@ def create_app(runtime: Runtime) -> FastAPI:
     async def lifespan(app: FastAPI):
         if not runtime.ready:
             runtime.warm_up()
+        lag = asyncio.create_task(_watch_loop_lag(runtime))
         yield
+        lag.cancel()
         runtime.close()
 
     app = FastAPI(

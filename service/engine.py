@@ -154,6 +154,9 @@ class StepEngine:
         self._queued = 0
         self._batch_end = 0.0
         self._last_unsaturated = clock()
+        self.front_lag = 0.0
+        """Seconds a request waits in front of the engine before it is submitted (the HTTP
+        event loop's lag, measured by the app): admission counts it too."""
         self._worker: threading.Thread | None = None
         self._stopping = False
 
@@ -181,6 +184,22 @@ class StepEngine:
 
     # -- admission -----------------------------------------------------------------------------
 
+    def precheck(self) -> OverloadedError | None:
+        """The refusal a step with the default deadline would get now, before its body is even
+        parsed (None: it may be admitted), so that refusing under overload costs almost
+        nothing."""
+        cfg = self.config
+        with self._cv:
+            now = self.clock()
+            wait = self._expected_finish(now, behind=False) - now + self.front_lag
+            if wait <= (cfg.deadline_ms - cfg.slack_ms) / 1e3 and self._queued < cfg.max_queue:
+                return None
+            self.metrics.refusals.labels("deadline").inc()
+            self._note_saturation(now, saturated=True)
+        return OverloadedError(
+            f"the service is at capacity: a step would be answered in about {wait * 1e3:.0f} "
+            f"ms, past the default deadline of {cfg.deadline_ms:.0f} ms", retry_after=wait)
+
     def submit(self, req: StepRequest, checked: CheckedStep, *, arrival: float | None = None,
                reply_type: str = JSON_TYPE) -> Future[Answer]:
         """Queue one step; the future holds its Answer or the ProtocolError refusing it.
@@ -202,7 +221,7 @@ class StepEngine:
                 if stored is not None:
                     job.future.set_result(self._encode(stored, reply_type))
                     return job.future
-            expected = self._expected_finish(now, behind=waiting is not None)
+            expected = self._expected_finish(now, behind=waiting is not None) + self.front_lag
             budget = deadline_ms / 1e3 - cfg.slack_ms / 1e3
             if expected - now > budget or self._queued >= cfg.max_queue:
                 cause = "queue_full" if self._queued >= cfg.max_queue else "deadline"

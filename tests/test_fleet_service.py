@@ -203,3 +203,18 @@ def test_a_tampered_bundle_is_refused_by_a_service_given_the_key(tmp_path: Path)
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert "refused" in r.stderr and "changed after it was signed" in r.stderr, r.stderr
+
+
+def test_under_overload_a_step_is_refused_before_its_body_is_parsed(make_client) -> None:  # type: ignore[no-untyped-def]
+    client: TestClient = make_client()
+    eng = client.app.state.runtime.engine
+    eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.2, 0.0, 1.0
+    r = client.post("/step", content=b"{not json at all", headers={"content-type":
+                                                                  "application/json"})
+    assert r.status_code == 503 and r.json()["error"]["code"] == "overloaded"  # not a 400
+    eng.cost.fixed = 0.0001
+    eng.front_lag = 0.5  # a saturated event loop counts as much as a queue
+    r = client.post("/step", json=step_body("lagged", 0))
+    assert r.status_code == 503
+    eng.front_lag = 0.0
+    assert client.post("/step", content=b"{not json at all").status_code == 400
