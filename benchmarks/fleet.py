@@ -1076,8 +1076,50 @@ def config_from_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> Fleet
         drain=a.drain, episode_prefix=a.episode_prefix, label=a.label, quiet=a.quiet)
 
 
+HOLD_MISS_PCT = 0.1
+"""A level is held when p99 < one period and at most this share of deadlines is missed."""
+
+
+def held(level: dict[str, Any], period_ms: float) -> bool:
+    p99 = level["latency_ms"]["p99"]
+    pct = level["missed"]["pct"]
+    return p99 is not None and p99 < period_ms and pct is not None and pct <= HOLD_MISS_PCT
+
+
+def table(runs: Sequence[dict[str, Any]]) -> str:
+    """Markdown: per run the most robots held, then one row per level."""
+    out = ["| run | robots | steps/s | p50 ms | p99 ms | max ms | missed % | refused "
+           "(p99 ms to the 503) | service cores | RSS MB | held |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    summary = []
+    for res in runs:
+        period = float(res.get("deadline_ms") or 1000.0 / 15)
+        name = default_label(res)
+        best = max((lv["robots"] for lv in res["levels"] if held(lv, period)), default=0)
+        summary.append(f"- {name}: holds **{best}** robots (p99 < {period:.1f} ms, "
+                       f"<= {HOLD_MISS_PCT} % missed)")
+        for lv in res["levels"]:
+            lat, miss = lv["latency_ms"], lv["missed"]
+            ref = sum(lv["refusals"].values())
+            rms = (lv.get("refusal_ms") or {}).get("p99")
+            f = (lambda x: "-" if x is None else f"{x:.1f}")  # noqa: E731
+            out.append(
+                f"| {name} | {lv['robots']} | {f(lv['steps_per_s'])} | {f(lat['p50'])} | "
+                f"{f(lat['p99'])} | {f(lat['max'])} | {f(miss['pct'])} | "
+                f"{ref}{'' if not ref else f' ({f(rms)})'} | {f(lv['service_cpu_cores'])} | "
+                f"{f(lv['service_rss_mb']['end'])} | {'yes' if held(lv, period) else 'no'} |")
+    return "\n".join([*summary, "", *out])
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["table"]:
+        files = [Path(x) for x in argv[1:]]
+        if not files:
+            print("usage: python -m benchmarks.fleet table RESULT.json [...]", file=sys.stderr)
+            return 2
+        print(table([json.loads(f.read_text()) for f in files]))
+        return 0
     if argv[:1] == ["plot"]:
         a = build_plot_parser().parse_args(argv[1:])
         runs = [json.loads(f.read_text()) for f in a.results]

@@ -216,3 +216,21 @@ def test_live_zenoh_runs_match_the_services_metrics(tmp_path: Path) -> None:
             totals += res["levels"][0]["answered_total"]
         assert _steps_in_metrics(svc.url) == totals
         assert httpx.get(svc.url + "/health/ready").json()["episodes"] == 0  # all were ended
+
+
+def test_the_table_names_the_most_robots_held() -> None:
+    from benchmarks.fleet import table
+
+    def level(robots: int, p99: float, pct: float) -> dict:
+        return {"robots": robots, "steps_per_s": robots * 15.0,
+                "latency_ms": {"p50": 5.0, "p99": p99, "max": p99 + 1},
+                "missed": {"pct": pct}, "refusals": {"overloaded": 3} if pct else {},
+                "refusal_ms": {"p99": 1.5}, "service_cpu_cores": 1.0,
+                "service_rss_mb": {"end": 100.0}}
+
+    run = {"label": "x", "deadline_ms": 1000 / 15,
+           "levels": [level(8, 20.0, 0.0), level(16, 40.0, 0.05), level(32, 70.0, 0.0),
+                      level(64, 30.0, 5.0)]}
+    out = table([run])
+    assert "x: holds **16** robots" in out  # 32 is too slow, 64 misses too many
+    assert out.count("| x |") == 4 and "3 (1.5)" in out
