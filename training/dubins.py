@@ -64,7 +64,17 @@ class DubinsPreset:
     the head-on doom distance (0.525 at turn radius 0.8). None keeps the co-trained hinge head."""
     margin_fit: MarginFitConfig = field(default_factory=MarginFitConfig)
     baselines: BaselineConfig = field(default_factory=BaselineConfig)
-
+    pgd_steps: int = 1
+    """The bundle's PGD default: 1 step x 1 restart (from the centre), no warm start. The balls
+    are small (q_max 0.12) and V is nearly linear across them, so one normalised-gradient step
+    projected onto the sphere is within 1e-3 of a 100-step x 16-restart solve. On 14,680 states
+    of 300 episodes driven without and with the slippery zone (`training.pgd_states --env dubins`,
+    `benchmarks.pgd_gap --whole-episodes`) no decision differed from that reference, for this as
+    for 20 x 4; random restarts and the warm start changed no decision either, and cost a few
+    per cent a step. Two value calls a step instead of 21."""
+    pgd_restarts: int = 1
+    pgd_warm_start: bool = False
+    """With more than one restart, one would start at the previous step's worst-case offset."""
 
 PRESETS: dict[str, DubinsPreset] = {
     "full": DubinsPreset(),
@@ -470,7 +480,7 @@ def export_bundle(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, model: RSS
     return write_bundle(
         job.out,
         name="dubins" if p.name == "full" else f"dubins-{p.name}",
-        version="1.0.0",
+        version="1.1.0",
         description=(
             "Dubins car (case study 1): 64x64 RGB + (cos, sin) heading, turn rate in "
             "[-1.25, 1.25]. RSSM with Gaussian stochastic units (means as summaries), value by "
@@ -485,8 +495,8 @@ def export_bundle(job: DubinsJob, p: DubinsPreset, env: DubinsConfig, model: RSS
         latent={"deter_size": c.deter, "stoch_size": c.stoch, "stoch_kind": "gaussian",
                 "embed_size": c.embed},
         filter={"delta": p.delta, "gamma": p.value.gamma_end, "aci_alpha": 0.2,
-                "aci_lambda": 0.05, "q_max": q_max, "pgd_steps": 20, "pgd_restarts": 4,
-                **extra},
+                "aci_lambda": 0.05, "q_max": q_max, "pgd_steps": p.pgd_steps,
+                "pgd_restarts": p.pgd_restarts, "pgd_warm_start": p.pgd_warm_start, **extra},
         networks=networks,
         calibration=calibration,
         training={
