@@ -1,7 +1,7 @@
 {
   "format": "skeptic-bundle-signature/1",
   "algorithm": "ed25519",
-  "digest": "f7584f32b17a2d21eae829dfe188cf85e8b4f928bfbc946e2dbf28118ee4193f",
+  "digest": "3cefaf62a464815c7d3b551bcea4e498b4ea9c4e2ecba33337ed56e55bf50ad8",
   "key_id": "ff91e6ed2f0be265",
-  "signature": "xYF+ivu6sMUCQVrKLTuXfyg9ZdrEsniyyXWALWrhFnUi1o7Z7c6u39FBSjQfY5LdUe9vRmLp0VaoMsgcfJXiAg=="
+  "signature": "uqGijr7KGoFBvXG7/iVzEaTTg1PmYDjnXxmavB68M7Ch6HOnnujd8PXVwBYsI9sXSP8ZC3wZhhQg9Uo4Yh9ZBg=="
 }
