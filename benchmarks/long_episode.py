@@ -31,8 +31,10 @@ from service.runtime import Runtime, ServiceConfig
 CHECKPOINTS = (100, 1_000, 10_000, 100_000, 1_000_000)
 
 
-def run(bundle: Path, steps: int, log_dir: Path | None, window: int) -> dict[str, Any]:
-    rt = Runtime(ServiceConfig(bundle=bundle, log_dir=log_dir, aci_window=window))
+def run(bundle: Path, steps: int, log_dir: Path | None, window: int,
+        pgd: tuple[int | None, int | None] = (None, None)) -> dict[str, Any]:
+    rt = Runtime(ServiceConfig(bundle=bundle, log_dir=log_dir, aci_window=window,
+                               pgd_steps=pgd[0], pgd_restarts=pgd[1]))
     rt.warm_up()
     m = rt.bundle.manifest
     if [o.name for o in m.observation] != ["state"]:
@@ -68,6 +70,7 @@ def run(bundle: Path, steps: int, log_dir: Path | None, window: int) -> dict[str
     first, last = marks[0], marks[-1]
     return {
         "bundle": m.name, "version": m.version, "steps": steps, "aci_window": window,
+        "pgd": {"steps": rt.filter.settings.pgd.steps, "restarts": rt.filter.settings.pgd.restarts},
         "checkpoints": marks,
         "latency_ratio": last["latency_ms_median_last_1000"] / first[
             "latency_ms_median_last_1000"],
@@ -84,11 +87,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=1_000_000)
     p.add_argument("--log-dir", type=Path, default=None)
     p.add_argument("--aci-window", type=int, default=1024)
+    p.add_argument("--pgd-steps", type=int, default=None,
+                   help="override the bundle's PGD steps (a shorter run: what grows or not "
+                        "with t is the episode's state, not PGD)")
+    p.add_argument("--pgd-restarts", type=int, default=None)
     p.add_argument("--json", type=Path, default=None)
     a = p.parse_args(argv)
     if a.steps < 100:
         p.error("--steps must be >= 100")
-    res = run(a.bundle, a.steps, a.log_dir, a.aci_window)
+    res = run(a.bundle, a.steps, a.log_dir, a.aci_window, (a.pgd_steps, a.pgd_restarts))
     res["machine"] = machine_info()
     res["command"] = " ".join(["python -m benchmarks.long_episode", *(argv or sys.argv[1:])])
     print(f"latency t = {res['checkpoints'][-1]['t']:,} / t = 100: {res['latency_ratio']:.2f} "
