@@ -11,6 +11,19 @@
 name: skeptic
 
 services:
+  token:
+    # one random bearer token per deployment, shared with the service and the simulators
+    # through the `token` volume (never in the image or the repository)
+    build:
+      context: .
+      dockerfile: docker/Dockerfile.service
+    image: skeptic-service:local
+    user: "0"
+    command: ["python", "-m", "service.auth", "--generate", "/run/skeptic/token", "--mode", "0644"]
+    volumes:
+      - token:/run/skeptic
+    restart: "no"
+
   zenoh:
     image: ${ZENOH_IMAGE:-eclipse/zenoh:1.10.2}
     init: true
@@ -54,10 +67,13 @@ services:
       - dubins
       - --log-dir
       - /data/audit
+      - --token-file
+      - /run/skeptic/token
     ports:
       - "127.0.0.1:8080:8000"   # HTTP: http://127.0.0.1:8080/docs
     volumes:
       - audit:/data/audit
+      - token:/run/skeptic:ro
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health/ready', timeout=2)"]
       interval: 5s
@@ -66,6 +82,8 @@ services:
       start_period: 20s
     restart: on-failure
     depends_on:
+      token:
+        condition: service_completed_successfully
       zenoh:
         condition: service_healthy
 
@@ -78,6 +96,8 @@ services:
       - python
       - -m
       - clients.drive
+      - --token-file
+      - /run/skeptic/token
       - --env
       - dubins
       - --zenoh
@@ -97,7 +117,11 @@ services:
       - --slip-factor
       - "1.5"
     restart: "no"
+    volumes:
+      - token:/run/skeptic:ro
     depends_on:
+      token:
+        condition: service_completed_successfully
       skeptic:
         condition: service_healthy
 
@@ -129,10 +153,13 @@ services:
       - franka
       - --log-dir
       - /data/audit
+      - --token-file
+      - /run/skeptic/token
     ports:
       - "127.0.0.1:8081:8000"
     volumes:
       - audit:/data/audit
+      - token:/run/skeptic:ro
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health/ready', timeout=2)"]
       interval: 5s
@@ -141,6 +168,8 @@ services:
       start_period: 30s
     restart: on-failure
     depends_on:
+      token:
+        condition: service_completed_successfully
       zenoh:
         condition: service_healthy
 
@@ -154,6 +183,8 @@ services:
       - python
       - -m
       - clients.drive
+      - --token-file
+      - /run/skeptic/token
       - --env
       - franka
       - --zenoh
@@ -171,9 +202,14 @@ services:
       - --seed
       - "0"
     restart: "no"
+    volumes:
+      - token:/run/skeptic:ro
     depends_on:
+      token:
+        condition: service_completed_successfully
       skeptic-franka:
         condition: service_healthy
 
 volumes:
   audit: {}
+  token: {}

@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(over zenoh: the token as the request's attachment)")
     p.add_argument("--ttl", type=float, default=d.ttl_seconds, help="idle seconds before eviction")
     p.add_argument("--max-episodes", type=int, default=d.max_episodes)
+    p.add_argument("--max-episodes-per-client", type=int, default=None,
+                   help="live episodes one token's client may hold (token file lines 'NAME "
+                        "TOKEN'; default: all with one client, three quarters with several)")
     p.add_argument("--delta", type=float, default=None, help="override the bundle's threshold")
     p.add_argument("--pgd-steps", type=int, default=None)
     p.add_argument("--pgd-restarts", type=int, default=None)
@@ -144,7 +147,8 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
     return ServiceConfig(
         bundle=a.bundle, trusted_key=a.trusted_key, host=a.host, port=a.port, log_dir=a.log_dir,
         filter=a.filter,
-        token_file=a.token_file, ttl_seconds=a.ttl, max_episodes=a.max_episodes, delta=a.delta,
+        token_file=a.token_file, ttl_seconds=a.ttl, max_episodes=a.max_episodes,
+        max_episodes_per_client=a.max_episodes_per_client, delta=a.delta,
         pgd_steps=a.pgd_steps, pgd_restarts=a.pgd_restarts, warm_start=a.warm_start,
         seed=a.seed, start_radius=a.start_radius, intra_op_threads=a.threads, fsync=a.fsync,
         encoder_threads=a.encoder_threads, aci_window=a.aci_window, max_batch=a.max_batch,

@@ -12,7 +12,6 @@ the route, so the OpenAPI document describes it. The bearer-token check is plain
 from __future__ import annotations
 
 import asyncio
-import hmac
 import logging
 import re
 import time
@@ -25,6 +24,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from service.auth import bearer
 from service.engine import Answer
 from service.logs import RateLimitedLog
 from service.openapi import complete
@@ -96,14 +96,13 @@ class TokenGuard:
         self.runtime = runtime
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        token = self.runtime.token
-        if (token is None or scope["type"] != "http"
-                or scope["path"].startswith(HEALTH_PREFIX)):
+        if self.runtime.tokens is None or scope["type"] != "http":
             await self.app(scope, receive, send)
             return
         header = _headers(scope).get(b"authorization", b"")
-        given = header[7:] if header[:7].lower() == b"bearer " else b""
-        if not hmac.compare_digest(given, token.encode()):
+        ok, client = self.runtime.client_of(bearer(header) if header else b"")
+        scope.setdefault("state", {})[CLIENT_KEY] = client
+        if not ok and not scope["path"].startswith(HEALTH_PREFIX):
             self.runtime.metrics.errors.labels("unauthorized").inc()
             await send_error(send, ProtocolError(401, "unauthorized",
                                                  "a valid bearer token is required"))
@@ -155,12 +154,13 @@ class StepRoute:
         ctype = headers.get(b"content-type", b"").decode("latin-1") or None
         accept = headers.get(b"accept", b"").decode("latin-1")
         reply = MSGPACK_TYPE if MSGPACK_TYPE in accept else JSON_TYPE
+        client = scope.get("state", {}).get(CLIENT_KEY)
         if len(body) <= INLINE_PARSE_BYTES:
-            fut = rt.submit(body, ctype, arrival=arrival, reply_type=reply)
+            fut = rt.submit(body, ctype, arrival=arrival, reply_type=reply, client=client)
         else:
             loop = asyncio.get_running_loop()
-            fut = await loop.run_in_executor(
-                None, lambda: rt.submit(body, ctype, arrival=arrival, reply_type=reply))
+            fut = await loop.run_in_executor(None, lambda: rt.submit(
+                body, ctype, arrival=arrival, reply_type=reply, client=client))
         return await asyncio.wrap_future(fut)
 
     async def _read(self, receive: Receive, limit: int) -> bytes:
@@ -253,20 +253,23 @@ def create_app(runtime: Runtime) -> FastAPI:
                            description="the episode_secret of the episode's first step, if any")
 
     @app.get(ROUTE_EPISODE)
-    async def get_episode(episode_id: str, secret: str | None = secret_header) -> dict[str, Any]:
+    async def get_episode(request: Request, episode_id: str,
+                          secret: str | None = secret_header) -> dict[str, Any]:
         _check_id(episode_id)
-        return runtime.store.get(episode_id, secret)
+        return runtime.store.get(episode_id, secret, _client(request))
 
     @app.get(ROUTE_IMAGINATION)
-    async def imagination(episode_id: str, secret: str | None = secret_header) -> dict[str, Any]:
+    async def imagination(request: Request, episode_id: str,
+                          secret: str | None = secret_header) -> dict[str, Any]:
         """The last step's nominal and worst-case imaginations, decoded (base64 uint8 images)."""
         _check_id(episode_id)
-        return runtime.store.imagination(episode_id, secret)
+        return runtime.store.imagination(episode_id, secret, _client(request))
 
     @app.post(ROUTE_EPISODE_END, response_model=EpisodeSummary)
-    async def end_episode(episode_id: str, secret: str | None = secret_header) -> dict[str, Any]:
+    async def end_episode(request: Request, episode_id: str,
+                          secret: str | None = secret_header) -> dict[str, Any]:
         _check_id(episode_id)
-        return runtime.store.end(episode_id, secret)
+        return runtime.store.end(episode_id, secret, _client(request))
 
     @app.get(ROUTE_MODEL)
     async def model() -> dict[str, Any]:
@@ -277,10 +280,14 @@ def create_app(runtime: Runtime) -> FastAPI:
         return {"status": "live"}
 
     @app.get(ROUTE_READY)
-    async def ready() -> Response:
+    async def ready(request: Request) -> Response:
+        """Ready or not; the bundle and the live episode count only to an authorised caller
+        (anyone, when the service has no token)."""
         ok, why = runtime.health()
         if not ok:
             return _error(503, "not_ready", why)
+        if runtime.tokens is not None and _client(request) is None:
+            return JSONResponse({"status": "ready"})
         return JSONResponse({"status": "ready", "bundle": runtime.bundle.name,
                              "episodes": len(runtime.store)})
 
@@ -294,11 +301,19 @@ def create_app(runtime: Runtime) -> FastAPI:
         if app.openapi_schema is None:
             app.openapi_schema = complete(original_openapi(), runtime.bundle.manifest,
                                           list(runtime.filter.available()),
-                                          token=runtime.token is not None)
+                                          token=runtime.tokens is not None)
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
     return app
+
+
+CLIENT_KEY = "skeptic_client"
+"""Where the token guard leaves the request's client (the ASGI scope's state)."""
+
+
+def _client(request: Request) -> str | None:
+    return getattr(request.state, CLIENT_KEY, None)
 
 
 def _check_id(episode_id: str) -> None:

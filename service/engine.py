@@ -111,10 +111,11 @@ class CostModel:
 
 
 class _Job:
-    __slots__ = ("arrival", "checked", "future", "reply_type", "req", "started")
+    __slots__ = ("arrival", "checked", "client", "future", "reply_type", "req", "started")
 
     def __init__(self, req: StepRequest, checked: CheckedStep, arrival: float,
-                 reply_type: str) -> None:
+                 reply_type: str, client: str | None) -> None:
+        self.client = client
         self.req = req
         self.checked = checked
         self.arrival = arrival
@@ -201,7 +202,7 @@ class StepEngine:
             f"ms, past the default deadline of {cfg.deadline_ms:.0f} ms", retry_after=wait)
 
     def submit(self, req: StepRequest, checked: CheckedStep, *, arrival: float | None = None,
-               reply_type: str = JSON_TYPE) -> Future[Answer]:
+               reply_type: str = JSON_TYPE, client: str | None = None) -> Future[Answer]:
         """Queue one step; the future holds its Answer or the ProtocolError refusing it.
 
         Raises `OverloadedError` at once (nothing queued, nothing changed) when the step could
@@ -210,14 +211,14 @@ class StepEngine:
         arrival = now if arrival is None else arrival
         cfg = self.config
         deadline_ms = cfg.deadline_ms if req.deadline_ms is None else req.deadline_ms
-        job = _Job(req, checked, arrival, reply_type)
+        job = _Job(req, checked, arrival, reply_type, client)
         eid = req.episode_id
         with self._cv:
             if self._stopping or self._worker is None:
                 raise ProtocolError(503, "not_ready", "the step engine is not running")
             waiting = self._busy.get(eid)
             if waiting is None:
-                stored = self.store.retry_answer(req)
+                stored = self.store.retry_answer(req, client)
                 if stored is not None:
                     job.future.set_result(self._encode(stored, reply_type))
                     return job.future
@@ -317,12 +318,15 @@ class StepEngine:
         plans: list[Plan | ProtocolError] = []
         with store.lock:
             new = 0
+            new_by_client: collections.Counter[str | None] = collections.Counter()
             for job in batch:
                 job.started = started
                 m.queue_wait.observe(started - job.arrival)
                 try:
-                    p = store.plan(job.req, pending_new=new)
+                    p = store.plan(job.req, pending_new=new, client=job.client,
+                                   client_new=new_by_client[job.client])
                     new += int(p.is_new)
+                    new_by_client[job.client] += int(p.is_new)
                     plans.append(p)
                 except ProtocolError as e:
                     plans.append(e)

@@ -13,6 +13,7 @@ steps of one episode in flight, so nothing else writes that episode meanwhile.
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import hmac
 import threading
@@ -43,6 +44,13 @@ class Episode:
     gaps: int = 0
     secret: bytes | None = None
     """sha256 of the episode secret its first step carried (None: anyone may step it)."""
+    owner: str | None = None
+    """The token's client that started it (None without tokens)."""
+
+    def check_owner(self, client: str | None) -> None:
+        if self.owner is not None and client != self.owner:
+            raise ProtocolError(403, "not_your_episode",
+                                f"episode {self.id} belongs to another client", "episode_id")
 
     def check_secret(self, given: str | None) -> None:
         """Refuse (403) a request without this episode's secret; state untouched."""
@@ -72,6 +80,7 @@ class StoreConfig:
     default_filter: str = "pessimistic"
     ttl_seconds: float = 600.0
     max_episodes: int = 256
+    max_episodes_per_client: int = 256
 
 
 @dataclass
@@ -105,17 +114,19 @@ class EpisodeStore:
         self.metrics = metrics
         self.clock = clock
         self.episodes: dict[str, Episode] = {}
+        self.per_client: collections.Counter[str] = collections.Counter()
         self.lock = threading.Lock()
         self._last_sweep = -1e18
 
     def __len__(self) -> int:
         return len(self.episodes)
 
-    def retry_answer(self, req: StepRequest) -> dict[str, Any] | None:
+    def retry_answer(self, req: StepRequest, client: str | None = None) -> dict[str, Any] | None:
         """The stored response if `req` repeats its episode's last answered t (cheap, no queue)."""
         with self.lock:
             ep = self.episodes.get(req.episode_id)
             if ep is not None and ep.last_t == req.t and ep.last_response is not None:
+                ep.check_owner(client)
                 ep.check_secret(req.episode_secret)
                 ep.last_seen = self.clock()
                 if self.metrics:
@@ -123,10 +134,12 @@ class EpisodeStore:
                 return ep.last_response
         return None
 
-    def plan(self, req: StepRequest, pending_new: int = 0) -> Plan:
+    def plan(self, req: StepRequest, pending_new: int = 0, client: str | None = None,
+             client_new: int = 0) -> Plan:
         """Classify one step against its episode (call with the lock held); raises the refusal.
 
-        `pending_new`: episodes this batch already plans to create, counted against the cap."""
+        `pending_new` (`client_new`): episodes this batch (this client's steps in it) already
+        plans to create, counted against the caps."""
         now = self.clock()
         self._sweep(now)
         ep = self.episodes.get(req.episode_id)
@@ -137,6 +150,13 @@ class EpisodeStore:
                     503, "too_many_episodes",
                     f"{live} live episodes (cap {self.config.max_episodes})",
                 )
+            if client is not None:
+                held = self.per_client[client] + client_new
+                if held >= self.config.max_episodes_per_client:
+                    raise ProtocolError(
+                        503, "too_many_episodes",
+                        f"client {client} holds {held} live episodes (cap "
+                        f"{self.config.max_episodes_per_client} per client)")
             mode = req.filter or self.config.default_filter
             if mode not in self.safety.available():
                 raise ProtocolError(
@@ -146,9 +166,10 @@ class EpisodeStore:
                 )
             ep = Episode(id=req.episode_id, filter=mode, created=now, last_seen=now,
                          secret=None if req.episode_secret is None
-                         else _digest(req.episode_secret))
+                         else _digest(req.episode_secret), owner=client)
             return Plan(ep, is_new=True, anchor=True, restarted=req.t > 0)
         assert ep.last_t is not None
+        ep.check_owner(client)
         ep.check_secret(req.episode_secret)
         if req.filter is not None and req.filter != ep.filter:
             raise ProtocolError(409, "filter_mismatch",
@@ -172,6 +193,8 @@ class EpisodeStore:
         ep = plan.episode
         if plan.is_new:
             self.episodes[ep.id] = ep
+            if ep.owner is not None:
+                self.per_client[ep.owner] += 1
         elif self.episodes.get(ep.id) is not ep:
             return  # ended (or evicted) while its step was in flight: answered, not kept
         ep.state = state
@@ -183,19 +206,21 @@ class EpisodeStore:
         ep.restarts += int(plan.restarted)
         ep.gaps += int(plan.gap)
 
-    def get(self, episode_id: str, secret: str | None = None) -> dict[str, Any]:
+    def get(self, episode_id: str, secret: str | None = None,
+            client: str | None = None) -> dict[str, Any]:
         with self.lock:
-            ep = self._find(episode_id)
+            ep = self._find(episode_id, client)
             ep.check_secret(secret)
             return {**ep.summary(), "restarts": ep.restarts, "gaps": ep.gaps,
                     "last_response": ep.last_response}
 
-    def imagination(self, episode_id: str, secret: str | None = None) -> dict[str, Any]:
+    def imagination(self, episode_id: str, secret: str | None = None,
+                    client: str | None = None) -> dict[str, Any]:
         """The last step's nominal imagination feat' and, for pessimistic, the worst point of the
         ball, decoded to images by the bundle's decoder (the paper's Fig. 4 pictures)."""
         model = self.safety.model
         with self.lock:
-            ep = self._find(episode_id)
+            ep = self._find(episode_id, client)
             ep.check_secret(secret)
             st = ep.state
             if st is None or st.imagined is None:
@@ -214,20 +239,29 @@ class EpisodeStore:
                 "nominal": {k: v[0] for k, v in pick.items()},
                 "worst": {k: v[1] for k, v in pick.items()} if len(feats) > 1 else None}
 
-    def end(self, episode_id: str, secret: str | None = None) -> dict[str, Any]:
+    def end(self, episode_id: str, secret: str | None = None,
+            client: str | None = None) -> dict[str, Any]:
         with self.lock:
-            ep = self._find(episode_id)
+            ep = self._find(episode_id, client)
             ep.check_secret(secret)
-            del self.episodes[episode_id]
+            self._drop(ep)
             if self.metrics:
                 self.metrics.episodes_live.set(len(self.episodes))
             return ep.summary(ended=True)
 
-    def _find(self, episode_id: str) -> Episode:
+    def _find(self, episode_id: str, client: str | None = None) -> Episode:
         ep = self.episodes.get(episode_id)
         if ep is None:
             raise ProtocolError(404, "unknown_episode", f"no live episode {episode_id!r}", "id")
+        ep.check_owner(client)
         return ep
+
+    def _drop(self, ep: Episode) -> None:
+        del self.episodes[ep.id]
+        if ep.owner is not None:
+            self.per_client[ep.owner] -= 1
+            if self.per_client[ep.owner] <= 0:
+                del self.per_client[ep.owner]
 
     def _sweep(self, now: float) -> None:
         """Evict episodes idle past the TTL (at most once a second, or when the cap is hit)."""
@@ -236,8 +270,8 @@ class EpisodeStore:
             return
         self._last_sweep = now
         ttl = self.config.ttl_seconds
-        for eid in [e.id for e in self.episodes.values() if now - e.last_seen > ttl]:
-            del self.episodes[eid]
+        for ep in [e for e in self.episodes.values() if now - e.last_seen > ttl]:
+            self._drop(ep)
             if self.metrics:
                 self.metrics.evictions.inc()
         if self.metrics:

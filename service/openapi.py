@@ -49,16 +49,19 @@ STEP_ERRORS = {
     "400": "malformed body: not UTF-8 JSON or msgpack (malformed_body), a key twice "
            "(duplicate_key), nested too deep (too_deep)",
     "408": "the body did not arrive within the body timeout",
-    "403": "the episode belongs to another client: its episode_secret is missing or wrong",
+    "403": "the episode belongs to another client (another token's, not_your_episode), or its "
+           "episode_secret is missing or wrong (wrong_secret)",
     "409": "t is behind the episode's last step, or a filter other than the episode's",
     "413": "the body is larger than this bundle's largest valid step, or holds too many values "
            "(too_large)",
     "415": "a content type other than JSON or msgpack",
     "422": "a field does not match the bundle (name, shape, dtype, range, bounds, filter), a "
            "number outside int64 or not finite (invalid_request, non_finite)",
-    "503": "overloaded (the step would miss its deadline), or too many live episodes",
+    "503": "overloaded (the step would miss its deadline), or too many live episodes (in all, "
+           "or of this token's client)",
 }
-EPISODE_ERRORS = {"403": "the episode's secret is missing or wrong (X-Episode-Secret)",
+EPISODE_ERRORS = {"403": "another client's episode, or its secret is missing or wrong "
+                         "(X-Episode-Secret)",
                   "404": "no live episode with this id",
                   "422": "the id does not match the episode id pattern"}
 

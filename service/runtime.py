@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from service.audit import DEFAULT_SEGMENT_BYTES, AuditLog
+from service.auth import Tokens
 from service.bundle import Bundle, BundleError, Manifest, SessionOptions
 from service.engine import Answer, EngineConfig, StepEngine
 from service.episodes import EpisodeStore, StoreConfig
@@ -51,6 +52,9 @@ class ServiceConfig:
     token_file: Path | None = None
     ttl_seconds: float = 600.0
     max_episodes: int = 256
+    max_episodes_per_client: int | None = None
+    """Live episodes one token's client may hold; None: all of them with one client, three
+    quarters with several, so that no client takes every slot."""
     delta: float | None = None
     pgd_steps: int | None = None
     pgd_restarts: int | None = None
@@ -134,10 +138,16 @@ class Runtime:
         self.audit = (AuditLog(config.log_dir, fsync=config.fsync,
                                segment_bytes=config.audit_segment_bytes)
                       if config.log_dir else None)
+        self.tokens = Tokens.read(config.token_file) if config.token_file else None
+        per_client = config.max_episodes_per_client
+        if per_client is None:
+            several = self.tokens is not None and self.tokens.named
+            per_client = -(-3 * config.max_episodes // 4) if several else config.max_episodes
         self.store = EpisodeStore(
             self.filter,
             config=StoreConfig(default_filter=default, ttl_seconds=config.ttl_seconds,
-                               max_episodes=config.max_episodes),
+                               max_episodes=config.max_episodes,
+                               max_episodes_per_client=per_client),
             metrics=self.metrics,
         )
         self.engine = StepEngine(
@@ -146,7 +156,6 @@ class Runtime:
             config=EngineConfig(max_batch=config.max_batch, deadline_ms=config.deadline_ms),
             audit=self.audit, metrics=self.metrics,
         )
-        self.token = _read_token(config.token_file) if config.token_file else None
         self.ready = False
 
     def warm_up(self) -> None:
@@ -182,12 +191,20 @@ class Runtime:
             self.audit.close()
 
     def submit(self, body: bytes, content_type: str | None, *, arrival: float | None = None,
-               reply_type: str = JSON_TYPE) -> Future[Answer]:
-        """Parse, validate and queue one step body (raises the ProtocolError refusing it)."""
+               reply_type: str = JSON_TYPE, client: str | None = None) -> Future[Answer]:
+        """Parse, validate and queue one step body (raises the ProtocolError refusing it);
+        `client`: the token's client, who owns the episodes it starts."""
         t0 = time.perf_counter() if arrival is None else arrival
         req = parse_step_request(body, content_type, max_bytes=self.max_body_bytes)
         checked = check_step(req, self.bundle.manifest)
-        return self.engine.submit(req, checked, arrival=t0, reply_type=reply_type)
+        return self.engine.submit(req, checked, arrival=t0, reply_type=reply_type, client=client)
+
+    def client_of(self, token: bytes) -> tuple[bool, str | None]:
+        """Whether a presented bearer token may pass, and the client it names."""
+        if self.tokens is None:
+            return True, None
+        name = self.tokens.client(token)
+        return name is not None, name
 
     def step(self, body: bytes, content_type: str | None) -> dict[str, Any]:
         """One step, waiting for its answer (for callers without an event loop)."""
@@ -238,8 +255,3 @@ class Runtime:
         }
 
 
-def _read_token(path: Path) -> str:
-    token = Path(path).read_text().strip()
-    if not token:
-        raise ValueError(f"token file {path} is empty")
-    return token

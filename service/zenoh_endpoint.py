@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import atexit
 import contextlib
-import hmac
 import json
 import logging
 import queue
@@ -45,6 +44,7 @@ from typing import Any
 
 import zenoh
 
+from service.auth import bearer
 from service.engine import OverloadedError
 from service.protocol import (
     EPISODE_ID_PATTERN,
@@ -63,6 +63,10 @@ log = logging.getLogger("skeptic.zenoh")
 MODES: tuple[str, ...] = ("peer", "client")
 """First bytes of a msgpack map (a request is always a map); '{' and the rest mean JSON."""
 
+
+HARD_LIMIT = 8
+"""The inbox never holds more than this many times `max_pending` items (plus the engine's
+answers, which are bounded by what was admitted)."""
 
 _LIVE: weakref.WeakSet[ZenohEndpoint] = weakref.WeakSet()
 
@@ -199,8 +203,20 @@ class ZenohEndpoint:
     # -- callbacks: enqueue only ---------------------------------------------------------------
 
     def _enqueue(self, kind: str, obj: Any) -> None:
-        if self._inbox.qsize() >= self.settings.max_pending and kind in ("step", "request"):
-            kind = "overloaded_" + kind
+        """Past `max_pending` waiting items a step is refused (503) rather than queued, and so
+        is every other query past twice that; past `HARD_LIMIT` times it, even the refusal is
+        not queued (a query is finalised unanswered): the inbox stays bounded whatever arrives,
+        and each refusal is counted."""
+        waiting = self._inbox.qsize()
+        if waiting >= HARD_LIMIT * self.settings.max_pending and kind != "answer":
+            self.runtime.metrics.refusals.labels("zenoh_dropped").inc()
+            if isinstance(obj, zenoh.Query):
+                obj.drop()  # finalised without a reply: the querier stops waiting at once
+            return
+        limit = self.settings.max_pending * (1 if kind in ("step", "request") else 2)
+        if waiting >= limit:
+            self.runtime.metrics.refusals.labels("zenoh_queue").inc()
+            kind = "overloaded_request" if kind == "request" else "overloaded_query"
         self._inbox.put((kind, obj))
 
     # -- the worker ----------------------------------------------------------------------------
@@ -212,7 +228,7 @@ class ZenohEndpoint:
         handlers = {"step": self._step_query, "request": self._request_sample,
                     "model": self._model_query, "health": self._health_query,
                     "episode": self._episode_query, "answer": self._deliver,
-                    "overloaded_step": self._overloaded_query,
+                    "overloaded_query": self._overloaded_query,
                     "overloaded_request": self._overloaded_sample}
         stopping = False
         while True:
@@ -239,12 +255,10 @@ class ZenohEndpoint:
         self.runtime.metrics.errors.labels(e.code).inc()
 
     def _authorized(self, attachment: zenoh.ZBytes | None) -> bool:
-        token = self.runtime.token
-        if token is None:
-            return True
-        given = _bytes(attachment).decode(errors="replace")
-        given = given[7:] if given.lower().startswith("bearer ") else given
-        return hmac.compare_digest(given.encode(), token.encode())
+        return self.runtime.client_of(bearer(_bytes(attachment)))[0]
+
+    def _client(self, attachment: zenoh.ZBytes | None) -> str | None:
+        return self.runtime.client_of(bearer(_bytes(attachment)))[1]
 
     def _unauthorized(self) -> ProtocolError:
         return ProtocolError(401, "unauthorized",
@@ -266,7 +280,8 @@ class ZenohEndpoint:
             if not self._authorized(attachment):
                 raise self._unauthorized()
             ctype = content_type_of(encoding, payload)
-            fut = self.runtime.submit(payload, ctype, arrival=arrival, reply_type=ctype)
+            fut = self.runtime.submit(payload, ctype, arrival=arrival, reply_type=ctype,
+                                      client=self._client(attachment))
         except ProtocolError as e:
             self._refuse(origin, e, payload)
             return False
@@ -355,6 +370,9 @@ class ZenohEndpoint:
         if not ok:
             self._reply_err(query, ProtocolError(503, "not_ready", why))
             return
+        if rt.tokens is not None and self._client(query.attachment) is None:
+            self._reply(query, str(query.key_expr), {"status": "ready"})
+            return
         self._reply(query, str(query.key_expr),
                     {"status": "ready", "bundle": rt.bundle.name, "episodes": len(rt.store)})
 
@@ -369,8 +387,9 @@ class ZenohEndpoint:
                                     "ids are 1 to 64 of [A-Za-z0-9_.-]", "id")
             eid = m.group(1)
             secret = _bytes(query.payload).decode(errors="replace") or None  # episode_secret
-            store = self.runtime.store
-            data = store.end(eid, secret) if m.group(2) else store.get(eid, secret)
+            store, client = self.runtime.store, self._client(query.attachment)
+            data = (store.end(eid, secret, client) if m.group(2)
+                    else store.get(eid, secret, client))
         except ProtocolError as e:
             self._reply_err(query, e)
             return

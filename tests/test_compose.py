@@ -86,6 +86,9 @@ def test_the_demo_services_and_the_franka_profile(compose: dict[str, Any]) -> No
     for name, needs in [("skeptic", "zenoh"), ("sim-dubins", "skeptic"),
                         ("skeptic-franka", "zenoh"), ("sim-franka", "skeptic-franka")]:
         assert s[name]["depends_on"][needs]["condition"] == "service_healthy"
+        # every service and simulator waits for the deployment's generated token
+        assert s[name]["depends_on"]["token"]["condition"] == "service_completed_successfully"
+        assert "token:/run/skeptic:ro" in s[name]["volumes"], name
 
 
 def test_dockerfiles_and_what_they_copy_exist(compose: dict[str, Any]) -> None:
@@ -139,9 +142,11 @@ def test_images_carry_no_torch() -> None:
     assert '".[service]"' in (ROOT / "docker" / "Dockerfile.service").read_text()
 
 
-def test_modules_exist_and_flags_parse(compose: dict[str, Any],
-                                       monkeypatch: pytest.MonkeyPatch) -> None:
+def test_modules_exist_and_flags_parse(compose: dict[str, Any], monkeypatch: pytest.MonkeyPatch,
+                                       tmp_path: Path) -> None:
     monkeypatch.setattr("logging.basicConfig", lambda **kw: None)
+    token_file = tmp_path / "token"
+    token_file.write_text("stack-token\n")
     seen = set()
     for name, svc in services(compose).items():
         run = python_module(argv(svc))
@@ -153,7 +158,17 @@ def test_modules_exist_and_flags_parse(compose: dict[str, Any],
         assert (path / "__main__.py").is_file() or path.with_suffix(".py").is_file(), module
         top = module.split(".")[0]
         assert f"COPY {top}/" in dockerfile(svc).read_text(), f"{name}: {top}/ not in the image"
+        if module == "service.auth":
+            from service import auth
+
+            assert "token:/run/skeptic" in svc["volumes"]
+            with pytest.raises(SystemExit):  # the real parser: --generate is required
+                auth.main([])
+            continue
         if module == "service":
+            i = args.index("--token-file")  # the volume exists only in the stack
+            assert args[i + 1] == "/run/skeptic/token", f"{name} serves without the token"
+            args = [*args[:i + 1], str(token_file), *args[i + 2:]]
             c = service_cli.parse_args(args)
             assert c.host == "0.0.0.0" and c.http and c.zenoh_connect == (ROUTER,)
             assert not c.zenoh_multicast and not c.zenoh_listen and c.zenoh_mode == "client"
@@ -169,9 +184,11 @@ def test_modules_exist_and_flags_parse(compose: dict[str, Any],
                     args = [*args[:i + 1], "dubins", *args[i + 2:]]
             p = drive.build_parser()
             a = p.parse_args(args)
+            assert a.token_file == Path("/run/skeptic/token"), f"{name} sends no token"
+            a.token_file = None  # the volume exists only in the stack
             drive.check_service_args(p, a)
             assert a.zenoh == ROUTER and a.zenoh_mode == "client" and a.rate is not None
-            (needs,) = svc["depends_on"]
+            (needs,) = set(svc["depends_on"]) - {"token"}
             assert _robot_of(compose, needs) == a.robot, (
                 f"{name} talks to skeptic/{a.robot}/, {needs} serves another robot")
         else:

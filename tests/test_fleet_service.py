@@ -218,3 +218,40 @@ def test_under_overload_a_step_is_refused_before_its_body_is_parsed(make_client)
     assert r.status_code == 503
     eng.front_lag = 0.0
     assert client.post("/step", content=b"{not json at all").status_code == 400
+
+
+def test_tokens_name_clients_that_own_their_episodes(make_client, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    tok = tmp_path / "tokens"
+    tok.write_text("# two clients\nlab-a token-a-123456\nlab-b token-b-654321\n")
+    c: TestClient = make_client(token_file=tok, max_episodes=4)
+    a = {"authorization": "Bearer token-a-123456"}
+    b = {"authorization": "Bearer token-b-654321"}
+    assert c.post("/step", json=step_body("a-1", 0), headers=a).status_code == 200
+    for r in (c.post("/step", json=step_body("a-1", 1), headers=b),
+              c.post("/step", json=step_body("a-1", 0), headers=b),  # a retry too
+              c.post("/episodes/a-1/end", headers=b), c.get("/episodes/a-1", headers=b)):
+        assert r.status_code == 403 and r.json()["error"]["code"] == "not_your_episode"
+    assert c.get("/episodes/a-1", headers=a).json()["last_t"] == 0
+    # three quarters of the 4 slots per client: a third episode of lab-a is refused
+    assert c.post("/step", json=step_body("a-2", 0), headers=a).status_code == 200
+    assert c.post("/step", json=step_body("a-3", 0), headers=a).status_code == 200
+    r = c.post("/step", json=step_body("a-4", 0), headers=a)
+    assert r.status_code == 503 and "per client" in r.json()["error"]["message"]
+    assert r.headers["retry-after"]
+    assert c.post("/step", json=step_body("b-1", 0), headers=b).status_code == 200
+    assert c.post("/episodes/a-3/end", headers=a).status_code == 200
+    assert c.post("/step", json=step_body("a-4", 0), headers=a).status_code == 200
+    # readiness says only ready or not without a token
+    assert c.get("/health/ready").json() == {"status": "ready"}
+    assert c.get("/health/ready", headers=a).json()["episodes"] == 4
+
+
+def test_a_bad_token_file_is_refused_with_its_line(tmp_path: Path) -> None:
+    from service.auth import Tokens
+
+    f = tmp_path / "t"
+    for text, why in (("", "empty"), ("a b c\n", ":1"), ("bad/name tok\n", "client name"),
+                      ("x tok\ny tok\n", "twice")):
+        f.write_text(text)
+        with pytest.raises(ValueError, match=why):
+            Tokens.read(f)

@@ -620,3 +620,31 @@ def test_soak_script_reports_latency_and_misses(dubins_tiny_bundle: Path, tmp_pa
     assert set(d["latency_ms"]) == {"p50", "p95", "p99", "max"}
     assert d["deadline_misses"] >= 0 and d["deadline_miss_rate"] is not None
     assert f"| {transport}" in r.stdout
+
+
+def test_zenoh_answers_the_http_battery_with_the_same_codes(served: Served) -> None:
+    """The strict decoder's battery, sent as zenoh queries and over HTTP to the same process:
+    the same status and code each time, no 500, and the episode untouched."""
+    from tests.test_protocol_strict import JSON_BATTERY, MSGPACK_BATTERY
+
+    raw = Raw(served.endpoint)
+    try:
+        with httpx.Client(base_url=served.url, timeout=10.0) as h:
+            assert h.post("/step", json=step_body("battery", 0)).status_code == 200
+            before = h.get("/episodes/battery").json()
+            cases = [(n, b, JSON_TYPE) for n, (b, *_) in JSON_BATTERY.items()]
+            cases += [(n, b, MSGPACK_TYPE) for n, (b, *_) in MSGPACK_BATTERY.items()]
+            compared = 0
+            for name, body, ctype in cases:
+                http = h.post("/step", content=body, headers={"content-type": ctype})
+                ok, payload, _ = raw.get("skeptic/robot/step", body, ctype)
+                assert not ok, name
+                z = json.loads(payload)
+                assert http.status_code < 500 and z["status"] < 500, name
+                assert (z["status"], z["error"]["code"]) == (
+                    http.status_code, http.json()["error"]["code"]), name
+                compared += 1
+            assert compared == len(cases) > 20
+            assert h.get("/episodes/battery").json() == before
+    finally:
+        raw.session.close()
