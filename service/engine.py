@@ -33,6 +33,7 @@ from typing import Any
 from service.audit import AuditLog
 from service.episodes import EpisodeStore, Plan
 from service.filters import NonFiniteOutputError, SafetyFilter, StepInput
+from service.logs import RateLimitedLog
 from service.metrics import Metrics
 from service.protocol import JSON_TYPE, ProtocolError, StepRequest, encode_body
 from service.validation import CheckedStep
@@ -148,6 +149,7 @@ class StepEngine:
         self.metrics = metrics or Metrics()
         self.clock = clock
         self.cost = CostModel()
+        self._log = RateLimitedLog(log)
         self._cv = threading.Condition()
         self._ready: collections.deque[_Job] = collections.deque()
         self._busy: dict[str, collections.deque[_Job]] = {}
@@ -291,7 +293,7 @@ class StepEngine:
             try:
                 self._process(batch, started)
             except Exception:  # the worker never dies on a batch
-                log.exception("batch of %d steps failed", len(batch))
+                self._log("batch", "batch of %d steps failed", len(batch), exc_info=True)
                 err = ProtocolError(500, "internal", "internal error; the episode was not changed")
                 for job in batch:
                     if not job.future.done():
@@ -385,7 +387,7 @@ class StepEngine:
             try:
                 self.audit.append_many(records)
             except OSError as e:
-                log.error("audit log write failed: %s", e)
+                self._log("audit", "audit log write failed: %s", e)
                 for i, _ in kept:
                     answers.pop(i, None)
                     failures[i] = ProtocolError(503, "audit_unavailable",

@@ -46,6 +46,7 @@ import zenoh
 
 from service.auth import bearer
 from service.engine import OverloadedError
+from service.logs import RateLimitedLog
 from service.protocol import (
     EPISODE_ID_PATTERN,
     JSON_TYPE,
@@ -153,6 +154,7 @@ class ZenohEndpoint:
         self._worker: threading.Thread | None = None
         self._pending = 0
         """Steps taken from the inbox and handed to the engine, not yet answered."""
+        self._log = RateLimitedLog(log)
         robot = r"[^/]+" if self.keys.wildcard else re.escape(settings.robot)
         self._episode_key = re.compile(
             rf"^{KEY_ROOT}/{robot}/episodes/([^/]+)(/end)?$")
@@ -246,7 +248,7 @@ class ZenohEndpoint:
             try:
                 deferred = bool(handlers[kind](obj))
             except Exception:  # the worker never dies on a request
-                log.exception("zenoh %s handler failed", kind)
+                self._log(kind, "zenoh %s handler failed", kind, exc_info=True)
             finally:
                 if isinstance(obj, zenoh.Query) and not deferred:
                     obj.drop()  # finalise now: the querier stops waiting for more replies

@@ -275,3 +275,23 @@ def test_audit_rotates_by_size_and_keeps_every_line(tmp_path: Path) -> None:
         f.write(b'{"episode_id": "ep0", "t": ')
     assert len(read_episode(tmp_path, "ep0")) == len(range(0, 200, 3))
     assert not math.isnan(files[0].stat().st_mtime)
+
+
+def test_a_flood_of_errors_is_logged_once_a_period_with_a_count(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    import logging
+
+    from service.logs import RateLimitedLog
+
+    rl = RateLimitedLog(logging.getLogger("skeptic.test"), period=3600.0)
+    with caplog.at_level(logging.ERROR, logger="skeptic.test"):
+        for i in range(1000):
+            rl("internal", "boom %d", i)
+        rl("other", "another kind")
+    msgs = [r.getMessage() for r in caplog.records]
+    assert msgs == ["boom 0", "another kind"]
+    rl.period = 0.0  # the period is over: the next line says how many were held back
+    with caplog.at_level(logging.ERROR, logger="skeptic.test"):
+        rl("internal", "boom again")
+    assert caplog.records[-1].getMessage() == "boom again (999 more like it in the last 0 s)"

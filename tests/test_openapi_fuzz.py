@@ -69,6 +69,8 @@ def _fuzz(url: str, headers: dict[str, str]) -> Counter[tuple[str, str, int]]:
 
 def _check(seen: Counter[tuple[str, str, int]]) -> None:
     accepted = sum(n for (m, p, code), n in seen.items() if p == "/step" and code == 200)
+    print(f"fuzzed {sum(seen.values())} cases, {accepted} accepted steps:",
+          dict(sorted(seen.items())))  # shown with -s; docs/results/reliability.md quotes it
     assert accepted > 0, seen
     assert all(code < 500 or code == 503 for (_, _, code) in seen), seen
 

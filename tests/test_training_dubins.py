@@ -87,10 +87,10 @@ def test_pgd_states_drive_dubins_episodes_through_the_bundles_filter(
     # the first centre is the filter's own prediction from the start, under the nominal action
     lm = LatentModel(m)
     obs, info = DubinsEnv(DubinsConfig().no_slip()).reset(seed=seed)
-    h0 = lm.initial()
-    s0 = lm.posterior(h0, lm.embed(obs))
-    nominal = np.array([nominal_action(info["state"], DubinsConfig())], dtype=np.float32)
-    np.testing.assert_allclose(c[0], lm.feat(*lm.dynamics(h0, s0, nominal)), atol=1e-6)
+    h0 = lm.initial(1)  # the model's calls are batched: one episode is a batch of one
+    s0 = lm.posterior(h0, lm.embed({k: np.asarray(v)[None] for k, v in obs.items()}))
+    nominal = np.array([[nominal_action(info["state"], DubinsConfig())]], dtype=np.float32)
+    np.testing.assert_allclose(c[0], lm.feat(*lm.dynamics(h0, s0, nominal))[0], atol=1e-6)
     # the same start with the zone: identical until the car has taken a step in the zone
     a, b = c[ep == 0], c[ep == 2]
     k = int(np.argmax(d["in_zone"][ep == 2]))
