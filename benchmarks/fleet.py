@@ -36,6 +36,7 @@ far the numbers are the code's and how far the machine's.
 
 from __future__ import annotations
 
+import abc
 import argparse
 import collections
 import contextlib
@@ -344,24 +345,26 @@ class Ledger:
 # Transports: send a robot's step, deliver answers to the ledger
 
 
-class Driver:
+class Driver(abc.ABC):
     """How a level reaches the service. `wait` blocks up to `seconds` delivering answers."""
 
+    @abc.abstractmethod
     def send(self, robot: int, t: int) -> None:
-        raise NotImplementedError
+        """Send robot's step t (its pre-built body with t patched in)."""
 
     def collect(self) -> None:
         """Deliver what has arrived, without blocking."""
         self.wait(0.0)
 
+    @abc.abstractmethod
     def wait(self, seconds: float) -> None:
-        raise NotImplementedError
+        """Deliver answers to the ledger for up to `seconds`."""
 
-    def abandon(self, robot: int) -> None:
+    def abandon(self, robot: int) -> None:  # noqa: B027 - most drivers have nothing to forget
         """The robot's outstanding request was given up (its answer must not be matched)."""
 
-    def close(self) -> None:
-        pass
+    def close(self) -> None:  # noqa: B027 - most drivers hold nothing to release
+        """Release sockets or sessions."""
 
 
 class _Conn:
