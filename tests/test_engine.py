@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from benchmarks.step_latency import random_action, random_observation
 from service.aci import ACIConfig
 from service.audit import AuditLog, read_episode, segments
 from service.bundle import Bundle
@@ -28,31 +29,14 @@ def _filter(bundle: Path, **kw: object) -> SafetyFilter:
     return SafetyFilter(LatentModel(b), FilterSettings.from_defaults(b.manifest.filter, **kw))
 
 
-def _random_obs(b: Bundle, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    out = {}
-    for o in b.manifest.observation:
-        if o.dtype == "uint8":
-            out[o.name] = rng.integers(0, 256, size=o.shape, dtype=np.uint8)
-        else:
-            lo = -3.0 if o.low is None else o.low
-            hi = 3.0 if o.high is None else o.high
-            out[o.name] = rng.uniform(lo, hi, size=o.shape).astype(np.float32)
-    return out
-
-
-def _random_action(b: Bundle, rng: np.random.Generator) -> np.ndarray:
-    a = b.manifest.action
-    return rng.uniform(a.low, a.high).astype(np.float32).reshape(a.shape)
-
-
 def _compare_batched_with_single(safety: SafetyFilter, episodes: int, steps: int,
                                  seed: int) -> int:
     """Step `episodes` episodes alone and as one batch per t; every decision must agree."""
     b = safety.model.bundle
     rng = np.random.default_rng(seed)
     modes = list(safety.available())
-    plan = [[(_random_obs(b, rng), _random_action(b, rng)) for _ in range(steps)]
-            for _ in range(episodes)]
+    plan = [[(random_observation(b.manifest, rng), random_action(b.manifest, rng))
+             for _ in range(steps)] for _ in range(episodes)]
     mode_of = [modes[i % len(modes)] for i in range(episodes)]
     single = [None] * episodes
     batched = [None] * episodes
