@@ -14,6 +14,7 @@ t = 1M within 20 % of t = 100, RSS growth under 10 MB. What keeps them is the bo
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import math
 import sys
@@ -41,7 +42,7 @@ def run(bundle: Path, steps: int, log_dir: Path | None, window: int,
         raise SystemExit("error: this benchmark drives the toy bundle (observation 'state')")
     proc = psutil.Process()
     rng = np.random.default_rng(0)
-    lat: list[float] = []
+    lat: collections.deque[float] = collections.deque(maxlen=1000)  # bounded like the service
     marks: list[dict[str, Any]] = []
     want = [c for c in CHECKPOINTS if c <= steps]
     x = np.array([-3.0, 0.5])
@@ -56,14 +57,13 @@ def run(bundle: Path, steps: int, log_dir: Path | None, window: int,
             rt.step(body, MSGPACK_TYPE)
             lat.append(time.perf_counter() - s)
             if want and t + 1 >= want[0]:
-                window_ms = np.median(lat[-1000:]) * 1e3
+                window_ms = np.median(lat) * 1e3
                 marks.append({"t": t + 1, "latency_ms_median_last_1000": float(window_ms),
                               "rss_mb": proc.memory_info().rss / 2**20,
                               "elapsed_s": time.perf_counter() - t0})
                 print(f"t = {t + 1:>9,}: step {window_ms:.3f} ms (median of the last 1,000), "
                       f"RSS {marks[-1]['rss_mb']:.1f} MB", flush=True)
                 want.pop(0)
-                lat = lat[-1000:]
     finally:
         ep = rt.store.get("long") if len(rt.store) else None
         rt.close()
