@@ -54,7 +54,7 @@ services:
       - --bundle
       - exported_models/dubins
       - --trusted-key
-      - exported_models/trusted_keys/skeptic-bundles.pub
+      - keys/skeptic-bundles.pub
       - --host
       - 0.0.0.0
       - --port
@@ -140,7 +140,7 @@ services:
       - --bundle
       - exported_models/franka
       - --trusted-key
-      - exported_models/trusted_keys/skeptic-bundles.pub
+      - keys/skeptic-bundles.pub
       - --host
       - 0.0.0.0
       - --port

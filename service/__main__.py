@@ -47,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trusted-key", type=Path, default=None, metavar="PEM",
                    help="refuse a bundle whose manifest.sig does not verify against this "
                         "ed25519 public key (committed bundles: "
-                        "exported_models/trusted_keys/skeptic-bundles.pub)")
+                        "keys/skeptic-bundles.pub)")
     p.add_argument("--host", default=d.host, help="bind address (default: loopback only)")
     p.add_argument("--port", type=int, default=d.port)
     p.add_argument("--log-dir", type=Path, default=None, help="audit logs, one JSONL per episode")

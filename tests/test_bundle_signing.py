@@ -26,7 +26,7 @@ from training.signing import generate_keypair, sign_bundle
 
 ROOT = Path(__file__).resolve().parents[1]
 TOY = ROOT / "exported_models" / "toy"
-COMMITTED_KEY = ROOT / "exported_models" / "trusted_keys" / "skeptic-bundles.pub"
+COMMITTED_KEY = ROOT / "keys" / "skeptic-bundles.pub"
 
 
 @pytest.fixture(scope="module")

@@ -170,7 +170,7 @@ def test_a_filter_other_than_the_episodes_is_refused(client: TestClient) -> None
     assert client.post("/step", json=step_body("f", 2)).status_code == 200  # None: the episode's
 
 
-KEY = TOY.parent / "trusted_keys" / "skeptic-bundles.pub"
+KEY = TOY.parents[1] / "keys" / "skeptic-bundles.pub"
 
 
 def test_a_service_given_the_key_serves_the_signed_bundle_and_names_its_digest(
