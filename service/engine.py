@@ -198,7 +198,6 @@ class StepEngine:
             if wait <= (cfg.deadline_ms - cfg.slack_ms) / 1e3 and self._queued < cfg.max_queue:
                 return None
             self.metrics.refusals.labels("deadline").inc()
-            self._note_saturation(now, saturated=True)
         return OverloadedError(
             f"the service is at capacity: a step would be answered in about {wait * 1e3:.0f} "
             f"ms, past the default deadline of {cfg.deadline_ms:.0f} ms", retry_after=wait)
@@ -229,13 +228,12 @@ class StepEngine:
             if expected - now > budget or self._queued >= cfg.max_queue:
                 cause = "queue_full" if self._queued >= cfg.max_queue else "deadline"
                 self.metrics.refusals.labels(cause).inc()
-                self._note_saturation(now, saturated=True)
                 wait_ms = (expected - now) * 1e3
                 raise OverloadedError(
                     f"the service is at capacity: this step would be answered in about "
                     f"{wait_ms:.0f} ms, past its deadline of {deadline_ms:.0f} ms",
                     retry_after=max(expected - now, 0.001))
-            self._note_saturation(now, saturated=False)
+            self._mark_unsaturated(now)
             if waiting is None:
                 self._busy[eid] = collections.deque()
                 self._ready.append(job)
@@ -257,9 +255,9 @@ class StepEngine:
             t += self.cost.predict(1)
         return t
 
-    def _note_saturation(self, now: float, saturated: bool) -> None:
-        if not saturated:
-            self._last_unsaturated = now
+    def _mark_unsaturated(self, now: float) -> None:
+        """A moment when a new step could be admitted (or nothing waited)."""
+        self._last_unsaturated = now
 
     def saturated(self) -> bool:
         """Refusing without a break for `saturation_seconds`: a load balancer should look
@@ -288,7 +286,7 @@ class StepEngine:
                 now = self.clock()
                 self._batch_end = now + self.cost.predict(n)
                 if not self._ready:
-                    self._note_saturation(now, saturated=False)
+                    self._mark_unsaturated(now)
             started = self.clock()
             try:
                 self._process(batch, started)

@@ -197,11 +197,10 @@ def test_saturation_turns_after_refusing_without_a_break() -> None:
     eng.clock = lambda: now[0]
     eng._last_unsaturated = now[0]
     eng._queued = 3  # pretend steps are queued
-    eng._note_saturation(now[0], saturated=True)
     assert not eng.saturated()
     now[0] += 2.5
     assert eng.saturated()
-    eng._note_saturation(now[0], saturated=False)
+    eng._mark_unsaturated(now[0])
     assert not eng.saturated()
     eng._queued = 0
     eng.stop()
