@@ -194,7 +194,7 @@ class StepEngine:
         cfg = self.config
         with self._cv:
             now = self.clock()
-            wait = self._expected_finish(now, behind=False) - now + self.front_lag
+            wait = self._expected_finish(now, behind=False) - now + self._lag()
             if wait <= (cfg.deadline_ms - cfg.slack_ms) / 1e3 and self._queued < cfg.max_queue:
                 return None
             self.metrics.refusals.labels("deadline").inc()
@@ -223,7 +223,7 @@ class StepEngine:
                 if stored is not None:
                     job.future.set_result(self._encode(stored, reply_type))
                     return job.future
-            expected = self._expected_finish(now, behind=waiting is not None) + self.front_lag
+            expected = self._expected_finish(now, behind=waiting is not None) + self._lag()
             budget = deadline_ms / 1e3 - cfg.slack_ms / 1e3
             if expected - now > budget or self._queued >= cfg.max_queue:
                 cause = "queue_full" if self._queued >= cfg.max_queue else "deadline"
@@ -254,6 +254,11 @@ class StepEngine:
         if behind:
             t += self.cost.predict(1)
         return t
+
+    def _lag(self) -> float:
+        """The front's lag counts only while steps are queued: an idle engine answers a new
+        step at once, whatever one slow body did to the event loop a moment ago."""
+        return self.front_lag if self._queued else 0.0
 
     def _mark_unsaturated(self, now: float) -> None:
         """A moment when a new step could be admitted (or nothing waited)."""

@@ -213,8 +213,11 @@ def test_under_overload_a_step_is_refused_before_its_body_is_parsed(make_client)
                                                                   "application/json"})
     assert r.status_code == 503 and r.json()["error"]["code"] == "overloaded"  # not a 400
     eng.cost.fixed = 0.0001
-    eng.front_lag = 0.5  # a saturated event loop counts as much as a queue
-    r = client.post("/step", json=step_body("lagged", 0))
+    eng.front_lag = 0.5  # a slow event loop, but nothing queued: the step is admitted
+    assert client.post("/step", json=step_body("lagged", 0)).status_code == 200
+    eng._queued = 1  # with steps queued, the lag counts as much as the queue
+    r = client.post("/step", json=step_body("lagged", 1))
+    eng._queued = 0
     assert r.status_code == 503
     eng.front_lag = 0.0
     assert client.post("/step", content=b"{not json at all").status_code == 400
