@@ -110,19 +110,43 @@ class TokenGuard:
         await self.app(scope, receive, send)
 
 
-class StepRoute:
-    """`POST /step` without FastAPI's per-request machinery; everything else passes through."""
+def _is_step(scope: Scope) -> bool:
+    return scope["type"] == "http" and scope["path"] == ROUTE_STEP and scope["method"] == "POST"
 
-    def __init__(self, app: ASGIApp, runtime: Runtime) -> None:
-        self.app = app
+
+class ServiceApp(FastAPI):
+    """FastAPI, except that `POST /step` is answered before FastAPI's middleware stack: a fleet's
+    15 Hz steps are the hot path, and the stack's layers (error wrapper, body limit, telemetry,
+    the token guard's scope copy) cost a tenth of the event loop's time per step."""
+
+    step_route: StepRoute | None = None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        route = self.step_route
+        if route is not None and _is_step(scope):
+            await route(scope, receive, send)
+            return
+        await super().__call__(scope, receive, send)
+
+
+class StepRoute:
+    """`POST /step` without FastAPI's per-request machinery (the token is checked here too)."""
+
+    def __init__(self, runtime: Runtime) -> None:
         self.runtime = runtime
         self.log = RateLimitedLog(log)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["path"] != ROUTE_STEP or scope["method"] != "POST":
-            await self.app(scope, receive, send)
-            return
         rt = self.runtime
+        if rt.tokens is not None:
+            header = _headers(scope).get(b"authorization", b"")
+            ok, client = rt.client_of(bearer(header) if header else b"")
+            if not ok:
+                rt.metrics.errors.labels("unauthorized").inc()
+                await send_error(send, ProtocolError(401, "unauthorized",
+                                                     "a valid bearer token is required"))
+                return
+            scope.setdefault("state", {})[CLIENT_KEY] = client
         try:
             answer = await self._step(scope, receive)
         except ProtocolError as e:
@@ -166,23 +190,22 @@ class StepRoute:
     async def _read(self, receive: Receive, limit: int) -> bytes:
         timeout = self.runtime.config.body_timeout
         chunks, size = [], 0
-        loop = asyncio.get_running_loop()
-        end = loop.time() + timeout
-        while True:
-            try:
-                msg = await asyncio.wait_for(receive(), max(end - loop.time(), 0.001))
-            except TimeoutError as e:
-                raise ProtocolError(408, "body_timeout",
-                                    f"the body did not arrive within {timeout:g} s") from e
-            if msg["type"] == "http.disconnect":
-                raise ProtocolError(400, "disconnected", "the client went away mid-body")
-            chunk = msg.get("body", b"")
-            size += len(chunk)
-            if size > limit:
-                raise ProtocolError(413, "too_large", f"body exceeds {limit} bytes")
-            chunks.append(chunk)
-            if not msg.get("more_body", False):
-                return b"".join(chunks)
+        try:
+            async with asyncio.timeout(timeout):  # one timer per body (wait_for makes a Task)
+                while True:
+                    msg = await receive()
+                    if msg["type"] == "http.disconnect":
+                        raise ProtocolError(400, "disconnected", "the client went away mid-body")
+                    chunk = msg.get("body", b"")
+                    size += len(chunk)
+                    if size > limit:
+                        raise ProtocolError(413, "too_large", f"body exceeds {limit} bytes")
+                    chunks.append(chunk)
+                    if not msg.get("more_body", False):
+                        return b"".join(chunks)
+        except TimeoutError as e:
+            raise ProtocolError(408, "body_timeout",
+                                f"the body did not arrive within {timeout:g} s") from e
 
 
 LAG_PERIOD = 0.005
@@ -217,14 +240,14 @@ def create_app(runtime: Runtime) -> FastAPI:
         lag.cancel()
         runtime.close()
 
-    app = FastAPI(
+    app = ServiceApp(
         title="Skeptic safety filter",
         version="0.1.0",
         description="Latent safety filter with ACI-calibrated pessimism (docs/design.md).",
         lifespan=lifespan,
     )
     app.state.runtime = runtime
-    app.add_middleware(StepRoute, runtime=runtime)
+    app.step_route = StepRoute(runtime)
     app.add_middleware(TokenGuard, runtime=runtime)
 
     @app.exception_handler(ProtocolError)

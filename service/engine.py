@@ -162,6 +162,8 @@ class StepEngine:
         event loop's lag, measured by the app): admission counts it too."""
         self._worker: threading.Thread | None = None
         self._stopping = False
+        self._idle = False
+        """The worker waits for work (only then does a submit need to wake it)."""
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -237,7 +239,8 @@ class StepEngine:
             if waiting is None:
                 self._busy[eid] = collections.deque()
                 self._ready.append(job)
-                self._cv.notify()
+                if self._idle:
+                    self._cv.notify()
             else:
                 waiting.append(job)
             self._queued += 1
@@ -283,7 +286,9 @@ class StepEngine:
         while True:
             with self._cv:
                 while not self._ready and not self._stopping:
+                    self._idle = True
                     self._cv.wait()
+                    self._idle = False
                 if not self._ready:
                     return
                 n = min(len(self._ready), cfg.max_batch)

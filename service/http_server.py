@@ -67,40 +67,64 @@ def connection_cap(wanted: int) -> tuple[int, str | None]:
     return wanted, None
 
 
+class _HeaderDeadlines:
+    """Connections whose request headers are still arriving, swept a few times per timeout.
+
+    One sweep timer for the whole server instead of a timer armed and cancelled per request: a
+    keep-alive robot at 15 Hz starts a request every 67 ms, and two timer heap operations per
+    request were a measurable share of the event loop."""
+
+    def __init__(self, timeout: float) -> None:
+        self.timeout = timeout
+        self.period = min(max(timeout / 4, 0.05), 1.0)
+        self.pending: dict[Any, float] = {}
+        self._armed = False
+
+    def start(self, conn: Any, now: float) -> None:
+        self.pending[conn] = now
+        if not self._armed:
+            self._armed = True
+            conn.loop.call_later(self.period, self._sweep, conn.loop)
+
+    def done(self, conn: Any) -> None:
+        self.pending.pop(conn, None)
+
+    def _sweep(self, loop: asyncio.AbstractEventLoop) -> None:
+        now = loop.time()
+        late = [c for c, t in self.pending.items() if now - t > self.timeout]
+        for c in late:
+            del self.pending[c]
+            c._expire()
+        if self.pending:
+            loop.call_later(self.period, self._sweep, loop)
+        else:
+            self._armed = False
+
+
 def _make_protocol(header_timeout: float) -> type:
+    deadlines = _HeaderDeadlines(header_timeout)
+
     class HeaderTimeoutProtocol(_Base):  # type: ignore[valid-type,misc]
         """uvicorn's HTTP protocol with a deadline on every request's headers."""
 
-        _header_timer: asyncio.TimerHandle | None = None
-
-        def _arm(self) -> None:
-            if self._header_timer is None:
-                self._header_timer = self.loop.call_later(header_timeout, self._expire)
-
-        def _disarm(self) -> None:
-            if self._header_timer is not None:
-                self._header_timer.cancel()
-                self._header_timer = None
-
         def _expire(self) -> None:
-            self._header_timer = None
             if not self.transport.is_closing():
                 self.transport.close()
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
-            self._arm()
+            deadlines.start(self, self.loop.time())
 
         def connection_lost(self, exc: Exception | None) -> None:
-            self._disarm()
+            deadlines.done(self)
             super().connection_lost(exc)
 
         def on_message_begin(self) -> None:
             super().on_message_begin()
-            self._arm()
+            deadlines.start(self, self.loop.time())
 
         def on_headers_complete(self) -> None:
-            self._disarm()
+            deadlines.done(self)
             super().on_headers_complete()
 
     if _Base is H11Protocol:  # h11 has no parser callbacks: time the whole connection's start

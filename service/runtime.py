@@ -25,7 +25,7 @@ from service.filters import FilterSettings, SafetyFilter, StepInput
 from service.latent import LatentModel
 from service.metrics import Metrics
 from service.protocol import JSON_TYPE, parse_step_request
-from service.validation import check_step
+from service.validation import StepChecker
 
 log = logging.getLogger("skeptic.service")
 
@@ -134,6 +134,7 @@ class Runtime:
             raise BundleError(f"filter {default!r} needs networks bundle {m.name} does not have; "
                               f"available: {', '.join(self.filter.available())}")
         self.max_body_bytes = config.max_body_bytes or body_limit(m)
+        self.check = StepChecker(m)
         self.metrics = Metrics()
         self.audit = (AuditLog(config.log_dir, fsync=config.fsync,
                                segment_bytes=config.audit_segment_bytes)
@@ -196,7 +197,7 @@ class Runtime:
         `client`: the token's client, who owns the episodes it starts."""
         t0 = time.perf_counter() if arrival is None else arrival
         req = parse_step_request(body, content_type, max_bytes=self.max_body_bytes)
-        checked = check_step(req, self.bundle.manifest)
+        checked = self.check(req)
         return self.engine.submit(req, checked, arrival=t0, reply_type=reply_type, client=client)
 
     def client_of(self, token: bytes) -> tuple[bool, str | None]:

@@ -20,23 +20,41 @@ class CheckedStep:
     executed: np.ndarray | None
 
 
+class StepChecker:
+    """`check_step` for one manifest, with what it reads from the manifest worked out once (the
+    service checks every step of every robot against the same bundle)."""
+
+    def __init__(self, manifest: Manifest) -> None:
+        self.wanted = {o.name: o for o in manifest.observation}
+        self.names = set(self.wanted)
+        self.fields = {name: f"observation.{name}" for name in self.wanted}
+        self.action = manifest.action
+        self.low = np.asarray(manifest.action.low)
+        self.high = np.asarray(manifest.action.high)
+
+    def __call__(self, req: StepRequest) -> CheckedStep:
+        if req.observation.keys() != self.names:
+            given = set(req.observation)
+            missing = sorted(self.names - given)
+            unknown = sorted(given - self.names)
+            if missing:
+                raise ProtocolError(422, "missing_observation", f"missing inputs {missing}",
+                                    "observation")
+            raise ProtocolError(422, "unknown_observation", f"unknown inputs {unknown}",
+                                "observation")
+        obs = {name: _observation(req.observation[name], spec, self.fields[name])
+               for name, spec in self.wanted.items()}
+        nominal = _action(req.nominal_action, self.action, "nominal_action", self.low, self.high)
+        executed = None
+        if req.executed_action is not None:
+            executed = _action(req.executed_action, self.action, "executed_action", self.low,
+                               self.high)
+        return CheckedStep(obs, nominal, executed)
+
+
 def check_step(req: StepRequest, manifest: Manifest) -> CheckedStep:
-    wanted = {o.name: o for o in manifest.observation}
-    missing = sorted(set(wanted) - set(req.observation))
-    unknown = sorted(set(req.observation) - set(wanted))
-    if missing:
-        raise ProtocolError(422, "missing_observation", f"missing inputs {missing}", "observation")
-    if unknown:
-        raise ProtocolError(422, "unknown_observation", f"unknown inputs {unknown}", "observation")
-    obs = {
-        name: _observation(req.observation[name], spec, f"observation.{name}")
-        for name, spec in wanted.items()
-    }
-    nominal = _action(req.nominal_action, manifest.action, "nominal_action")
-    executed = None
-    if req.executed_action is not None:
-        executed = _action(req.executed_action, manifest.action, "executed_action")
-    return CheckedStep(obs, nominal, executed)
+    """A step checked against the manifest (names, shapes, dtypes, ranges, action bounds)."""
+    return StepChecker(manifest)(req)
 
 
 def _observation(payload: object, spec: ObservationInput, field: str) -> np.ndarray:
@@ -63,7 +81,8 @@ def _observation(payload: object, spec: ObservationInput, field: str) -> np.ndar
     return arr
 
 
-def _action(payload: object, spec: ActionSpec, field: str) -> np.ndarray:
+def _action(payload: object, spec: ActionSpec, field: str, low: np.ndarray | None = None,
+            high: np.ndarray | None = None) -> np.ndarray:
     arr = decode_array(payload, field)
     if arr.dtype.kind != "f":
         raise ProtocolError(422, "wrong_dtype", "actions are float arrays", field)
@@ -72,7 +91,8 @@ def _action(payload: object, spec: ActionSpec, field: str) -> np.ndarray:
             422, "wrong_shape", f"shape {list(arr.shape)}, the bundle expects {spec.shape}", field
         )
     flat = arr.reshape(-1)
-    low, high = np.asarray(spec.low), np.asarray(spec.high)
+    low = np.asarray(spec.low) if low is None else low
+    high = np.asarray(spec.high) if high is None else high
     bad = np.nonzero((flat < low) | (flat > high))[0]
     if bad.size:
         i = int(bad[0])

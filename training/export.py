@@ -44,6 +44,7 @@ from service.bundle import (
     write_manifest,
 )
 from service.signature import SIGNATURE_NAME
+from training.graph_passes import optimize
 from training.value_graph import build_value_and_grad
 
 __all__ = [
@@ -272,8 +273,10 @@ def export_onnx(
 ) -> Path:
     """Export with the legacy exporter (fast), batch axis dynamic, bytes deterministic.
 
-    A ``ValueAndGrad`` of a supported MLP is written by ``training.value_graph`` instead: the same
-    function in fewer nodes (the service calls it K + 1 times per pessimistic step).
+    Traced graphs then go through ``training.graph_passes`` (the encoder's centroid products
+    fused into one). A ``ValueAndGrad`` of a supported MLP is written by
+    ``training.value_graph`` instead: the same function in fewer nodes (the service calls it
+    K + 1 times per pessimistic step).
 
     The tracer drops inputs the graph never reads (e.g. the posterior's h in a bundle without a
     deterministic state); the service feeds every role's full signature, so they are put back.
@@ -310,6 +313,7 @@ def export_onnx(
         module.train(was_training)
     model = onnx.load(str(path))
     _restore_inputs(model, example_inputs, input_names)
+    model, _ = optimize(model)  # training/graph_passes.py: the same function, fewer passes
     model.doc_string = ""
     for node in model.graph.node:
         node.doc_string = ""
