@@ -1,7 +1,7 @@
 {
   "format": "skeptic-bundle-signature/1",
   "algorithm": "ed25519",
-  "digest": "8e6e86573f7da863f1002a251cb16069673f8925802c4fa13c6572f027272132",
+  "digest": "b3d03a464b12e34e26cd52d102d414341e1d996c27be3218c38ac9f76908dcf7",
   "key_id": "ff91e6ed2f0be265",
-  "signature": "5E/u8iAhJ2bJYuhDenDxbJ3ZJAbmA2cuB2H5EBWDoBJE6yBh/8fy9vmeWf5tHdYUAAbkYMRk/Yo+VgiZ7bcxAQ=="
+  "signature": "u0deYUKrxAynUYNdvTbFyL8b6B0IXfHNiVPaQUanZTPKOVBHcdmKM9vjvVSHjhnC9AzPKfVLkPapMVmmbksXCw=="
 }
