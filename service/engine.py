@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -39,6 +40,9 @@ from service.protocol import JSON_TYPE, ProtocolError, StepRequest, encode_body
 from service.validation import CheckedStep
 
 log = logging.getLogger("skeptic.engine")
+
+RATE_MEMORY = 0.5
+"""Seconds over which the arrival rate is averaged (a few 15 Hz periods)."""
 
 
 @dataclass(frozen=True)
@@ -107,7 +111,7 @@ class CostModel:
             self.fixed *= scale
             self.per_row *= scale
 
-    def predict(self, n: int) -> float:
+    def predict(self, n: float) -> float:
         return self.fixed + self.per_row * n
 
 
@@ -164,6 +168,9 @@ class StepEngine:
         self._stopping = False
         self._idle = False
         """The worker waits for work (only then does a submit need to wake it)."""
+        self._rate = 0.0
+        self._rate_at = clock()
+        """Steps arriving per second (exponentially forgotten over RATE_MEMORY seconds)."""
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -217,6 +224,7 @@ class StepEngine:
         job = _Job(req, checked, arrival, reply_type, client)
         eid = req.episode_id
         with self._cv:
+            self._arrived(now)
             if self._stopping or self._worker is None:
                 raise ProtocolError(503, "not_ready", "the step engine is not running")
             waiting = self._busy.get(eid)
@@ -247,13 +255,25 @@ class StepEngine:
             self.metrics.queue_depth.set(self._queued)
         return job.future
 
+    def _arrived(self, now: float) -> None:
+        """One more step arrived: the rate decays by exp(-dt / RATE_MEMORY) and gains one."""
+        dt = max(now - self._rate_at, 0.0)
+        self._rate = self._rate * math.exp(-dt / RATE_MEMORY) + 1.0 / RATE_MEMORY
+        self._rate_at = now
+
     def _expected_finish(self, now: float, behind: bool) -> float:
         """When a step admitted now would be answered: after the batch in flight, the full
-        batches ahead of it, and its own (one more if it waits behind its episode's step)."""
+        batches ahead of it, and its own (one more if it waits behind its episode's step).
+
+        Its own batch also holds the steps that arrive until that batch starts (continuous
+        batching takes everything pending): without them, a busy service predicted the wait of
+        a batch it would not run and admitted steps it then answered late."""
         mb = self.config.max_batch
-        t = max(now, self._batch_end)
+        start = max(now, self._batch_end)
         full, rest = divmod(len(self._ready), mb)
-        t += full * self.cost.predict(mb) + self.cost.predict(rest + 1)
+        joining = self._rate * (start - now)
+        own = min(rest + 1 + joining, mb)
+        t = start + full * self.cost.predict(mb) + self.cost.predict(own)
         if behind:
             t += self.cost.predict(1)
         return t

@@ -191,6 +191,30 @@ def test_a_step_that_would_miss_its_deadline_is_refused_at_once() -> None:
         eng.stop()
 
 
+def test_admission_counts_the_steps_that_will_join_its_batch() -> None:
+    """A step arriving while a batch runs is answered after the next batch, which also holds
+    every step that arrives until it starts: a busy service must predict that batch."""
+    eng = _engine()
+    now = [100.0]
+    eng.clock = lambda: now[0]
+    try:
+        eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.0, 0.002, 1.0
+        eng._batch_end = now[0] + 0.040  # a batch in flight for 40 ms more
+        eng._rate, eng._rate_at = 0.0, now[0]
+        assert eng._expected_finish(now[0], behind=False) == pytest.approx(100.042)
+        eng._rate = 500.0  # 20 more steps arrive before the next batch starts
+        assert eng._expected_finish(now[0], behind=False) == pytest.approx(100.040 + 0.002 * 21)
+        eng._rate = 1000.0  # 40 more: 122 ms, past the 15 Hz deadline
+        with pytest.raises(OverloadedError):
+            eng.submit(*_req("busy", 0))
+        assert len(eng.store) == 0 and eng.queue_depth() == 0
+        eng._rate = 0.0  # alone, the same step fits (50 ms)
+        eng._batch_end = 0.0
+        assert eng.submit(*_req("busy", 0)).result(5).response["t"] == 0
+    finally:
+        eng.stop()
+
+
 def test_saturation_turns_after_refusing_without_a_break() -> None:
     now = [100.0]
     eng = _engine(saturation_seconds=2.0)
