@@ -43,6 +43,7 @@ def run(bundle: Path, steps: int, log_dir: Path | None, window: int,
     proc = psutil.Process()
     rng = np.random.default_rng(0)
     lat: collections.deque[float] = collections.deque(maxlen=1000)  # bounded like the service
+    cpu: collections.deque[float] = collections.deque(maxlen=1001)  # process CPU at each step
     marks: list[dict[str, Any]] = []
     want = [c for c in CHECKPOINTS if c <= steps]
     x = np.array([-3.0, 0.5])
@@ -56,13 +57,16 @@ def run(bundle: Path, steps: int, log_dir: Path | None, window: int,
             s = time.perf_counter()
             rt.step(body, MSGPACK_TYPE)
             lat.append(time.perf_counter() - s)
+            cpu.append(time.process_time())
             if want and t + 1 >= want[0]:
                 window_ms = np.median(lat) * 1e3
+                cpu_ms = (cpu[-1] - cpu[0]) / max(len(cpu) - 1, 1) * 1e3
                 marks.append({"t": t + 1, "latency_ms_median_last_1000": float(window_ms),
+                              "cpu_ms_per_step_last_1000": cpu_ms,
                               "rss_mb": proc.memory_info().rss / 2**20,
                               "elapsed_s": time.perf_counter() - t0})
                 print(f"t = {t + 1:>9,}: step {window_ms:.3f} ms (median of the last 1,000), "
-                      f"RSS {marks[-1]['rss_mb']:.1f} MB", flush=True)
+                      f"CPU {cpu_ms:.3f} ms a step, RSS {marks[-1]['rss_mb']:.1f} MB", flush=True)
                 want.pop(0)
     finally:
         ep = rt.store.get("long") if len(rt.store) else None
@@ -72,6 +76,7 @@ def run(bundle: Path, steps: int, log_dir: Path | None, window: int,
         "bundle": m.name, "version": m.version, "steps": steps, "aci_window": window,
         "pgd": {"steps": rt.filter.settings.pgd.steps, "restarts": rt.filter.settings.pgd.restarts},
         "checkpoints": marks,
+        "cpu_ratio": last["cpu_ms_per_step_last_1000"] / first["cpu_ms_per_step_last_1000"],
         "latency_ratio": last["latency_ms_median_last_1000"] / first[
             "latency_ms_median_last_1000"],
         "rss_growth_mb": last["rss_mb"] - first["rss_mb"],
@@ -99,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     res["machine"] = machine_info()
     res["command"] = " ".join(["python -m benchmarks.long_episode", *(argv or sys.argv[1:])])
     print(f"latency t = {res['checkpoints'][-1]['t']:,} / t = 100: {res['latency_ratio']:.2f} "
-          f"(target <= 1.2); RSS growth {res['rss_growth_mb']:.1f} MB (target < 10)")
+          f"(target <= 1.2), CPU a step {res['cpu_ratio']:.2f}; "
+          f"RSS growth {res['rss_growth_mb']:.1f} MB (target < 10)")
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(res, indent=2))
