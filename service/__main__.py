@@ -4,6 +4,12 @@ HTTP (uvicorn) and zenoh share one Runtime, so an episode can step over either. 
 with `--zenoh-listen tcp/HOST:PORT` (peer: others connect to us) and/or `--zenoh-connect
 tcp/HOST:PORT` (a router or another peer); `--zenoh-mode client` when only connecting to a
 router. Multicast scouting stays off unless `--zenoh-multicast`. `--no-http` serves zenoh only.
+
+`--fleet NAME` joins a fleet of workers (docs/deploy.md): any number of such processes, on any
+machines, reaching one zenoh router network, share the robots by shard; robots need no
+configuration beyond the fleet's name.
+
+    python -m service --bundle B --zenoh-connect tcp/ROUTER:7447 --zenoh-mode client --fleet F
 """
 
 from __future__ import annotations
@@ -110,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
     z.add_argument("--robot", default=d.robot,
                    help="key space skeptic/<robot>/... (default: %(default)s); '*' serves every "
                         "robot's key space, each robot its own episodes")
+    z.add_argument("--fleet", default=None, metavar="NAME",
+                   help="join fleet NAME: serve the shards of skeptic/fleet/NAME/shard/<k>/... "
+                        "this worker owns among the live workers (instead of --robot)")
     p.add_argument("--no-http", dest="http", action="store_false",
                    help="serve zenoh only (no uvicorn; --host and --port are ignored)")
     return p
@@ -138,6 +147,13 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         if not getattr(a, name) > 0:
             p.error(f"--{name.replace('_', '-')} must be > 0")
     zenoh_on = bool(a.zenoh_listen or a.zenoh_connect or a.zenoh_multicast)
+    if a.fleet is not None:
+        if not re.fullmatch(ROBOT_PATTERN, a.fleet):
+            p.error(f"--fleet {a.fleet!r} is not 1 to 64 of [A-Za-z0-9_.-]")
+        if not zenoh_on:
+            p.error("--fleet needs a zenoh endpoint (--zenoh-connect to the fleet's router)")
+        if a.robot != ServiceConfig().robot:
+            p.error("--fleet and --robot exclude each other: a fleet worker serves shards")
     if not a.http and not zenoh_on:
         p.error("--no-http needs a zenoh endpoint (--zenoh-listen or --zenoh-connect)")
     if a.zenoh_mode == "client" and (a.zenoh_listen or not a.zenoh_connect):
@@ -158,6 +174,7 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         max_connections=a.max_connections or a.max_episodes + 64, http=a.http,
         zenoh_listen=tuple(a.zenoh_listen), zenoh_connect=tuple(a.zenoh_connect),
         zenoh_mode=a.zenoh_mode, zenoh_multicast=a.zenoh_multicast, robot=a.robot,
+        fleet=a.fleet,
     )
 
 
@@ -190,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
 
         settings = ZenohSettings(listen=config.zenoh_listen, connect=config.zenoh_connect,
                                  robot=config.robot, mode=config.zenoh_mode,
-                                 multicast=config.zenoh_multicast)
+                                 multicast=config.zenoh_multicast, fleet=config.fleet)
         try:
             endpoint = ZenohEndpoint(runtime, settings).start()
         except Exception as e:  # zenoh.ZError (port taken, router unreachable), ValueError

@@ -18,7 +18,7 @@ import hashlib
 import hmac
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -248,6 +248,20 @@ class EpisodeStore:
             if self.metrics:
                 self.metrics.episodes_live.set(len(self.episodes))
             return ep.summary(ended=True)
+
+    def forget(self, episode_ids: Iterable[str]) -> int:
+        """Drop these episodes' state (a fleet worker whose shard moved away), without ending
+        them: a later step starts afresh (restarted, radius q_max). How many were live."""
+        n = 0
+        with self.lock:
+            for eid in episode_ids:
+                ep = self.episodes.get(eid)
+                if ep is not None:
+                    self._drop(ep)
+                    n += 1
+            if self.metrics:
+                self.metrics.episodes_live.set(len(self.episodes))
+        return n
 
     def _find(self, episode_id: str, client: str | None = None) -> Episode:
         ep = self.episodes.get(episode_id)

@@ -85,6 +85,8 @@ class ServiceConfig:
     zenoh_multicast: bool = False
     robot: str = "robot"
     """The zenoh key space is skeptic/<robot>/...; '*' serves every robot's."""
+    fleet: str | None = None
+    """Join this zenoh fleet: serve the shards this worker owns (service.fleet)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property

@@ -11,6 +11,18 @@ Key space (no leading slash; <robot> from `--robot`, default "robot"):
     skeptic/<robot>/episodes/<id>     queryable: GET /episodes/{id}
     skeptic/<robot>/episodes/<id>/end queryable: POST /episodes/{id}/end
 
+In a fleet (`--fleet NAME`, docs/deploy.md) the same keys live under each robot's shard,
+
+    skeptic/fleet/<NAME>/shard/<k>/<robot>/{step,request,action,diagnostics,model,health,episodes}
+
+with k = service.wire.shard_of(robot), and a worker declares the queryables and the subscriber
+of the shards it owns only (service.fleet says how ownership moves). Why the shard in the key
+rather than every worker declaring skeptic/*/step and answering only its own robots: zenoh then
+routes each request to the one owner, with no fan-out to workers that would drop it, no worker
+that must decide to stay silent, and a client that computes k itself needs no directory. A step
+that still reaches a worker after its shard left (queued in the inbox meanwhile) is refused
+with 503 `not_owner`, and the client sends it again to the new owner.
+
 Payloads are JSON or msgpack: the zenoh encoding says which if it is set, else the first byte
 does (a msgpack map marker is msgpack; '{', and anything else, JSON). Answers use the request's
 encoding; errors are always the JSON error body of HTTP, `{"error": {"code", "message",
@@ -31,6 +43,7 @@ querier (a query dropped without a reply ends with no answer, never with a hang)
 from __future__ import annotations
 
 import atexit
+import collections
 import contextlib
 import json
 import logging
@@ -57,7 +70,7 @@ from service.protocol import (
     encode_body,
 )
 from service.runtime import Runtime
-from service.wire import KEY_ROOT, Keys, robot_of
+from service.wire import KEY_ROOT, Keys, base_of, fleet_prefix, shard_in
 
 log = logging.getLogger("skeptic.zenoh")
 
@@ -95,6 +108,8 @@ class ZenohSettings:
     multicast: bool = False
     max_pending: int = 64
     """Requests waiting for the worker beyond this are refused with 503 (the filter is busy)."""
+    fleet: str | None = None
+    """Join this fleet: serve the shards this worker owns (service.fleet), not one key space."""
 
 
 def session_config(s: ZenohSettings) -> zenoh.Config:
@@ -148,6 +163,18 @@ class ZenohEndpoint:
         self.runtime = runtime
         self.settings = settings
         self.keys = Keys.for_robot(settings.robot)
+        self.fleet: Any = None
+        self.worker_id: str | None = None
+        """This worker's name in the fleet: its zenoh session id (what a reply's replier_id
+        names)."""
+        """The ShardController in a fleet (None: one key space, `robot`)."""
+        self._shard_decls: dict[int, list[Any]] = {}
+        self._shard_pending: collections.Counter[int] = collections.Counter()
+        self._shard_episodes: dict[int, set[str]] = collections.defaultdict(set)
+        self._membership: Any = None
+        self._wake = threading.Event()
+        self._ticker: threading.Thread | None = None
+        self._stopped = threading.Event()
         self._inbox: queue.Queue[tuple[str, Any] | None] = queue.Queue()
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
@@ -156,8 +183,9 @@ class ZenohEndpoint:
         """Steps taken from the inbox and handed to the engine, not yet answered."""
         self._log = RateLimitedLog(log)
         robot = r"[^/]+" if self.keys.wildcard else re.escape(settings.robot)
-        self._episode_key = re.compile(
-            rf"^{KEY_ROOT}/{robot}/episodes/([^/]+)(/end)?$")
+        root = (rf"{re.escape(fleet_prefix(settings.fleet))}/shard/\d+/[^/]+"
+                if settings.fleet else rf"{KEY_ROOT}/{robot}")
+        self._episode_key = re.compile(rf"^{root}/episodes/([^/]+)(/end)?$")
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -165,12 +193,20 @@ class ZenohEndpoint:
         self._session = s = zenoh.open(session_config(self.settings))
         _LIVE.add(self)
         k = self.keys
-        self._action = None if k.wildcard else s.declare_publisher(k.action, express=True)
-        self._diagnostics = None if k.wildcard else s.declare_publisher(
+        fleet = self.settings.fleet is not None
+        self._action = None if k.wildcard or fleet else s.declare_publisher(k.action, express=True)
+        self._diagnostics = None if k.wildcard or fleet else s.declare_publisher(
             k.diagnostics, encoding=zenoh.Encoding.APPLICATION_JSON)
         self._worker = threading.Thread(target=self._run, name="skeptic-zenoh", daemon=True)
         self._worker.start()
-        self._declared = [
+        if fleet:
+            self._join_fleet(s)
+        else:
+            self._declared = self._declare(s, k)
+        return self
+
+    def _declare(self, s: zenoh.Session, k: Keys) -> list[Any]:
+        return [
             s.declare_queryable(k.step, lambda q: self._enqueue("step", q), complete=True),
             s.declare_queryable(k.model, lambda q: self._enqueue("model", q), complete=True),
             s.declare_queryable(k.health, lambda q: self._enqueue("health", q), complete=True),
@@ -178,10 +214,71 @@ class ZenohEndpoint:
             s.declare_queryable(f"{k.episodes}/*/end", lambda q: self._enqueue("episode", q)),
             s.declare_subscriber(k.request, lambda smp: self._enqueue("request", smp)),
         ]
-        return self
+
+    # -- the fleet -----------------------------------------------------------------------------
+
+    def _join_fleet(self, s: zenoh.Session) -> None:
+        from service.fleet import FleetSettings, Membership, ShardController
+
+        fs = FleetSettings(self.settings.fleet or "")
+        self.worker_id = str(s.zid())
+        self._membership = Membership(s, fs, self.worker_id, self._wake.set).start()
+        self.fleet = ShardController(self._membership, serve=self._serve_shard,
+                                     unserve=self._unserve_shard,
+                                     in_flight=lambda k: self._shard_pending[k],
+                                     forget=self._forget_shard)
+        self._inbox.put(("join", None))
+        self._ticker = threading.Thread(target=self._tick_fleet, name="skeptic-fleet",
+                                        daemon=True)
+        self._ticker.start()
+
+    def _tick_fleet(self) -> None:
+        """Wakes the worker thread for the controller: every tick, or at once on news."""
+        tick = self.fleet.settings.tick
+        while not self._stopped.is_set():
+            self._wake.wait(tick)
+            self._wake.clear()
+            if not self._stopped.is_set():
+                self._inbox.put(("fleet", None))
+
+    def _serve_shard(self, shard: int) -> None:
+        assert self._session is not None and self.settings.fleet is not None
+        self._shard_decls[shard] = self._declare(
+            self._session, Keys.for_shard(self.settings.fleet, shard))
+        log.info("fleet %s: serving shard %d", self.settings.fleet, shard)
+
+    def _unserve_shard(self, shard: int) -> None:
+        for d in self._shard_decls.pop(shard, []):
+            with contextlib.suppress(Exception):
+                d.undeclare()
+        log.info("fleet %s: shard %d moves away", self.settings.fleet, shard)
+
+    def _forget_shard(self, shard: int) -> None:
+        """The shard's episodes leave with it: a worker that owns it again later starts them
+        afresh (restarted, radius q_max) instead of resuming a state the robot moved past."""
+        ids = self._shard_episodes.pop(shard, set())
+        self.runtime.store.forget(ids)
+
+    def _fleet_item(self, _: Any) -> None:
+        if self.fleet is not None and self._session is not None:
+            self.fleet.tick()
+
+    def _join_item(self, _: Any) -> None:
+        if self._membership is not None:
+            self._membership.join()
+            self.fleet.tick()
 
     def stop(self) -> None:
-        """Stop taking requests, answer the ones already queued, close the session."""
+        """Stop taking requests, answer the ones already queued, close the session (in a
+        fleet the claims go with the session, so the next owners start after our last
+        answer)."""
+        self._stopped.set()
+        self._wake.set()
+        if self._ticker is not None:
+            self._ticker.join(2)
+            self._ticker = None
+        if self._worker is not None and self.fleet is not None:
+            self._inbox.put(("unserve", None))
         for d in self._declared:
             with contextlib.suppress(Exception):  # already gone with the session
                 d.undeclare()
@@ -199,8 +296,9 @@ class ZenohEndpoint:
         s = self.settings
         where = ", ".join([*(f"listening on {e}" for e in s.listen),
                            *(f"connecting to {e}" for e in s.connect)]) or "no endpoints"
-        return (f"zenoh {s.mode} ({where}; multicast {'on' if s.multicast else 'off'}) "
-                f"on {KEY_ROOT}/{s.robot}/{{step,request,action,diagnostics}}")
+        keys = (f"fleet {s.fleet} ({fleet_prefix(s.fleet)}/shard/<k>/<robot>/...)" if s.fleet
+                else f"{KEY_ROOT}/{s.robot}/{{step,request,action,diagnostics}}")
+        return f"zenoh {s.mode} ({where}; multicast {'on' if s.multicast else 'off'}) on {keys}"
 
     # -- callbacks: enqueue only ---------------------------------------------------------------
 
@@ -231,7 +329,9 @@ class ZenohEndpoint:
                     "model": self._model_query, "health": self._health_query,
                     "episode": self._episode_query, "answer": self._deliver,
                     "overloaded_query": self._overloaded_query,
-                    "overloaded_request": self._overloaded_sample}
+                    "overloaded_request": self._overloaded_sample,
+                    "fleet": self._fleet_item, "join": self._join_item,
+                    "unserve": lambda _: self.fleet.stop()}
         stopping = False
         while True:
             if stopping and self._pending == 0 and self._inbox.empty():
@@ -288,19 +388,32 @@ class ZenohEndpoint:
             self._refuse(origin, e, payload)
             return False
         self._pending += 1
+        shard = shard_in(key) if self.fleet is not None else None
+        if shard is not None:
+            self._shard_pending[shard] += 1
         fut.add_done_callback(lambda f: self._inbox.put(("answer", (origin, key, payload, f))))
         return True
+
+    def _not_owner(self, key: str) -> ProtocolError | None:
+        """In a fleet, the refusal of a step whose shard this worker does not serve (now)."""
+        if self.fleet is None or self.fleet.owns(shard_in(key)):
+            return None
+        return NotOwnerError(f"shard {shard_in(key)} is not served here (it is moving): "
+                             "send the step again")
 
     def _refuse(self, origin: Any, e: ProtocolError, payload: bytes) -> None:
         if isinstance(origin, zenoh.Query):
             self._reply_err(origin, e)
         else:
-            self._publish_error(e, payload, robot=origin)
+            self._publish_error(e, payload, base=origin)
 
     def _deliver(self, item: tuple[Any, str, bytes, Any]) -> None:
         """The engine's answer (or refusal) of a step this endpoint submitted."""
         origin, key, payload, fut = item
         self._pending -= 1
+        shard = shard_in(key) if self.fleet is not None else None
+        if shard is not None:
+            self._shard_pending[shard] -= 1
         try:
             answer = fut.result()
         except ProtocolError as e:
@@ -309,12 +422,14 @@ class ZenohEndpoint:
                 origin.drop()
             return
         try:
+            if shard is not None:
+                self._shard_episodes[shard].add(answer.response["episode_id"])
             if isinstance(origin, zenoh.Query):
                 origin.reply(key, answer.body, encoding=answer.content_type, express=True)
             else:
-                self._put(self.keys.action if self._action else f"{KEY_ROOT}/{origin}/action",
+                self._put(self.keys.action if self._action else f"{origin}/action",
                           answer.body, answer.content_type, self._action)
-            self._publish_diagnostics(answer.response, robot_of(key))
+            self._publish_diagnostics(answer.response, base_of(key))
         finally:
             if isinstance(origin, zenoh.Query):
                 origin.drop()
@@ -328,25 +443,33 @@ class ZenohEndpoint:
 
     def _step_query(self, query: zenoh.Query) -> bool:
         key = str(query.key_expr)
+        moved = self._not_owner(key)
+        if moved is not None:
+            self._reply_err(query, moved)
+            return False
         return self._submit(query, key, _bytes(query.payload), _encoding(query.encoding),
                             query.attachment)
 
     def _request_sample(self, sample: zenoh.Sample) -> bool:
         key = str(sample.key_expr)
-        self._submit(robot_of(key), key, _bytes(sample.payload), _encoding(sample.encoding),
+        moved = self._not_owner(key)
+        if moved is not None:
+            self._publish_error(moved, _bytes(sample.payload), base_of(key))
+            return False
+        self._submit(base_of(key), key, _bytes(sample.payload), _encoding(sample.encoding),
                      sample.attachment)
         return False
 
-    def _publish_error(self, e: ProtocolError, payload: bytes, robot: str) -> None:
+    def _publish_error(self, e: ProtocolError, payload: bytes, base: str) -> None:
         self._count_error(e)
         body = error_body(e, **_peek_ids(payload))
-        self._put(f"{KEY_ROOT}/{robot}/action", encode_body(body), JSON_TYPE, self._action)
+        self._put(f"{base}/action", encode_body(body), JSON_TYPE, self._action)
 
-    def _publish_diagnostics(self, r: dict[str, Any], robot: str) -> None:
+    def _publish_diagnostics(self, r: dict[str, Any], base: str) -> None:
         """For monitors: JSON whatever the request's encoding (a retry publishes again)."""
         d = {"episode_id": r["episode_id"], "t": r["t"], "intervened": r["intervened"],
              "source": r["source"], **r["diagnostics"]}
-        self._put(f"{KEY_ROOT}/{robot}/diagnostics", encode_body(d), JSON_TYPE,
+        self._put(f"{base}/diagnostics", encode_body(d), JSON_TYPE,
                   self._diagnostics)
 
     def _overloaded(self) -> ProtocolError:
@@ -358,7 +481,7 @@ class ZenohEndpoint:
 
     def _overloaded_sample(self, sample: zenoh.Sample) -> None:
         self._publish_error(self._overloaded(), _bytes(sample.payload),
-                            robot_of(str(sample.key_expr)))
+                            base_of(str(sample.key_expr)))
 
     def _model_query(self, query: zenoh.Query) -> None:
         if not self._authorized(query.attachment):
@@ -396,6 +519,13 @@ class ZenohEndpoint:
             self._reply_err(query, e)
             return
         self._reply(query, key, data)
+
+
+class NotOwnerError(ProtocolError):
+    """503 `not_owner`: a fleet step reached a worker its shard just left; nothing changed."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(503, "not_owner", message)
 
 
 def _encoding(e: zenoh.Encoding | None) -> str | None:
