@@ -65,7 +65,7 @@ import orjson
 from benchmarks.step_latency import machine_info, random_action, random_observation
 from service.bundle import Manifest, read_manifest
 from service.protocol import FILTERS, MSGPACK_TYPE, encode_array
-from service.wire import KEY_ROOT, ROUTE_STEP, Keys, episode_route
+from service.wire import EPISODE_HEADER, KEY_ROOT, ROUTE_STEP, Keys, episode_route
 
 TRANSPORTS: tuple[str, ...] = ("http", "zenoh")
 ZENOH_PATHS: tuple[str, ...] = ("query", "pubsub")
@@ -123,10 +123,12 @@ def build_step_body(request: dict[str, Any]) -> PatchedBody:
     return PatchedBody(out, offset)
 
 
-def http_step_request(host: str, body: PatchedBody) -> PatchedBody:
-    """A whole keep-alive `POST /step` (head and msgpack body); Content-Length never changes."""
+def http_step_request(host: str, body: PatchedBody, episode_id: str) -> PatchedBody:
+    """A whole keep-alive `POST /step` (head and msgpack body); Content-Length never changes.
+    The episode header lets a proxy in front of several workers route by episode."""
     head = (f"POST {ROUTE_STEP} HTTP/1.1\r\nHost: {host}\r\nContent-Type: {MSGPACK_TYPE}\r\n"
-            f"Accept: {MSGPACK_TYPE}\r\nContent-Length: {len(body.data)}\r\n\r\n").encode()
+            f"Accept: {MSGPACK_TYPE}\r\n{EPISODE_HEADER}: {episode_id}\r\n"
+            f"Content-Length: {len(body.data)}\r\n\r\n").encode()
     return PatchedBody(bytearray(head) + body.data, len(head) + body.t_offset)
 
 
@@ -381,7 +383,8 @@ class _Conn:
 class HttpDriver(Driver):
     """One keep-alive socket per robot, all multiplexed by one selector in the calling thread."""
 
-    def __init__(self, url: str, bodies: Sequence[PatchedBody], ledger: Ledger) -> None:
+    def __init__(self, url: str, bodies: Sequence[PatchedBody], ledger: Ledger,
+                 episode_ids: Sequence[str]) -> None:
         u = urlsplit(url)
         if u.scheme != "http" or u.hostname is None:
             raise ValueError(f"{url!r}: only plain http://HOST:PORT is measured")
@@ -390,7 +393,8 @@ class HttpDriver(Driver):
         self.ledger = ledger
         self.sel = selectors.DefaultSelector()
         self.by_fd: dict[int, _Conn] = {}
-        self.conns = [_Conn(i, http_step_request(host, b)) for i, b in enumerate(bodies)]
+        self.conns = [_Conn(i, http_step_request(host, b, e))
+                      for i, (b, e) in enumerate(zip(bodies, episode_ids, strict=True))]
         for c in self.conns:
             self._connect(c)
 
@@ -802,7 +806,7 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
     driver: Driver
     ledger = Ledger(n, period, (0.0, 0.0))
     if config.transport == "http":
-        driver = HttpDriver(service.url, bodies, ledger)
+        driver = HttpDriver(service.url, bodies, ledger, ids)
     else:
         action = (f"{KEY_ROOT}/*/action" if config.zenoh_keys == "per-robot"
                   else Keys.for_robot(config.zenoh_robot).action)

@@ -15,6 +15,7 @@ import numpy as np
 
 from service.protocol import decode_body, encode_array, encode_body
 from service.wire import (
+    EPISODE_HEADER,
     JSON_TYPE,
     MSGPACK_TYPE,
     ROUTE_IMAGINATION,
@@ -98,20 +99,24 @@ class HttpClient:
         r = self.http.post(
             ROUTE_STEP,
             content=encode_body(body, self.content_type),
-            headers={"content-type": self.content_type, "accept": self.content_type},
+            headers={"content-type": self.content_type, "accept": self.content_type,
+                     EPISODE_HEADER: episode_id},
         )
         return self._check(r)
 
     def end(self, episode_id: str) -> dict[str, Any]:
-        return self._check(self.http.post(episode_route(episode_id, end=True)))
+        return self._check(self.http.post(episode_route(episode_id, end=True),
+                                          headers={EPISODE_HEADER: episode_id}))
 
     def episode(self, episode_id: str) -> dict[str, Any]:
-        return self._check(self.http.get(episode_route(episode_id)))
+        return self._check(self.http.get(episode_route(episode_id),
+                                         headers={EPISODE_HEADER: episode_id}))
 
     def imagination(self, episode_id: str) -> dict[str, Any]:
         """GET /episodes/{id}/imagination: the last step's decoded nominal and worst-case
         imaginations (images as {"dtype", "shape", "data": base64})."""
-        return self._check(self.http.get(ROUTE_IMAGINATION.format(episode_id=episode_id)))
+        return self._check(self.http.get(ROUTE_IMAGINATION.format(episode_id=episode_id),
+                                         headers={EPISODE_HEADER: episode_id}))
 
     def model(self) -> dict[str, Any]:
         return self._check(self.http.get(ROUTE_MODEL))

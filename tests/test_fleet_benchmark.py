@@ -62,11 +62,12 @@ def test_t_outside_uint32_is_refused() -> None:
 
 def test_the_http_request_patches_t_inside_the_body_and_declares_its_length() -> None:
     body = build_step_body(_request())
-    req = http_step_request("127.0.0.1:9", body)
+    req = http_step_request("127.0.0.1:9", body, "ep-7")
     for t in (0, 7, 70000):
         req.set_t(t)
         head, _, payload = bytes(req.data).partition(b"\r\n\r\n")
         assert head.startswith(b"POST /step HTTP/1.1\r\n")
+        assert b"\r\nX-Episode-Id: ep-7\r\n" in head
         length = int(re.search(rb"Content-Length: (\d+)", head).group(1))  # type: ignore[union-attr]
         assert length == len(payload)
         assert msgpack.unpackb(payload, raw=False)["t"] == t

@@ -42,8 +42,14 @@ FIRST_STEP_TRIES = 20
 """How often an episode's first step is sent again while the service refuses it as overloaded."""
 
 
+MISS_CODES: tuple[str, ...] = ("overloaded", "not_owner", "no_worker")
+"""503 refusals that cost a tick, not the episode: the service at capacity, a fleet step that
+reached a worker its shard just left (the next step reaches the new owner), or a proxy with no
+worker to reach this instant (docker/nginx)."""
+
+
 def _overloaded(e: Exception) -> bool:
-    return isinstance(e, ServiceError) and e.status == 503 and e.code == "overloaded"
+    return isinstance(e, ServiceError) and e.status == 503 and e.code in MISS_CODES
 
 
 @dataclass

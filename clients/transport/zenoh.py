@@ -2,7 +2,10 @@
 
     t = ZenohTransport("tcp/127.0.0.1:7447", robot="robot", path="pubsub")
 
-The key expressions are service.wire.Keys (skeptic/<robot>/...), the service's own.
+The key expressions are service.wire.Keys (skeptic/<robot>/...), the service's own. With
+`fleet="NAME"` they are the robot's keys in that sharded fleet
+(skeptic/fleet/NAME/shard/<k>/<robot>/..., k = service.wire.shard_of(robot)): zenoh routes each
+request to whichever worker owns the shard now, so the client needs no list of workers.
 
 `path="query"` sends each step as a get on skeptic/<robot>/step: one request, one reply (or an
 error reply), finalised by the service. `path="pubsub"` publishes on skeptic/<robot>/request and
@@ -32,7 +35,7 @@ from clients.http import ServiceError
 from clients.transport.base import Pending, Transport, TransportError, wire_request
 from service.protocol import ProtocolError, decode_body, encode_body
 from service.protocol import content_type_of as protocol_content_type
-from service.wire import JSON_TYPE, KEY_ROOT, MSGPACK_TYPE, Keys
+from service.wire import JSON_TYPE, MSGPACK_TYPE, Keys
 
 PATHS: tuple[str, ...] = ("pubsub", "query")
 MODES: tuple[str, ...] = ("peer", "client")
@@ -112,6 +115,7 @@ class ZenohTransport(Transport):
         token: str | None = None,
         multicast: bool = False,
         wait_ready: bool = True,
+        fleet: str | None = None,
     ) -> None:
         if path not in PATHS:
             raise ValueError(f"zenoh path {path!r} is not one of {PATHS}")
@@ -122,7 +126,8 @@ class ZenohTransport(Transport):
         self.timeout = timeout
         self.resend_after = resend_after
         self.attachment = f"Bearer {token}".encode() if token else None
-        self.keys = Keys.for_robot(robot)
+        self.fleet = fleet
+        self.keys = Keys.in_fleet(fleet, robot) if fleet else Keys.for_robot(robot)
         self._lock = threading.Lock()
         self._pending: dict[tuple[str, int], Pending] = {}
         self._publisher: zenoh.Publisher | None = None
@@ -175,7 +180,7 @@ class ZenohTransport(Transport):
 
         def on_final() -> None:
             pending.set_error(TransportError(
-                f"zenoh get {key}: no answer (is a service serving {KEY_ROOT}/{self.robot}/ "
+                f"zenoh get {key}: no answer (is a service serving {self.keys.base}/ "
                 f"reachable at {', '.join(self.endpoints)}?)"))
 
         kw: dict[str, Any] = {"timeout": timeout, "express": True}
