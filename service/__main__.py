@@ -119,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     z.add_argument("--fleet", default=None, metavar="NAME",
                    help="join fleet NAME: serve the shards of skeptic/fleet/NAME/shard/<k>/... "
                         "this worker owns among the live workers (instead of --robot)")
+    z.add_argument("--fleet-worker", default=None, metavar="NAME",
+                   help="this worker's name in the fleet, unique in it (default: its zenoh "
+                        "session id; a pod or host name reads better in logs)")
     p.add_argument("--no-http", dest="http", action="store_false",
                    help="serve zenoh only (no uvicorn; --host and --port are ignored)")
     return p
@@ -152,6 +155,8 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
             p.error(f"--fleet {a.fleet!r} is not 1 to 64 of [A-Za-z0-9_.-]")
         if not zenoh_on:
             p.error("--fleet needs a zenoh endpoint (--zenoh-connect to the fleet's router)")
+        if a.fleet_worker is not None and not re.fullmatch(ROBOT_PATTERN, a.fleet_worker):
+            p.error(f"--fleet-worker {a.fleet_worker!r} is not 1 to 64 of [A-Za-z0-9_.-]")
         if a.robot != ServiceConfig().robot:
             p.error("--fleet and --robot exclude each other: a fleet worker serves shards")
     if not a.http and not zenoh_on:
@@ -174,7 +179,7 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         max_connections=a.max_connections or a.max_episodes + 64, http=a.http,
         zenoh_listen=tuple(a.zenoh_listen), zenoh_connect=tuple(a.zenoh_connect),
         zenoh_mode=a.zenoh_mode, zenoh_multicast=a.zenoh_multicast, robot=a.robot,
-        fleet=a.fleet,
+        fleet=a.fleet, fleet_worker=a.fleet_worker,
     )
 
 
@@ -207,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
 
         settings = ZenohSettings(listen=config.zenoh_listen, connect=config.zenoh_connect,
                                  robot=config.robot, mode=config.zenoh_mode,
-                                 multicast=config.zenoh_multicast, fleet=config.fleet)
+                                 multicast=config.zenoh_multicast, fleet=config.fleet,
+                                 fleet_worker=config.fleet_worker)
         try:
             endpoint = ZenohEndpoint(runtime, settings).start()
         except Exception as e:  # zenoh.ZError (port taken, router unreachable), ValueError

@@ -87,6 +87,8 @@ class ServiceConfig:
     """The zenoh key space is skeptic/<robot>/...; '*' serves every robot's."""
     fleet: str | None = None
     """Join this zenoh fleet: serve the shards this worker owns (service.fleet)."""
+    fleet_worker: str | None = None
+    """This worker's name in the fleet (None: its zenoh session id)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property

@@ -110,6 +110,8 @@ class ZenohSettings:
     """Requests waiting for the worker beyond this are refused with 503 (the filter is busy)."""
     fleet: str | None = None
     """Join this fleet: serve the shards this worker owns (service.fleet), not one key space."""
+    fleet_worker: str | None = None
+    """This worker's name in the fleet (None: the zenoh session id)."""
 
 
 def session_config(s: ZenohSettings) -> zenoh.Config:
@@ -165,8 +167,8 @@ class ZenohEndpoint:
         self.keys = Keys.for_robot(settings.robot)
         self.fleet: Any = None
         self.worker_id: str | None = None
-        """This worker's name in the fleet: its zenoh session id (what a reply's replier_id
-        names)."""
+        """This worker's name in the fleet (default: its zenoh session id, what a reply's
+        replier_id names)."""
         """The ShardController in a fleet (None: one key space, `robot`)."""
         self._shard_decls: dict[int, list[Any]] = {}
         self._shard_pending: collections.Counter[int] = collections.Counter()
@@ -221,7 +223,7 @@ class ZenohEndpoint:
         from service.fleet import FleetSettings, Membership, ShardController
 
         fs = FleetSettings(self.settings.fleet or "")
-        self.worker_id = str(s.zid())
+        self.worker_id = self.settings.fleet_worker or str(s.zid())
         self._membership = Membership(s, fs, self.worker_id, self._wake.set).start()
         self.fleet = ShardController(self._membership, serve=self._serve_shard,
                                      unserve=self._unserve_shard,
@@ -296,7 +298,8 @@ class ZenohEndpoint:
         s = self.settings
         where = ", ".join([*(f"listening on {e}" for e in s.listen),
                            *(f"connecting to {e}" for e in s.connect)]) or "no endpoints"
-        keys = (f"fleet {s.fleet} ({fleet_prefix(s.fleet)}/shard/<k>/<robot>/...)" if s.fleet
+        keys = (f"fleet {s.fleet} as worker {self.worker_id} "
+                f"({fleet_prefix(s.fleet)}/shard/<k>/<robot>/...)" if s.fleet
                 else f"{KEY_ROOT}/{s.robot}/{{step,request,action,diagnostics}}")
         return f"zenoh {s.mode} ({where}; multicast {'on' if s.multicast else 'off'}) on {keys}"
 
@@ -498,8 +501,12 @@ class ZenohEndpoint:
         if rt.tokens is not None and self._client(query.attachment) is None:
             self._reply(query, str(query.key_expr), {"status": "ready"})
             return
-        self._reply(query, str(query.key_expr),
-                    {"status": "ready", "bundle": rt.bundle.name, "episodes": len(rt.store)})
+        info: dict[str, Any] = {"status": "ready", "bundle": rt.bundle.name,
+                                "episodes": len(rt.store)}
+        if self.fleet is not None:
+            info |= {"fleet": self.settings.fleet, "worker": self.worker_id,
+                     "shards": sorted(self.fleet.serving)}
+        self._reply(query, str(query.key_expr), info)
 
     def _episode_query(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
