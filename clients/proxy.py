@@ -11,9 +11,9 @@ own: nginx runs as a child process, not a daemon, never touching /etc/nginx or /
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import socket
-import re
 import subprocess
 import sys
 import time

@@ -80,12 +80,12 @@ class RouterProcess:
         self.stop()
 
 
-class _Stop(Exception):
+class _StopError(Exception):
     pass
 
 
 def _on_signal(signum: int, frame: FrameType | None) -> None:
-    raise _Stop
+    raise _StopError
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         while True:
             time.sleep(3600)
-    except (_Stop, KeyboardInterrupt):
+    except (_StopError, KeyboardInterrupt):
         pass
     finally:
         session.close()
