@@ -281,6 +281,9 @@ class DemoConfig:
     rate: float = 15.0
     seconds: float = 8.0
     kill_at: float = 4.0
+    warmup: float = 1.0
+    """Misses of the first seconds (connections, first steps, the engine's cost model learning)
+    are not counted; the kill comes later."""
     fleet: str = "demo"
     filter: str | None = None
     seed: int = 0
@@ -351,7 +354,8 @@ def run_demo(cfg: DemoConfig, fleet: FleetProcesses) -> dict[str, Any]:
             th.join(cfg.seconds + 30)
     finally:
         sender.close()
-    return report(cfg, fleet, logs, before, victim, killed_at, q_max, period)
+    return report(cfg, fleet, logs, before, victim, killed_at, q_max, period,
+                  start + cfg.warmup)
 
 
 def _owner_before(log: RobotLog, at: float) -> str | None:
@@ -373,7 +377,8 @@ def _misses(log: RobotLog, period: float, lo: float, hi: float) -> int:
 
 def report(cfg: DemoConfig, fleet: FleetProcesses, logs: Sequence[RobotLog],
            before: Sequence[str | None], victim: str, killed_at: float, q_max: float,
-           period: float) -> dict[str, Any]:
+           period: float, counted_from: float) -> dict[str, Any]:
+    """`counted_from`: misses of ticks due earlier are warm-up, not counted."""
     moved = [i for i, b in enumerate(before) if b == victim]
     survivors = [i for i, b in enumerate(before) if b is not None and b != victim]
     back: dict[int, float | None] = {}
@@ -395,7 +400,7 @@ def report(cfg: DemoConfig, fleet: FleetProcesses, logs: Sequence[RobotLog],
         missing += [(lg.episode_id, t) for t in sorted(acked - logged)]
     recovered = [back[i] for i in moved]
     move_end = killed_at + max([x for x in recovered if x is not None], default=0.0) + period
-    first_due = min((s.due for lg in logs for s in lg.steps), default=killed_at)
+    first_due = counted_from
     codes: dict[str, int] = {}
     for lg in logs:
         for s in lg.steps:
@@ -454,7 +459,7 @@ def format_report(r: dict[str, Any]) -> str:
         f"  every moved robot answered again after {s(a['moved_max'])} (every robot: "
         f"{s(a['all_max'])}; never again: {a['unanswered_robots']})",
         f"  robots of the surviving workers: {r['survivor_robots']}, deadline misses: "
-        f"{r['survivor_misses']}",
+        f"{r['survivor_misses']} (after the first {r['config']['warmup']:g} s)",
         f"  refusals and errors: {r['refusals_and_errors'] or 'none'}",
     ])
 
@@ -470,6 +475,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=d.rate, metavar="HZ")
     p.add_argument("--seconds", type=float, default=d.seconds)
     p.add_argument("--kill-at", type=float, default=d.kill_at, metavar="S")
+    p.add_argument("--warmup", type=float, default=d.warmup, metavar="S",
+                   help="misses of the first seconds are not counted")
     p.add_argument("--fleet", default=d.fleet)
     p.add_argument("--filter", default=d.filter)
     p.add_argument("--seed", type=int, default=d.seed)
@@ -489,12 +496,13 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--bundle {a.bundle} is not a bundle folder")
     if a.workers < 2:
         p.error("--workers must be >= 2 (one is killed)")
-    if not 0 < a.kill_at < a.seconds:
-        p.error("--kill-at must fall inside --seconds")
+    if not 0 <= a.warmup < a.kill_at < a.seconds:
+        p.error("--kill-at must fall inside --seconds, after --warmup")
     if a.robots < 1 or not a.rate > 0 or not a.timeout > 0:
         p.error("--robots >= 1, --rate > 0 and --timeout > 0")
     cfg = DemoConfig(bundle=a.bundle, transport=a.transport, workers=a.workers,
                      robots=a.robots, rate=a.rate, seconds=a.seconds, kill_at=a.kill_at,
+                     warmup=a.warmup,
                      fleet=a.fleet, filter=a.filter, seed=a.seed, timeout=a.timeout,
                      run_dir=a.run_dir, service_args=tuple(a.service_args))
     with tempfile.TemporaryDirectory(prefix="skeptic-fleet-") as tmp:
