@@ -29,6 +29,12 @@ it must cost little, and it must not let a slow service slow it down into flatte
   service's own parsing. zenoh is one session; its callbacks only time-stamp and enqueue, and
   the main thread does all the accounting.
 
+`--workers W` (W > 1, or 1 for the same layout with one worker) starts W service processes: for
+HTTP behind nginx (clients.proxy, docker/nginx/), routing by the episode header; for zenoh in one
+fleet (`--fleet`) behind a zenoh router (clients.router), each robot on its own fleet keys
+(skeptic/fleet/<F>/shard/<k>/r<i>/...), so that robots spread over the workers' shards. The
+measured CPU is then the workers', the proxy's or router's included.
+
 Per level it records the service's CPU (psutil: its process and children, cpu time over wall
 time) and RSS, the generator's own CPU and the load average: on a shared machine they say how
 far the numbers are the code's and how far the machine's.
@@ -65,7 +71,7 @@ import orjson
 from benchmarks.step_latency import machine_info, random_action, random_observation
 from service.bundle import Manifest, read_manifest
 from service.protocol import FILTERS, MSGPACK_TYPE, encode_array
-from service.wire import EPISODE_HEADER, KEY_ROOT, ROUTE_STEP, Keys, episode_route
+from service.wire import EPISODE_HEADER, KEY_ROOT, ROUTE_STEP, Keys, episode_route, shard_base
 
 TRANSPORTS: tuple[str, ...] = ("http", "zenoh")
 ZENOH_PATHS: tuple[str, ...] = ("query", "pubsub")
@@ -665,26 +671,30 @@ def drive(driver: Driver, ledger: Ledger, schedule: Iterator[tuple[float, int]],
 class ProcessProbe:
     """CPU seconds (process, live children, waited-for children) and RSS of a pid tree."""
 
-    def __init__(self, pid: int | None) -> None:
+    def __init__(self, pid: int | None, *more: int) -> None:
         import psutil
 
         self._psutil = psutil
-        self.proc = psutil.Process(pid) if pid is not None else None
+        pids = [x for x in (pid, *more) if x is not None]
+        self.procs = [psutil.Process(x) for x in pids]
+        self.proc = self.procs[0] if self.procs else None
 
     def sample(self) -> tuple[float, float] | None:
-        if self.proc is None:
+        """CPU seconds and RSS (MB) summed over every measured pid tree."""
+        if not self.procs:
             return None
         ps = self._psutil
+        cpu, rss = 0.0, 0
         try:
-            procs = [self.proc, *self.proc.children(recursive=True)]
-            cpu, rss = 0.0, 0
-            for i, p in enumerate(procs):
-                with contextlib.suppress(ps.NoSuchProcess):
-                    ct = p.cpu_times()
-                    cpu += ct.user + ct.system
-                    if i == 0:
-                        cpu += ct.children_user + ct.children_system
-                    rss += p.memory_info().rss
+            for root in self.procs:
+                procs = [root, *root.children(recursive=True)]
+                for i, p in enumerate(procs):
+                    with contextlib.suppress(ps.NoSuchProcess):
+                        ct = p.cpu_times()
+                        cpu += ct.user + ct.system
+                        if i == 0:
+                            cpu += ct.children_user + ct.children_system
+                        rss += p.memory_info().rss
             return cpu, rss / 2**20
         except ps.NoSuchProcess:
             return None
@@ -742,6 +752,10 @@ class FleetConfig:
     """Episode ids are <prefix>-<level>-<i>; empty: `fleet-` and a token of the start time."""
     label: str | None = None
     quiet: bool = False
+    workers: int | None = None
+    """Start this many service processes (behind nginx, or in one zenoh fleet); None: one, as
+    it always was, with no proxy or router."""
+    fleet: str = "bench"
 
     @property
     def period(self) -> float:
@@ -756,6 +770,12 @@ class Service:
     cmd: list[str] | None = None
     external: bool = False
     log_tail: collections.deque[str] = field(default_factory=lambda: collections.deque(maxlen=40))
+    more_pids: list[int] = field(default_factory=list)
+    """The other workers, and the proxy or router, measured with `pid`."""
+    control_urls: list[str] = field(default_factory=list)
+    """Where episodes are counted after a level (every worker of a zenoh fleet); empty: url."""
+    fleet: str | None = None
+    """The zenoh fleet the workers joined (robots use its keys)."""
 
 
 def _drain_output(proc: Any, tail: collections.deque[str]) -> None:
@@ -765,18 +785,22 @@ def _drain_output(proc: Any, tail: collections.deque[str]) -> None:
 
 
 def robot_keys(config: FleetConfig, n: int) -> list[Keys]:
+    if config.workers is not None:
+        return [Keys.in_fleet(config.fleet, f"r{i}") for i in range(n)]
     if config.zenoh_keys == "shared":
         return [Keys.for_robot(config.zenoh_robot)] * n
     return [Keys.for_robot(f"r{i}") for i in range(n)]
 
 
-def _zenoh_session(config: FleetConfig, endpoint: str, health_key: str) -> Any:
-    """A session connected to the service, checked by a health query answered over it."""
+def _zenoh_session(config: FleetConfig, endpoint: str, health_key: str,
+                   mode: str | None = None) -> Any:
+    """A session connected to the service (or the fleet's router), checked by a health query
+    answered over it."""
     import zenoh
 
     from clients.transport.zenoh import client_config
 
-    session = zenoh.open(client_config([endpoint], mode=config.zenoh_mode))
+    session = zenoh.open(client_config([endpoint], mode=mode or config.zenoh_mode))
     deadline = time.monotonic() + 20.0
     while time.monotonic() < deadline:
         for reply in session.get(health_key, timeout=2.0):
@@ -802,13 +826,14 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
     bodies = [build_step_body(robot_request(manifest, e, np.random.default_rng(
         [config.seed, level, n, i]), config.filter)) for i, e in enumerate(ids)]
     phases = rng.uniform(0.0, period, size=n).tolist()
-    probe = ProcessProbe(service.pid)
+    probe = ProcessProbe(service.pid, *service.more_pids)
     driver: Driver
     ledger = Ledger(n, period, (0.0, 0.0))
     if config.transport == "http":
         driver = HttpDriver(service.url, bodies, ledger, ids)
     else:
-        action = (f"{KEY_ROOT}/*/action" if config.zenoh_keys == "per-robot"
+        action = (f"{shard_base(config.fleet, '*')}/*/action" if config.workers is not None
+                  else f"{KEY_ROOT}/*/action" if config.zenoh_keys == "per-robot"
                   else Keys.for_robot(config.zenoh_robot).action)
         driver = ZenohDriver(session, config.zenoh_path, robot_keys(config, n), ids, bodies,
                              ledger, config.timeout, action)
@@ -846,10 +871,12 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
     })
     counted = 0
     for e in ids:
-        r = http.get(episode_route(e))
-        if r.status_code == 200:
-            counted += int(r.json()["steps"])
-            http.post(episode_route(e, end=True))
+        for base in service.control_urls or [service.url]:
+            r = http.get(base + episode_route(e), headers={EPISODE_HEADER: e})
+            if r.status_code == 200:
+                counted += int(r.json()["steps"])
+                http.post(base + episode_route(e, end=True), headers={EPISODE_HEADER: e})
+                break
     row["service_steps"] = counted
     return row
 
@@ -878,8 +905,51 @@ def format_row(r: dict[str, Any]) -> str:
             f"load {r['loadavg']['end'][0]:.2f}")
 
 
+def start_fleet(config: FleetConfig) -> tuple[Service, Any]:
+    """`--workers W`: W workers behind nginx (HTTP) or in one zenoh fleet behind a router; the
+    stopper stops them all."""
+    import tempfile
+
+    from clients.demo_fleet import FleetProcesses, ZenohSender, wait_for_owners
+
+    args = list(config.service_args)
+    if not any(a.split("=")[0] == "--max-episodes" for a in args):
+        args += ["--max-episodes", str(max(256, 2 * max(config.robots)))]
+    tmp = tempfile.TemporaryDirectory(prefix="skeptic-bench-")
+    fleet = FleetProcesses(config.bundle, config.transport, config.workers or 1, Path(tmp.name),
+                           fleet=config.fleet, service_args=args)
+    fleet.start()
+    procs = [w.proc.pid for w in fleet.workers if w.proc is not None]
+    front = fleet.nginx if fleet.nginx is not None else fleet.router
+    if front is not None and front.proc is not None:
+        procs.append(front.proc.pid)
+    endpoint = fleet.router.endpoint if fleet.router is not None else None
+    svc = Service(fleet.url, procs[0], endpoint, cmd=fleet.workers[0].cmd,
+                  more_pids=procs[1:], fleet=config.fleet if endpoint else None,
+                  control_urls=[w.url for w in fleet.workers] if endpoint else [])
+    for w in fleet.workers:
+        if w.proc is not None and w.proc.stdout is not None:
+            threading.Thread(target=_drain_output, args=(w.proc, svc.log_tail),
+                             daemon=True).start()
+    if endpoint is not None:  # every robot's shard served by its owner before a level starts
+        sender = ZenohSender(endpoint, config.fleet, [f"r{i}" for i in range(max(config.robots))])
+        try:
+            wait_for_owners(sender, max(config.robots))
+        finally:
+            sender.close()
+
+    class _Stopper:
+        def stop(self) -> None:
+            fleet.stop()
+            tmp.cleanup()
+
+    return svc, _Stopper()
+
+
 def start_service(config: FleetConfig) -> tuple[Service, Any]:
     """The service under test: the one at --url, or a `python -m service` started here."""
+    if config.workers is not None:
+        return start_fleet(config)
     if config.url is not None:
         port = urlsplit(config.url).port or 80
         pid = config.service_pid or find_listening_pid(port)
@@ -916,7 +986,8 @@ def run_fleet(config: FleetConfig, command: str | None = None) -> dict[str, Any]
             if service.zenoh_endpoint is None:
                 raise ValueError("--transport zenoh with --url needs --zenoh-endpoint")
             session = _zenoh_session(config, service.zenoh_endpoint,
-                                     robot_keys(config, 1)[0].health)
+                                     robot_keys(config, 1)[0].health,
+                                     mode="client" if service.fleet else config.zenoh_mode)
         for level, n in enumerate(config.robots):
             row = run_level(config, manifest, service, n, level, prefix, session, http)
             levels.append(row)
@@ -937,7 +1008,9 @@ def run_fleet(config: FleetConfig, command: str | None = None) -> dict[str, Any]
                    "version": model.get("version"),
                    "effective": model.get("effective")},
         "service": {"url": service.url, "cmd": service.cmd, "external": service.external,
-                    "zenoh_endpoint": service.zenoh_endpoint, "pid_measured": service.pid},
+                    "zenoh_endpoint": service.zenoh_endpoint, "pid_measured": service.pid,
+                    "more_pids_measured": service.more_pids, "workers": config.workers,
+                    "fleet": service.fleet},
         "machine": machine | {"loadavg_end": list(os.getloadavg())},
         "deadline_ms": 1e3 * config.period,
         "levels": levels,
@@ -954,6 +1027,9 @@ def default_label(res: dict[str, Any]) -> str:
     transport = c.get("transport", "?")
     if transport == "zenoh":
         transport += f" {c.get('zenoh_path', '')}".rstrip()
+    if c.get("workers") is not None:
+        transport += f" x{c['workers']} " + ("behind nginx" if c.get("transport") == "http"
+                                             else "fleet")
     return res.get("label") or f"{name} {transport}"
 
 
@@ -1038,6 +1114,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "(a service started with --robot '*')")
     z.add_argument("--zenoh-robot", default=d.zenoh_robot, help="the shared key space's name")
     z.add_argument("--zenoh-mode", choices=("peer", "client"), default=d.zenoh_mode)
+    p.add_argument("--workers", type=int, default=None, metavar="W",
+                   help="start W service processes: behind nginx (http) or in one zenoh fleet "
+                        "behind a router (zenoh); robots get per-robot fleet keys")
+    p.add_argument("--fleet", default=d.fleet, help="the zenoh fleet's name (with --workers)")
     p.add_argument("--timeout", type=float, default=d.timeout,
                    help="give a request up this many seconds after its tick")
     p.add_argument("--drain", type=float, default=d.drain,
@@ -1072,6 +1152,8 @@ def config_from_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> Fleet
         p.error("--service-arg configures a started service; it does not apply with --url")
     if a.transport == "zenoh" and a.url is not None and a.zenoh_endpoint is None:
         p.error("--transport zenoh with --url needs --zenoh-endpoint")
+    if a.workers is not None and (a.workers < 1 or a.url is not None):
+        p.error("--workers must be >= 1, and starts its own services (not with --url)")
     if a.timeout <= 0 or a.drain < 0:
         p.error("--timeout must be > 0, --drain >= 0")
     return FleetConfig(
@@ -1080,7 +1162,8 @@ def config_from_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> Fleet
         service_args=tuple(a.service_args), service_pid=a.service_pid,
         zenoh_endpoint=a.zenoh_endpoint, zenoh_path=a.zenoh_path, zenoh_keys=a.zenoh_keys,
         zenoh_robot=a.zenoh_robot, zenoh_mode=a.zenoh_mode, seed=a.seed, timeout=a.timeout,
-        drain=a.drain, episode_prefix=a.episode_prefix, label=a.label, quiet=a.quiet)
+        drain=a.drain, episode_prefix=a.episode_prefix, label=a.label, quiet=a.quiet,
+        workers=a.workers, fleet=a.fleet)
 
 
 HOLD_MISS_PCT = 0.1
