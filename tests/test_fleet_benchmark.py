@@ -219,6 +219,25 @@ def test_live_zenoh_runs_match_the_services_metrics(tmp_path: Path) -> None:
         assert httpx.get(svc.url + "/health/ready").json()["episodes"] == 0  # all were ended
 
 
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_a_run_over_two_workers_counts_every_step_on_the_workers(tmp_path: Path,
+                                                                 transport: str) -> None:
+    """--workers 2: nginx or a zenoh fleet in front; the workers together counted every answer
+    the generator saw, and the measured CPU covers more than one process."""
+    out = tmp_path / f"{transport}.json"
+    assert fleet.main(["--bundle", str(TOY), "--robots", "4", "--seconds", "1.5", "--warmup",
+                       "0.5", "--transport", transport, "--workers", "2", "--json", str(out),
+                       "--quiet", "--episode-prefix", f"w2-{transport}"]) == 0
+    res = json.loads(out.read_text())
+    assert [r["robots"] for r in res["levels"]] == [4]
+    r = res["levels"][0]
+    assert r["answered"] > 0 and r["service_steps"] == r["answered_total"]
+    assert r["stray_answers"] == 0 and r["errors"] == {}
+    assert len(res["service"]["more_pids_measured"]) == 2  # the other worker and the front
+    assert "x2" in fleet.default_label(res)
+
+
 def test_the_table_names_the_most_robots_held() -> None:
     from benchmarks.fleet import table
 
