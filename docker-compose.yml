@@ -8,6 +8,10 @@
 # multicast scouting is off everywhere, since container networks drop multicast. The service and
 # the simulators are zenoh clients of the router (--zenoh-mode client). Without Docker, the same
 # scenario is one command: python -m clients.demo_compose --bundle exported_models/dubins
+#
+# `docker compose --profile fleet up` adds a fleet (docs/deploy.md): two workers sharing robots by
+# shard through the router (--fleet dubins), nginx in front of them for HTTP, and two simulators,
+# one over each. Without Docker: python -m clients.demo_fleet [--transport http]
 name: skeptic
 
 services:
@@ -209,6 +213,190 @@ services:
         condition: service_completed_successfully
       skeptic-franka:
         condition: service_healthy
+
+  # ---- profile fleet: two workers sharing robots by shard, nginx in front (docs/deploy.md) ----
+
+  worker-1:
+    profiles: [fleet]
+    build:
+      context: .
+      dockerfile: docker/Dockerfile.service
+    image: skeptic-service:local
+    command:
+      - python
+      - -m
+      - service
+      - --bundle
+      - exported_models/dubins
+      - --trusted-key
+      - keys/skeptic-bundles.pub
+      - --host
+      - 0.0.0.0
+      - --port
+      - "8000"
+      - --zenoh-connect
+      - tcp/zenoh:7447
+      - --zenoh-mode
+      - client
+      - --fleet
+      - dubins
+      - --fleet-worker
+      - worker-1
+      - --log-dir
+      - /data/audit/worker-1
+      - --token-file
+      - /run/skeptic/token
+    volumes:
+      - audit:/data/audit
+      - token:/run/skeptic:ro
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health/ready', timeout=2)"]
+      interval: 5s
+      timeout: 3s
+      retries: 12
+      start_period: 20s
+    restart: on-failure
+    depends_on:
+      token:
+        condition: service_completed_successfully
+      zenoh:
+        condition: service_healthy
+
+  worker-2:
+    profiles: [fleet]
+    build:
+      context: .
+      dockerfile: docker/Dockerfile.service
+    image: skeptic-service:local
+    command:
+      - python
+      - -m
+      - service
+      - --bundle
+      - exported_models/dubins
+      - --trusted-key
+      - keys/skeptic-bundles.pub
+      - --host
+      - 0.0.0.0
+      - --port
+      - "8000"
+      - --zenoh-connect
+      - tcp/zenoh:7447
+      - --zenoh-mode
+      - client
+      - --fleet
+      - dubins
+      - --fleet-worker
+      - worker-2
+      - --log-dir
+      - /data/audit/worker-2
+      - --token-file
+      - /run/skeptic/token
+    volumes:
+      - audit:/data/audit
+      - token:/run/skeptic:ro
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health/ready', timeout=2)"]
+      interval: 5s
+      timeout: 3s
+      retries: 12
+      start_period: 20s
+    restart: on-failure
+    depends_on:
+      token:
+        condition: service_completed_successfully
+      zenoh:
+        condition: service_healthy
+
+  proxy:
+    # nginx (Debian's) in front of the workers: POST /step by consistent hashing of X-Episode-Id
+    profiles: [fleet]
+    build:
+      context: .
+      dockerfile: docker/Dockerfile.proxy
+    image: skeptic-proxy:local
+    ports:
+      - "127.0.0.1:8090:8080"   # HTTP to the fleet: http://127.0.0.1:8090/model
+    restart: on-failure
+    depends_on:
+      worker-1:
+        condition: service_healthy
+      worker-2:
+        condition: service_healthy
+
+  sim-fleet-1:
+    profiles: [fleet]
+    build:
+      context: .
+      dockerfile: docker/Dockerfile.sim
+    image: skeptic-sim:local
+    command:
+      - python
+      - -m
+      - clients.drive
+      - --token-file
+      - /run/skeptic/token
+      - --env
+      - dubins
+      - --zenoh
+      - tcp/zenoh:7447
+      - --zenoh-mode
+      - client
+      - --fleet
+      - dubins
+      - --robot
+      - dubins-1
+      - --rate
+      - "15"
+      - --filter
+      - pessimistic
+      - --episodes
+      - "5"
+      - --seed
+      - "1"
+    restart: "no"
+    volumes:
+      - token:/run/skeptic:ro
+    depends_on:
+      token:
+        condition: service_completed_successfully
+      worker-1:
+        condition: service_healthy
+      worker-2:
+        condition: service_healthy
+
+  sim-fleet-2:
+    profiles: [fleet]
+    build:
+      context: .
+      dockerfile: docker/Dockerfile.sim
+    image: skeptic-sim:local
+    command:
+      - python
+      - -m
+      - clients.drive
+      - --token-file
+      - /run/skeptic/token
+      - --env
+      - dubins
+      - --url
+      - http://proxy:8080
+      - --rate
+      - "15"
+      - --filter
+      - pessimistic
+      - --episodes
+      - "5"
+      - --seed
+      - "2"
+    restart: "no"
+    volumes:
+      - token:/run/skeptic:ro
+    depends_on:
+      token:
+        condition: service_completed_successfully
+      proxy:
+        condition: service_started
 
 volumes:
   audit: {}

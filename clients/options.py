@@ -54,6 +54,10 @@ def add_service_args(p: argparse.ArgumentParser) -> None:
                      help="a service's zenoh endpoint (or a router's), e.g. tcp/127.0.0.1:7447")
     z = p.add_argument_group("zenoh (with --zenoh)")
     z.add_argument("--robot", default="robot", help="key space skeptic/<robot>/...")
+    z.add_argument("--fleet", default=None, metavar="NAME",
+                   help="the robot is one of fleet NAME's (python -m service --fleet NAME): "
+                        "its keys are skeptic/fleet/NAME/shard/<k>/<robot>/..., served by "
+                        "whichever worker owns its shard")
     z.add_argument("--zenoh-mode", choices=ZENOH_MODES, default="peer",
                    help="peer (default), or client when going through a router")
     z.add_argument("--zenoh-path", choices=ZENOH_PATHS, default="pubsub",
@@ -107,6 +111,8 @@ def check_service_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> Non
         p.error(f"--zenoh {a.zenoh!r} is not a zenoh endpoint like tcp/HOST:PORT")
     if not re.fullmatch(ROBOT_PATTERN, a.robot):
         p.error(f"--robot {a.robot!r} is not 1 to 64 of [A-Za-z0-9_.-]")
+    if a.fleet is not None and (a.zenoh is None or not re.fullmatch(ROBOT_PATTERN, a.fleet)):
+        p.error("--fleet NAME (1 to 64 of [A-Za-z0-9_.-]) goes with --zenoh")
     if not (math.isfinite(a.connect_timeout) and a.connect_timeout > 0):
         p.error(f"--connect-timeout must be > 0 (got {a.connect_timeout})")
     if a.rate is not None and not (math.isfinite(a.rate) and a.rate > 0):
@@ -166,7 +172,8 @@ def open_zenoh(a: argparse.Namespace, token: str | None) -> Transport:
 
     try:
         return ZenohTransport(a.zenoh, robot=a.robot, mode=a.zenoh_mode, path=a.zenoh_path,
-                              token=token, timeout=30.0, connect_timeout=a.connect_timeout)
+                              token=token, timeout=30.0, connect_timeout=a.connect_timeout,
+                              fleet=a.fleet)
     except TransportError as e:
         raise DriveError(f"cannot reach the service over zenoh at {a.zenoh}: {e}") from e
 

@@ -187,13 +187,65 @@ def test_modules_exist_and_flags_parse(compose: dict[str, Any], monkeypatch: pyt
             assert a.token_file == Path("/run/skeptic/token"), f"{name} sends no token"
             a.token_file = None  # the volume exists only in the stack
             drive.check_service_args(p, a)
-            assert a.zenoh == ROUTER and a.zenoh_mode == "client" and a.rate is not None
-            (needs,) = set(svc["depends_on"]) - {"token"}
-            assert _robot_of(compose, needs) == a.robot, (
-                f"{name} talks to skeptic/{a.robot}/, {needs} serves another robot")
+            assert a.rate is not None
+            needs = set(svc["depends_on"]) - {"token"}
+            if a.url is not None:  # HTTP through the fleet's proxy
+                assert a.url == f"http://proxy:{PROXY_PORT}" and needs == {"proxy"}, name
+                continue
+            assert a.zenoh == ROUTER and a.zenoh_mode == "client"
+            if a.fleet is not None:  # any worker of the fleet may serve the robot's shard
+                assert needs and all(_fleet_of(compose, n) == a.fleet for n in needs), name
+                continue
+            (one,) = needs
+            assert _robot_of(compose, one) == a.robot, (
+                f"{name} talks to skeptic/{a.robot}/, {one} serves another robot")
         else:
             pytest.fail(f"{name}: no parser check for python -m {module}")
     assert {"service", "clients.drive"} <= seen
+
+
+def _fleet_of(compose: dict[str, Any], name: str) -> str | None:
+    run = python_module(argv(services(compose)[name]))
+    assert run is not None
+    args = run[1]
+    return args[args.index("--fleet") + 1] if "--fleet" in args else None
+
+
+PROXY_PORT = 8080
+
+
+def test_the_fleet_profile_and_its_proxy_configuration(compose: dict[str, Any],
+                                                       monkeypatch: pytest.MonkeyPatch,
+                                                       tmp_path: Path) -> None:
+    """Two workers of one fleet (distinct names and audit folders), nginx in front of exactly
+    them, a simulator over each transport; the proxy's configuration is the template filled
+    for these workers (no drift between what the tests run and what the stack ships)."""
+    from clients.proxy import render
+
+    monkeypatch.setattr("logging.basicConfig", lambda **kw: None)
+    (tmp_path / "token").write_text("t\n")
+    s = services(compose)
+    fleet = [n for n, v in s.items() if "fleet" in v.get("profiles", [])]
+    assert fleet == ["worker-1", "worker-2", "proxy", "sim-fleet-1", "sim-fleet-2"]
+    workers = {}
+    for n in ("worker-1", "worker-2"):
+        run = python_module(argv(s[n]))
+        assert run is not None and run[0] == "service"
+        args = run[1]
+        i = args.index("--token-file")
+        c = service_cli.parse_args([*args[:i + 1], str(tmp_path / "token"), *args[i + 2:]])
+        assert c.fleet == "dubins" and c.zenoh_connect == (ROUTER,)
+        workers[n] = c
+    assert len({c.fleet_worker for c in workers.values()}) == 2
+    assert len({c.log_dir for c in workers.values()}) == 2  # one audit folder per process
+    assert set(s["proxy"]["depends_on"]) == set(workers)
+    assert any(p.endswith(f":{PROXY_PORT}") for p in s["proxy"]["ports"])
+    df = dockerfile(s["proxy"])
+    assert "apt-get install" in df.read_text() and "nginx" in df.read_text()
+    (conf,) = copies(df)
+    want = render([f"{n}:{c.port}" for n, c in workers.items()], listen=str(PROXY_PORT),
+                  run_dir="/tmp", error_log="/dev/stderr", user="www-data")
+    assert (ROOT / conf).read_text() == want
 
 
 def _robot_of(compose: dict[str, Any], name: str) -> str:

@@ -27,7 +27,7 @@ def test_the_same_live_set_gives_the_same_owner_whatever_the_order() -> None:
     shuffled = WORKERS[:]
     random.Random(0).shuffle(shuffled)
     assert assignment(shuffled) == a
-    assert assignment(WORKERS + ["w0"]) == a
+    assert assignment([*WORKERS, "w0"]) == a
     assert set(a) == set(range(NUM_SHARDS))
     for w in WORKERS:
         assert owned(w, WORKERS) == frozenset(k for k, o in a.items() if o == w)
