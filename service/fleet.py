@@ -68,13 +68,23 @@ class Membership:
         self._tokens: dict[int, Any] = {}
         self._member_token: Any = None
         self._subscribers: list[Any] = []
+        self._gone: set[str] = set()
+        """Tokens the subscribers saw deleted: an older snapshot must not bring them back."""
 
-    def start(self) -> Membership:
+    def start(self, timeout: float = 2.0) -> Membership:
+        """Subscribe, then ask for the present tokens and wait for the answer: a worker that
+        claimed before it heard of the others' claims would claim every shard at once (the
+        subscribers' history arrives on their own, later, threads)."""
         lv = self.session.liveliness()
         self._subscribers = [
             lv.declare_subscriber(f"{self._member_key}/*", self._on_member, history=True),
             lv.declare_subscriber(f"{self._claim_key}/*/*", self._on_claim, history=True),
         ]
+        for key, record in ((f"{self._member_key}/*", self._on_member),
+                            (f"{self._claim_key}/*/*", self._on_claim)):
+            for reply in lv.get(key, timeout=timeout):
+                if reply.ok is not None:
+                    record(reply.ok, snapshot=True)
         return self
 
     def join(self) -> None:
@@ -118,24 +128,39 @@ class Membership:
 
     # zenoh threads: record and wake, nothing more
 
-    def _on_member(self, sample: zenoh.Sample) -> None:
+    def _present(self, sample: zenoh.Sample, snapshot: bool) -> bool | None:
+        """Whether the token is there (None: a snapshot's, of a token deleted since); call
+        with the lock held. The subscribers' news is authoritative, the snapshot only fills in
+        what their history has not delivered yet."""
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self._gone.add(key)
+            return False
+        if snapshot:
+            return None if key in self._gone else True
+        self._gone.discard(key)
+        return True
+
+    def _on_member(self, sample: zenoh.Sample, snapshot: bool = False) -> None:
         worker = str(sample.key_expr).rsplit("/", 1)[-1]
         with self._lock:
-            if sample.kind == zenoh.SampleKind.DELETE:
+            present = self._present(sample, snapshot)
+            if present is False:
                 self._members.discard(worker)
-            else:
+            elif present:
                 self._members.add(worker)
         self.on_news()
 
-    def _on_claim(self, sample: zenoh.Sample) -> None:
+    def _on_claim(self, sample: zenoh.Sample, snapshot: bool = False) -> None:
         *_, shard, worker = str(sample.key_expr).split("/")
         if not shard.isdigit():
             return
         with self._lock:
+            present = self._present(sample, snapshot)
             ws = self._claims.setdefault(int(shard), set())
-            if sample.kind == zenoh.SampleKind.DELETE:
+            if present is False:
                 ws.discard(worker)
-            else:
+            elif present:
                 ws.add(worker)
         self.on_news()
 
