@@ -432,6 +432,8 @@ def report(cfg: DemoConfig, fleet: FleetProcesses, logs: Sequence[RobotLog],
         "survivor_robots": len(survivors),
         "survivor_misses": sum(_misses(logs[i], period, first_due, math.inf)
                                for i in survivors),
+        "survivor_misses_during_move": sum(_misses(logs[i], period, killed_at, move_end)
+                                           for i in survivors),
         "survivor_miss_offsets_s": sorted(
             round(d - killed_at, 3) for i in survivors
             for d in _missed_ticks(logs[i], period, first_due, math.inf))[:50],
@@ -459,7 +461,8 @@ def format_report(r: dict[str, Any]) -> str:
         f"  every moved robot answered again after {s(a['moved_max'])} (every robot: "
         f"{s(a['all_max'])}; never again: {a['unanswered_robots']})",
         f"  robots of the surviving workers: {r['survivor_robots']}, deadline misses: "
-        f"{r['survivor_misses']} (after the first {r['config']['warmup']:g} s)",
+        f"{r['survivor_misses']} over the run after its first {r['config']['warmup']:g} s, "
+        f"{r['survivor_misses_during_move']} during the move",
         f"  refusals and errors: {r['refusals_and_errors'] or 'none'}",
     ])
 
