@@ -59,6 +59,14 @@ class Metrics:
         self.evictions = Counter(
             "skeptic_episodes_evicted_total", "Episodes evicted after their TTL", registry=r
         )
+        self.fleet_shards = Gauge(
+            "skeptic_fleet_shards", "Shards this fleet worker serves", registry=r)
+        self.fleet_members = Gauge(
+            "skeptic_fleet_members", "Live workers this fleet worker sees, itself included",
+            registry=r)
+        self.fleet_moves = Counter(
+            "skeptic_fleet_shard_moves_total", "Shards this worker started (in) or stopped "
+            "(out) serving", ["direction"], registry=r)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

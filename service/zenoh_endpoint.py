@@ -247,12 +247,14 @@ class ZenohEndpoint:
         assert self._session is not None and self.settings.fleet is not None
         self._shard_decls[shard] = self._declare(
             self._session, Keys.for_shard(self.settings.fleet, shard))
+        self.runtime.metrics.fleet_moves.labels("in").inc()
         log.info("fleet %s: serving shard %d", self.settings.fleet, shard)
 
     def _unserve_shard(self, shard: int) -> None:
         for d in self._shard_decls.pop(shard, []):
             with contextlib.suppress(Exception):
                 d.undeclare()
+        self.runtime.metrics.fleet_moves.labels("out").inc()
         log.info("fleet %s: shard %d moves away", self.settings.fleet, shard)
 
     def _forget_shard(self, shard: int) -> None:
@@ -264,6 +266,9 @@ class ZenohEndpoint:
     def _fleet_item(self, _: Any) -> None:
         if self.fleet is not None and self._session is not None:
             self.fleet.tick()
+            m = self.runtime.metrics
+            m.fleet_shards.set(len(self.fleet.serving))
+            m.fleet_members.set(len(self._membership.view()[0]))
 
     def _join_item(self, _: Any) -> None:
         if self._membership is not None:

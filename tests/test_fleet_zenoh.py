@@ -7,6 +7,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 
+import httpx
 import pytest
 
 from clients.demo_fleet import Answer, FleetProcesses, ZenohSender, wait_for_owners
@@ -15,7 +16,7 @@ from service.audit import read_episode
 from service.fleet import FleetSettings, ShardController
 from service.protocol import encode_body
 from service.shards import assignment
-from service.wire import shard_of
+from service.wire import NUM_SHARDS, shard_of
 from tests.conftest import TOY, step_body
 
 FLEET = "t"
@@ -105,6 +106,9 @@ def test_a_killed_worker_s_robots_go_on_at_q_max_on_the_other(fleet: FleetProces
         acked[ids[1]].add(6)
         for e in ids:
             assert acked[e] <= logged(fleet, e), f"{e}: acknowledged but not logged"
+        metrics = httpx.get(fleet.workers[0].url + "/metrics").text
+        assert f"skeptic_fleet_shards {NUM_SHARDS}.0" in metrics  # the survivor took them all
+        assert "skeptic_fleet_members 1.0" in metrics
     finally:
         sender.close()
 
