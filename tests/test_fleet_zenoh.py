@@ -4,14 +4,18 @@ with no acknowledged step missing from the audit logs. Plus the claim protocol o
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
 
 from clients.demo_fleet import Answer, FleetProcesses, ZenohSender, wait_for_owners
 from clients.http import HttpClient
+from clients.launch import ServiceProcess
 from service.audit import read_episode
 from service.fleet import FleetSettings, ShardController
 from service.protocol import encode_body
@@ -64,6 +68,77 @@ def test_a_robot_s_consecutive_steps_reach_its_one_owner(fleet: FleetProcesses) 
             assert logged(fleet, f"one-{r}") == set(range(10))
     finally:
         sender.close()
+
+
+def test_a_worker_joining_and_leaving_moves_robots_once_each_way(fleet: FleetProcesses,
+                                                                 tmp_path: Path) -> None:
+    """w2 joins mid-run, then stops (SIGTERM): each robot is answered by one worker at a time,
+    changes worker at most once each way (never back and forth), and its first answer from a
+    new worker is a restart at q_max; only the newcomer takes robots, and it gives them back."""
+    robots = [f"r{i}" for i in range(12)]
+    sender = ZenohSender(fleet.router.endpoint, FLEET, robots)
+    seen: list[list[tuple[str | None, dict[str, Any]]]] = [[] for _ in robots]
+    phase = {"stop": False}
+    acked: dict[str, set[int]] = {r: set() for r in robots}
+
+    def drive() -> None:
+        t = 0
+        while not phase["stop"]:
+            for i, r in enumerate(robots):
+                a = step(sender, i, f"move-{r}", t, x=-2.0 + 0.01 * (t % 50))
+                if a.status == 200:
+                    assert a.response is not None and a.response["t"] == t
+                    seen[i].append((a.worker, a.response))
+                    acked[r].add(t)
+            t += 1
+            time.sleep(0.01)
+
+    extra = ServiceProcess(TOY, log_dir=tmp_path / "audit-w2", extra_args=[
+        "--zenoh-connect", fleet.router.endpoint, "--zenoh-mode", "client", "--fleet", FLEET,
+        "--fleet-worker", "w2"])
+    worker = threading.Thread(target=drive, daemon=True)
+
+    def answered_by(owners: list[str], timeout: float = 20.0) -> None:
+        """Until every robot's latest answer came from the owner its shard has now."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if all(seen[i] and seen[i][-1][0] == owners[i] for i in range(len(robots))):
+                return
+            time.sleep(0.05)
+
+    try:
+        wait_for_owners(sender, len(robots))
+        worker.start()
+        time.sleep(0.5)
+        extra.start()  # from this thread: a child dies with the thread that started it
+        joined = wait_for_owners(sender, len(robots))
+        answered_by(joined)
+        extra.stop()  # SIGTERM: answers what it admitted, then its claims go
+        left = wait_for_owners(sender, len(robots))
+        answered_by(left)
+    finally:
+        phase["stop"] = True
+        worker.join(30)
+        extra.stop()
+        sender.close()
+    assert "w2" in joined and "w2" not in left
+    q = q_max(fleet)
+    for i, r in enumerate(robots):
+        workers = [w for w, _ in seen[i]]
+        runs = [w for k, w in enumerate(workers) if k == 0 or workers[k - 1] != w]
+        if joined[i] == "w2":
+            assert runs[:2] == [workers[0], "w2"] and len(runs) == 3 and runs[2] != "w2", runs
+        else:
+            assert runs == [workers[0]], runs  # never moved
+        for k, (w, resp) in enumerate(seen[i]):
+            moved = k > 0 and seen[i][k - 1][0] != w
+            assert resp["restarted"] == moved, (r, k, workers)
+            if moved:
+                assert resp["diagnostics"]["radius"] == pytest.approx(q)
+        logs = {int(x["t"]) for d in [*(fleet.audit_dir(w) for w in range(fleet.n)),
+                                      tmp_path / "audit-w2"]
+                for x in read_episode(d, f"move-{r}")}
+        assert acked[r] <= logs
 
 
 def test_a_killed_worker_s_robots_go_on_at_q_max_on_the_other(fleet: FleetProcesses) -> None:
