@@ -62,11 +62,12 @@ def test_t_outside_uint32_is_refused() -> None:
 
 def test_the_http_request_patches_t_inside_the_body_and_declares_its_length() -> None:
     body = build_step_body(_request())
-    req = http_step_request("127.0.0.1:9", body)
+    req = http_step_request("127.0.0.1:9", body, "ep-7")
     for t in (0, 7, 70000):
         req.set_t(t)
         head, _, payload = bytes(req.data).partition(b"\r\n\r\n")
         assert head.startswith(b"POST /step HTTP/1.1\r\n")
+        assert b"\r\nX-Episode-Id: ep-7\r\n" in head
         length = int(re.search(rb"Content-Length: (\d+)", head).group(1))  # type: ignore[union-attr]
         assert length == len(payload)
         assert msgpack.unpackb(payload, raw=False)["t"] == t
@@ -216,6 +217,25 @@ def test_live_zenoh_runs_match_the_services_metrics(tmp_path: Path) -> None:
             totals += res["levels"][0]["answered_total"]
         assert _steps_in_metrics(svc.url) == totals
         assert httpx.get(svc.url + "/health/ready").json()["episodes"] == 0  # all were ended
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_a_run_over_two_workers_counts_every_step_on_the_workers(tmp_path: Path,
+                                                                 transport: str) -> None:
+    """--workers 2: nginx or a zenoh fleet in front; the workers together counted every answer
+    the generator saw, and the measured CPU covers more than one process."""
+    out = tmp_path / f"{transport}.json"
+    assert fleet.main(["--bundle", str(TOY), "--robots", "4", "--seconds", "1.5", "--warmup",
+                       "0.5", "--transport", transport, "--workers", "2", "--json", str(out),
+                       "--quiet", "--episode-prefix", f"w2-{transport}"]) == 0
+    res = json.loads(out.read_text())
+    assert [r["robots"] for r in res["levels"]] == [4]
+    r = res["levels"][0]
+    assert r["answered"] > 0 and r["service_steps"] == r["answered_total"]
+    assert r["stray_answers"] == 0 and r["errors"] == {}
+    assert len(res["service"]["more_pids_measured"]) == 2  # the other worker and the front
+    assert "x2" in fleet.default_label(res)
 
 
 def test_the_table_names_the_most_robots_held() -> None:
