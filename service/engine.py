@@ -204,7 +204,8 @@ class StepEngine:
         with self._cv:
             now = self.clock()
             wait = self._expected_finish(now, behind=False) - now + self._lag()
-            if wait <= (cfg.deadline_ms - cfg.slack_ms) / 1e3 and self._queued < cfg.max_queue:
+            if not self._queued or (wait <= (cfg.deadline_ms - cfg.slack_ms) / 1e3
+                                    and self._queued < cfg.max_queue):
                 return None
             self.metrics.refusals.labels("deadline").inc()
         return OverloadedError(
@@ -235,7 +236,9 @@ class StepEngine:
                     return job.future
             expected = self._expected_finish(now, behind=waiting is not None) + self._lag()
             budget = deadline_ms / 1e3 - cfg.slack_ms / 1e3
-            if expected - now > budget or self._queued >= cfg.max_queue:
+            # an idle engine takes any step: refusing then helps nobody, and only a batch run
+            # corrects a cost model that a stall left too pessimistic (else it never would)
+            if self._queued and (expected - now > budget or self._queued >= cfg.max_queue):
                 cause = "queue_full" if self._queued >= cfg.max_queue else "deadline"
                 self.metrics.refusals.labels(cause).inc()
                 wait_ms = (expected - now) * 1e3

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import math
 import threading
+import time
+from concurrent.futures import Future
 from pathlib import Path
 
 import numpy as np
@@ -172,8 +174,28 @@ def test_many_episodes_share_batches_but_one_step_per_episode_per_batch() -> Non
         eng.stop()
 
 
+def _hold_the_worker(eng: StepEngine) -> tuple[threading.Event, Future]:
+    """A first step in flight until the returned gate is set."""
+    gate = threading.Event()
+    slow = eng.safety.model.embed
+
+    def gated(obs):  # type: ignore[no-untyped-def]
+        gate.wait(5)
+        return slow(obs)
+
+    eng.safety.model.embed = gated  # type: ignore[method-assign]
+    first = eng.submit(*_req("first", 0))
+    for _ in range(500):
+        if eng._batch_end:  # the worker took it
+            break
+        time.sleep(0.01)
+    assert eng._batch_end, "the worker never took the first step"
+    return gate, first
+
+
 def test_a_step_that_would_miss_its_deadline_is_refused_at_once() -> None:
     eng = _engine()
+    gate, first = _hold_the_worker(eng)
     try:
         eng.cost.fixed, eng.cost.per_row = 0.5, 0.0  # every batch predicted to take 500 ms
         eng.cost.memory = 1.0
@@ -181,12 +203,30 @@ def test_a_step_that_would_miss_its_deadline_is_refused_at_once() -> None:
             eng.submit(*_req("late", 0))
         assert e.value.status == 503 and e.value.code == "overloaded"
         assert e.value.retry_after > 0
-        assert len(eng.store) == 0 and eng.queue_depth() == 0
+        assert eng.queue_depth() == 1  # only the step in flight
+        assert eng.precheck() is not None  # a body with the default deadline is not even parsed
         # the same step with a deadline it can meet is admitted
-        ok = eng.submit(*_req("late", 0, deadline_ms=5000.0)).result(5)
-        assert ok.response["t"] == 0 and len(eng.store) == 1
+        ok = eng.submit(*_req("late", 0, deadline_ms=5000.0))
+        gate.set()
+        assert ok.result(5).response["t"] == 0 and first.result(5).response["t"] == 0
+        assert len(eng.store) == 2
         text = eng.metrics.render().decode()
-        assert 'skeptic_refusals_total{cause="deadline"} 1.0' in text
+        assert 'skeptic_refusals_total{cause="deadline"} 2.0' in text
+    finally:
+        gate.set()
+        eng.stop()
+
+
+def test_an_idle_engine_takes_a_step_whatever_a_stale_cost_model_predicts() -> None:
+    """A stall can leave the model predicting that no step fits; refusing everything would keep
+    it so for ever (only batches correct it). An idle engine admits the step, and learns."""
+    eng = _engine()
+    try:
+        eng.cost.fixed, eng.cost.per_row = 0.5, 0.0
+        assert eng.precheck() is None
+        assert eng.submit(*_req("idle", 0)).result(5).response["t"] == 0
+        assert eng.cost.predict(1) < 0.5
+        assert 'skeptic_refusals_total{cause="deadline"}' not in eng.metrics.render().decode()
     finally:
         eng.stop()
 
@@ -197,9 +237,10 @@ def test_admission_counts_the_steps_that_will_join_its_batch() -> None:
     eng = _engine()
     now = [100.0]
     eng.clock = lambda: now[0]
+    gate, first = _hold_the_worker(eng)
     try:
         eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.0, 0.002, 1.0
-        eng._batch_end = now[0] + 0.040  # a batch in flight for 40 ms more
+        eng._batch_end = now[0] + 0.040  # the batch in flight ends in 40 ms
         eng._rate, eng._rate_at = 0.0, now[0]
         assert eng._expected_finish(now[0], behind=False) == pytest.approx(100.042)
         eng._rate = 500.0  # 20 more steps arrive before the next batch starts
@@ -207,11 +248,13 @@ def test_admission_counts_the_steps_that_will_join_its_batch() -> None:
         eng._rate = 1000.0  # 40 more: 122 ms, past the 15 Hz deadline
         with pytest.raises(OverloadedError):
             eng.submit(*_req("busy", 0))
-        assert len(eng.store) == 0 and eng.queue_depth() == 0
-        eng._rate = 0.0  # alone, the same step fits (50 ms)
-        eng._batch_end = 0.0
-        assert eng.submit(*_req("busy", 0)).result(5).response["t"] == 0
+        assert eng.queue_depth() == 1
+        eng._rate = 0.0  # with nobody joining, the same step fits (42 ms)
+        ok = eng.submit(*_req("busy", 0))
+        gate.set()
+        assert ok.result(5).response["t"] == 0 and first.result(5).response["t"] == 0
     finally:
+        gate.set()
         eng.stop()
 
 

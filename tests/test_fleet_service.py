@@ -103,7 +103,9 @@ def test_a_step_past_its_deadline_is_503_with_retry_after(make_client) -> None: 
     client: TestClient = make_client()
     rt = client.app.state.runtime
     rt.engine.cost.fixed, rt.engine.cost.per_row, rt.engine.cost.memory = 0.2, 0.0, 1.0
+    rt.engine._queued = 1  # a busy engine (an idle one takes any step: test_engine.py)
     r = client.post("/step", json=step_body("slow", 0, deadline_ms=50.0))
+    rt.engine._queued = 0
     assert r.status_code == 503 and r.json()["error"]["code"] == "overloaded"
     assert int(r.headers["retry-after"]) >= 1
     assert client.get("/episodes/slow").status_code == 404  # nothing was created
@@ -209,8 +211,10 @@ def test_under_overload_a_step_is_refused_before_its_body_is_parsed(make_client)
     client: TestClient = make_client()
     eng = client.app.state.runtime.engine
     eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.2, 0.0, 1.0
+    eng._queued = 1  # a busy engine (an idle one takes any step: test_engine.py)
     r = client.post("/step", content=b"{not json at all", headers={"content-type":
                                                                   "application/json"})
+    eng._queued = 0
     assert r.status_code == 503 and r.json()["error"]["code"] == "overloaded"  # not a 400
     eng.cost.fixed = 0.0001
     eng.front_lag = 0.5  # a slow event loop, but nothing queued: the step is admitted
