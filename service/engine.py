@@ -225,7 +225,6 @@ class StepEngine:
         job = _Job(req, checked, arrival, reply_type, client)
         eid = req.episode_id
         with self._cv:
-            self._arrived(now)
             if self._stopping or self._worker is None:
                 raise ProtocolError(503, "not_ready", "the step engine is not running")
             waiting = self._busy.get(eid)
@@ -247,6 +246,7 @@ class StepEngine:
                     f"{wait_ms:.0f} ms, past its deadline of {deadline_ms:.0f} ms",
                     retry_after=max(expected - now, 0.001))
             self._mark_unsaturated(now)
+            self._arrived(now)  # admitted steps only: refused ones join no batch
             if waiting is None:
                 self._busy[eid] = collections.deque()
                 self._ready.append(job)
@@ -259,7 +259,8 @@ class StepEngine:
         return job.future
 
     def _arrived(self, now: float) -> None:
-        """One more step arrived: the rate decays by exp(-dt / RATE_MEMORY) and gains one."""
+        """One more step admitted: the rate decays by exp(-dt / RATE_MEMORY) and gains one.
+        Counting refused steps too would predict batches they never join, and refuse more."""
         dt = max(now - self._rate_at, 0.0)
         self._rate = self._rate * math.exp(-dt / RATE_MEMORY) + 1.0 / RATE_MEMORY
         self._rate_at = now
