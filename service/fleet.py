@@ -26,6 +26,7 @@ endpoint happens there); the liveliness callbacks only record what they saw and 
 from __future__ import annotations
 
 import contextlib
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -36,6 +37,8 @@ import zenoh
 
 from service.shards import moves
 from service.wire import NUM_SHARDS, fleet_prefix
+
+log = logging.getLogger("skeptic.fleet")
 
 
 @dataclass(frozen=True)
@@ -193,6 +196,9 @@ class ShardController:
         members, claims = m.view()
         held = set(self.claimed) | self.serving
         plan = moves(m.me, members, claims, held, self.settings.shards)
+        if plan.release or plan.claim:
+            log.debug("fleet %s: members %s; claim %s, release %s", self.settings.name,
+                      sorted(members), sorted(plan.claim), sorted(plan.release))
         for k in plan.release:
             if k in self.serving:
                 self.serving.discard(k)
