@@ -124,14 +124,15 @@ def test_a_worker_joining_and_leaving_moves_robots_once_each_way(fleet: FleetPro
     assert "w2" in joined and "w2" not in left
     q = q_max(fleet)
     for i, r in enumerate(robots):
-        workers = [w for w, _ in seen[i]]
+        # an answer that came before w2's first health answer carries its zenoh id: name it
+        workers = [sender.names.get(str(w), w) for w, _ in seen[i]]
         runs = [w for k, w in enumerate(workers) if k == 0 or workers[k - 1] != w]
         if joined[i] == "w2":
             assert runs[:2] == [workers[0], "w2"] and len(runs) == 3 and runs[2] != "w2", runs
         else:
             assert runs == [workers[0]], runs  # never moved
-        for k, (w, resp) in enumerate(seen[i]):
-            moved = k > 0 and seen[i][k - 1][0] != w
+        for k, (w, resp) in enumerate(zip(workers, [x for _, x in seen[i]], strict=True)):
+            moved = k > 0 and workers[k - 1] != w
             assert resp["restarted"] == moved, (r, k, workers)
             if moved:
                 assert resp["diagnostics"]["radius"] == pytest.approx(q)
