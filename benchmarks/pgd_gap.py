@@ -302,8 +302,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="with --centres, subsample whole episodes (in order) instead of single "
                          "states, so warm starts carry across steps as in the service")
     ap.add_argument("--centres", type=Path, default=None,
-                    help="npz of feat' centres from real episodes (python -m training.pgd_states)"
-                         " instead of random observations; --steps then subsamples them")
+                    help="npz of feat' centres from real episodes (python -m "
+                         "training.analysis.pgd_states) instead of random observations; "
+                         "--steps then subsamples them")
     ap.add_argument("--settings", nargs="+", default=None, metavar="KxR[w]",
                     help="settings to compare, e.g. 20x4 5x4 5x4w (default: the bundle's and "
                          "a few alternatives)")

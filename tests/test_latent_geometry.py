@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from training.latent_geometry import main, nearest
+from training.analysis.latent_geometry import main, nearest
 
 pytestmark = pytest.mark.train
 

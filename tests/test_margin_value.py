@@ -75,7 +75,7 @@ def test_ddpg_actor_finds_the_action_outside_the_discrete_set(tmp_path: Path) ->
 
 def test_dubins_tiny_bundle_exports_the_refit_margin(dubins_tiny_bundle: Path) -> None:
     """The bundle's margin is the graded head of margin.pt, not the world model's hinge head."""
-    from training.dubins import PRESETS
+    from training.tasks.dubins import PRESETS
     from training.world_model import load_world_model
 
     work = dubins_tiny_bundle.parent

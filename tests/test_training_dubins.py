@@ -17,9 +17,9 @@ from envs.dubins import DubinsConfig, DubinsEnv, in_slip_zone, nominal_action
 from service.bundle import Bundle, read_manifest
 from service.latent import LatentModel
 from tests.conftest import ROOT
-from training import dubins
-from training.pgd_states import main as pgd_states
+from training.analysis.pgd_states import main as pgd_states
 from training.quality import auroc, binary_scores
+from training.tasks import dubins
 from training.world_model import load_world_model
 
 pytestmark = pytest.mark.train

@@ -16,12 +16,16 @@ import torch
 from benchmarks.pgd_gap import load_centres, parse_setting, run_pgd_gap
 from service.bundle import Bundle
 from tests.conftest import FRANKA_TINY_WM_STEPS, ROOT
-from training import franka
+from training.analysis.latent_geometry import (
+    errors_by_band,
+    staleness_coverage,
+    staleness_visibility,
+)
+from training.analysis.pgd_states import main as pgd_states
 from training.cli import main as training_main
 from training.franka_data import load_split
-from training.latent_geometry import errors_by_band, staleness_coverage, staleness_visibility
-from training.pgd_states import main as pgd_states
 from training.rssm import RSSM
+from training.tasks import franka
 from training.world_model import (
     CheckpointMismatchError,
     WMTrainConfig,
@@ -106,7 +110,7 @@ def test_exported_encoder_and_decoder_match_torch(franka_tiny_bundle: Path) -> N
 def test_exported_safety_policy_moves_the_hand_only(franka_tiny_bundle: Path) -> None:
     """The pinned dimensions (no rotation, gripper closed) hold for any feature; the hand's
     three dimensions are the actor's and vary with the feature."""
-    from training.franka import PINNED
+    from training.tasks.franka import PINNED
 
     sess = ort.InferenceSession(str(franka_tiny_bundle / "policy.onnx"))
     width = sess.get_inputs()[0].shape[1]
@@ -274,7 +278,7 @@ def test_pgd_states_follow_the_filter_along_calibration_episodes(
 
 def test_latent_geometry_diagnostics_on_the_tiny_work_folder(franka_tiny_bundle: Path) -> None:
     work = franka_tiny_bundle.parent
-    test = load_split(franka.test_dir(franka.FrankaJob(work=work), 0.1), "calib")
+    test = load_split(franka.test_dir(work, 0.1), "calib")
     transitions = int(sum(n - 1 for n in test.episode_frames))
     model = load_world_model(work / "world_model.pt")
     for row in staleness_visibility(work, model, lags=(2,)):

@@ -1,9 +1,10 @@
 """Command line for building bundles: ``python -m training <bundle> [--out DIR]``.
 
-One subcommand per bundle so later bundles (dubins, franka) plug in beside ``toy`` with their own
-options; argparse rejects an unknown one with the list of known ones. Two more sign bundles
-(training/signing.py): ``keygen --out DIR`` writes an ed25519 key pair, ``sign --bundle DIR --key
-PRIVATE.pem`` writes the bundle's detached manifest.sig.
+One subcommand per bundle: ``toy`` (analytic), the case studies ``dubins`` and ``franka`` (tasks
+of training/pipeline.py, in training/tasks/), and ``fit`` (a bundle from a recorded trajectory
+file, training/tasks/recorded.py); argparse rejects an unknown one with the list of known ones.
+Two more sign bundles (training/signing.py): ``keygen --out DIR`` writes an ed25519 key pair,
+``sign --bundle DIR --key PRIVATE.pem`` writes the bundle's detached manifest.sig.
 """
 
 from __future__ import annotations
@@ -24,34 +25,34 @@ def _toy(args: argparse.Namespace) -> Manifest:
     return build_toy(args.out)
 
 
-def _dubins(args: argparse.Namespace) -> Manifest:
-    from training.dubins import PRESETS, DubinsJob, run
+def _pipeline(args: argparse.Namespace, module_name: str) -> Manifest:
+    """A case study's task through training/pipeline.py, with the command line's overrides."""
+    import importlib
 
-    if args.preset not in PRESETS:
-        raise SystemExit(f"error: unknown preset {args.preset!r}; known: {sorted(PRESETS)}")
-    default = "dubins" if args.preset == "full" else f"dubins-{args.preset}"
-    work = args.work or Path("runs") / default
-    out = args.out
-    if args.preset != "full" and out == Path("exported_models") / "dubins":
-        out = work / "bundle"  # a test preset never overwrites the shipped bundle
-    args.out = out
-    return run(DubinsJob(work=work, out=out, preset=args.preset, seed=args.seed,
-                         progress=not args.no_progress, threads=args.threads,
-                         margin_clip=args.margin_clip))
+    from training.pipeline import Job, run
+
+    module = importlib.import_module(f"training.tasks.{module_name}")
+    changes: dict[str, object] = {}
+    if args.wm_steps is not None:
+        if args.wm_steps < 1:
+            raise SystemExit(f"error: --wm-steps must be >= 1, got {args.wm_steps}")
+        changes["wm"] = {"steps": args.wm_steps}
+    if args.margin_clip is not None:
+        changes["value"] = {"margin_clip": args.margin_clip if args.margin_clip > 0 else None}
+    task = module.task(args.preset, **changes)
+    work = args.work or Path("runs") / task.bundle_name
+    if args.preset != "full" and args.out == Path("exported_models") / task.name:
+        args.out = work / "bundle"  # a test preset never overwrites the shipped bundle
+    return run(task, Job(work=work, out=args.out, seed=args.seed, progress=not args.no_progress,
+                         threads=args.threads, device=args.device))
+
+
+def _dubins(args: argparse.Namespace) -> Manifest:
+    return _pipeline(args, "dubins")
 
 
 def _franka(args: argparse.Namespace) -> Manifest:
-    from training.franka import PRESETS, FrankaJob, run
-
-    if args.preset not in PRESETS:
-        raise SystemExit(f"error: unknown preset {args.preset!r}; known: {sorted(PRESETS)}")
-    default = "franka" if args.preset == "full" else f"franka-{args.preset}"
-    work = args.work or Path("runs") / default
-    if args.preset != "full" and args.out == Path("exported_models") / "franka":
-        args.out = work / "bundle"  # a test preset never overwrites the shipped bundle
-    return run(FrankaJob(work=work, out=args.out, preset=args.preset, seed=args.seed,
-                         progress=not args.no_progress, threads=args.threads,
-                         wm_steps=args.wm_steps))
+    return _pipeline(args, "franka")
 
 
 def _add_bundle(
@@ -71,15 +72,25 @@ def _add_bundle(
     return p
 
 
-def _add_pipeline_options(p: argparse.ArgumentParser, name: str) -> None:
-    """What every trained bundle's pipeline takes (training/dubins.py, training/franka.py)."""
+def _add_pipeline_options(p: argparse.ArgumentParser, name: str, full: str = "the case study",
+                          work: bool = True) -> None:
+    """What every trained bundle's pipeline takes (training/pipeline.py)."""
     p.add_argument("--preset", default="full", choices=["full", "tiny"],
-                   help="full: the case study; tiny: minutes, for tests")
-    p.add_argument("--work", type=Path, default=None,
-                   help=f"work folder for data, checkpoints, logs (default runs/{name}[-PRESET])")
+                   help=f"full: {full}; tiny: minutes, for tests")
+    if work:
+        p.add_argument("--work", type=Path, default=None, help="work folder for data, "
+                       f"checkpoints, logs (default runs/{name}[-PRESET])")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
+                   help="where the world model trains (default: cpu; autocast per device)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
+    p.add_argument("--wm-steps", type=int, default=None, metavar="N",
+                   help="world-model updates (default: the preset's); use a fresh --work and "
+                        "--out, since every later stage depends on the world model (a work "
+                        "folder trained toward another count is refused)")
+    p.add_argument("--margin-clip", type=float, default=None,
+                   help="clip of the margin in the value backups (0: none; default: preset's)")
 
 
 def _keygen(args: argparse.Namespace) -> int:
@@ -132,15 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
     d = _add_bundle(sub, "dubins", "the Dubins car bundle: collect, world model, value, "
                     "calibrate, quality, export (each stage resumable)", _dubins)
     _add_pipeline_options(d, "dubins")
-    d.add_argument("--margin-clip", type=float, default=None,
-                   help="clip of the margin in the value backups (0: none; default: preset's)")
     f = _add_bundle(sub, "franka", "the Franka GlobeShelf bundle (ManiSkill3): collect, world "
                     "model, value, calibrate, quality, export (each stage resumable)", _franka)
     _add_pipeline_options(f, "franka")
-    f.add_argument("--wm-steps", type=int, default=None, metavar="N",
-                   help="world-model updates (default: the preset's); use a fresh --work and "
-                        "--out, since every later stage depends on the world model (a work "
-                        "folder trained toward another count is refused)")
     _add_signing(sub)
     return parser
 

@@ -69,7 +69,7 @@ class SpatialCentroid(nn.Module):
         self.register_buffer("ys", ys.reshape(-1))
 
     def forward(self, x: Tensor) -> Tensor:
-        with torch.autocast("cpu", enabled=False):
+        with torch.autocast(x.device.type, enabled=False):
             w = F.relu(self.detect(x.float())).flatten(2)  # [B, K, HW]
             mass = w.sum(-1) + 1e-3
             return torch.cat([(w @ self.xs) / mass, (w @ self.ys) / mass, torch.log(mass)], -1)
@@ -98,7 +98,7 @@ class Encoder(nn.Module):
     def forward(self, image: Tensor, proprio: Tensor) -> Tensor:
         x = image.to(torch.float32).permute(0, 3, 1, 2) / 255.0 - 0.5
         kp = self.centroids(x)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.bf16):
             g = F.silu(self.conv3(F.silu(self.conv2(F.silu(self.conv1(x))))))
             g = F.silu(self.glob(g.flatten(1)))
         return self.out(torch.cat([kp, g.float(), proprio], dim=-1))

@@ -12,6 +12,7 @@ import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -58,12 +59,13 @@ class WMTrainConfig:
     log_every: int = 25
 
 
-def sample_chunks(stream: Stream, batch: int, chunk: int, rng: np.random.Generator) -> dict:
+def sample_chunks(stream: Stream, batch: int, chunk: int, rng: np.random.Generator,
+                  device: str = "cpu") -> dict:
     starts = rng.integers(0, len(stream) - chunk, size=batch)
     idx = starts[:, None] + np.arange(chunk)[None]
     first = stream.first[idx].copy()
     first[:, 0] = True
-    return {
+    out = {
         "image": torch.from_numpy(stream.image[idx]),
         "proprio": torch.from_numpy(stream.proprio[idx]),
         "action": torch.from_numpy(stream.action[idx]),
@@ -71,6 +73,7 @@ def sample_chunks(stream: Stream, batch: int, chunk: int, rng: np.random.Generat
         "failure": torch.from_numpy(stream.failure[idx]),
         "first": torch.from_numpy(first),
     }
+    return out if device == "cpu" else {k: v.to(device) for k, v in out.items()}
 
 
 def world_model_loss(model: RSSM, b: dict, cfg: WMTrainConfig) -> tuple[Tensor, dict[str, float]]:
@@ -98,9 +101,9 @@ def world_model_loss(model: RSSM, b: dict, cfg: WMTrainConfig) -> tuple[Tensor, 
     margin = (fail * torch.relu(cfg.hinge + lm) + (1 - fail) * torch.relu(cfg.hinge - lm)).mean()
 
     flat = feat.detach().flatten(0, 1)
-    pick = torch.randperm(flat.shape[0])[: cfg.decoder_frames]
+    pick = torch.randperm(flat.shape[0])[: cfg.decoder_frames].to(flat.device)
     target = b["image"].flatten(0, 1)[pick].float() / 255.0
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+    with torch.autocast(flat.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
         pixels = model.decoder(flat[pick])
     recon = ((pixels.float() - target) ** 2).sum((1, 2, 3)).mean()
 
@@ -119,18 +122,21 @@ def train_world_model(
     cfg: WMTrainConfig,
     out_dir: Path,
     progress: bool = True,
+    device: str = "cpu",
 ) -> RSSM:
-    """Train (or resume) a world model; checkpoints and a JSONL log go to out_dir."""
+    """Train (or resume) a world model on `device`; checkpoints (CPU tensors) and a JSONL log go
+    to out_dir; the model comes back on the CPU, where the later stages and the export run."""
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     model = RSSM(model_cfg)
     model.encoder.bf16 = cfg.bf16  # the CNN branch only; positions and MLPs stay float32
+    model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=1e-6)
     ckpt = out_dir / "world_model.pt"
     step = 0
     if ckpt.is_file():
-        state = torch.load(ckpt, weights_only=False)
+        state = torch.load(ckpt, weights_only=False, map_location=device)
         _check_target(ckpt, state, cfg)
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["opt"])
@@ -140,7 +146,7 @@ def train_world_model(
     bar = tqdm(total=cfg.steps, initial=step, desc="world model", disable=not progress)
     t0 = time.time()
     while step < cfg.steps:
-        batch = sample_chunks(stream, cfg.batch, cfg.chunk, rng)
+        batch = sample_chunks(stream, cfg.batch, cfg.chunk, rng, device)
         for group in opt.param_groups:  # cosine decay to 10%: late updates refine precision
             group["lr"] = cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / cfg.steps)))
         loss, logs = world_model_loss(model, batch, cfg)
@@ -160,14 +166,27 @@ def train_world_model(
                             m=f"{logs['margin']:.3f}")
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
             tmp = ckpt.with_suffix(".tmp")
-            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
+            torch.save({"model": _cpu(model.state_dict()), "opt": _cpu(opt.state_dict()),
+                        "step": step,
                         "model_cfg": asdict(model_cfg), "train_cfg": asdict(cfg)}, tmp)
             tmp.replace(ckpt)
     bar.close()
     log.close()
     model.encoder.bf16 = False
+    model.to("cpu")
     model.eval()
     return model
+
+
+def _cpu(state: Any) -> Any:
+    """A state dict with every tensor on the CPU (checkpoints load anywhere)."""
+    if isinstance(state, Tensor):
+        return state.cpu()
+    if isinstance(state, dict):
+        return {k: _cpu(v) for k, v in state.items()}
+    if isinstance(state, list | tuple):
+        return type(state)(_cpu(v) for v in state)
+    return state
 
 
 class CheckpointMismatchError(ValueError):
@@ -190,13 +209,13 @@ def finished_world_model(ckpt: Path, cfg: WMTrainConfig) -> RSSM | None:
     is part-way (train_world_model resumes it); a different target is refused."""
     if not ckpt.is_file():
         return None
-    state = torch.load(ckpt, weights_only=False)
+    state = torch.load(ckpt, weights_only=False, map_location="cpu")
     _check_target(ckpt, state, cfg)
     return _model_of(state) if state["step"] >= cfg.steps else None
 
 
 def load_world_model(path: Path) -> RSSM:
-    return _model_of(torch.load(path, weights_only=False))
+    return _model_of(torch.load(path, weights_only=False, map_location="cpu"))
 
 
 def _model_of(state: dict) -> RSSM:

@@ -1,4 +1,5 @@
-"""`python -m training.latent_geometry`: how far failure is from each state in the ball's metric.
+"""`python -m training.analysis.latent_geometry`: how far failure is from each state in the
+ball's metric.
 
 The pessimistic filter asks whether any point within the ACI radius of feat' has V <= delta, on
 the perturbed (stochastic) coordinates. Whether that is caution or paranoia depends on where the
@@ -7,7 +8,7 @@ from the vase is closer than q_max, the ball reaches real failures and interveni
 method should do; if it is much farther, V_bar is falling off the data's manifold. This measures
 it on a Franka work folder's training bank, by clearance band (the graded margin's metres).
 
-    python -m training.latent_geometry --work runs/franka --bundle exported_models/franka \
+    python -m training.analysis.latent_geometry --work runs/franka --bundle exported_models/franka \
         --json docs/results/franka_geometry.json
 """
 
@@ -24,9 +25,10 @@ import torch
 
 from service.aci import ACIConfig, episode_radii
 from service.bundle import read_manifest
-from training import franka, franka_data
+from training import franka_data
 from training.quality import auroc
 from training.rssm import RSSM
+from training.tasks import franka
 from training.world_model import load_world_model
 
 BANDS: tuple[tuple[float, float], ...] = ((0.0, 0.03), (0.03, 0.1), (0.1, 0.2), (0.2, 10.0))
@@ -79,7 +81,7 @@ def staleness_visibility(work: Path, model: RSSM, lags: tuple[int, ...] = (2, 4)
     moved by a_{t-1-L}: e_t grows mostly where the hand's command changed in between. On the
     nominal test episodes, the AUROC of e_t (stale against fresh) where
     ||a_{t-1} - a_{t-1-L}|| (hand dims) is below `changed` and where it is not."""
-    d = franka_data.load_split(franka.test_dir(franka.FrankaJob(work=work), 0.1), "calib")
+    d = franka_data.load_split(franka.test_dir(work, 0.1), "calib")
     fresh = franka.episode_errors(model, d)
     out = []
     for lag in lags:
@@ -113,7 +115,7 @@ def staleness_coverage(work: Path, model: RSSM, aci: ACIConfig, lags: tuple[int,
     ||s_t(stale) - s_t(fresh)|| on the perturbed coordinates against the radius the service
     would hold (service.aci on the stale e_t, the bundle's alpha, lambda and q_max), over all
     steps and over the steps within `near` metres of the vase."""
-    d = franka_data.load_split(franka.test_dir(franka.FrankaJob(work=work), 0.1), "calib")
+    d = franka_data.load_split(franka.test_dir(work, 0.1), "calib")
     clr = franka.vase_clearance(d)
     out = []
     for lag in lags:
@@ -153,7 +155,8 @@ def errors_by_band(work: Path, model: RSSM) -> list[dict[str, Any]]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m training.latent_geometry", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m training.analysis.latent_geometry",
+                                 description=__doc__)
     ap.add_argument("--work", type=Path, default=Path("runs/franka"))
     ap.add_argument("--bundle", type=Path, default=Path("exported_models/franka"),
                     help="the bundle built from --work: its ACI alpha, lambda and q_max")

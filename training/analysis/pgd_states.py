@@ -1,4 +1,5 @@
-"""`python -m training.pgd_states`: the (feat', r) pairs a pessimistic filter meets for real.
+"""`python -m training.analysis.pgd_states`: the (feat', r) pairs a pessimistic filter meets for
+real.
 
 benchmarks/pgd_gap.py measures how far a PGD setting falls short of a long reference solve; on
 random observations the radius is always q_max and the features are off every manifold, so this
@@ -14,10 +15,10 @@ step, so `pgd_gap --whole-episodes` runs warm starts as the service does):
   keeping each step's feat' under the nominal action and the radius the filter used. The starts
   are the task's own, from seeds apart from the closed-loop study's (0..99).
 
-    python -m training.pgd_states --work runs/franka --bundle exported_models/franka \
+    python -m training.analysis.pgd_states --work runs/franka --bundle exported_models/franka \
         --out runs/franka/pgd_states.npz
-    python -m training.pgd_states --env dubins --bundle exported_models/dubins --episodes 50 \
-        --seed 1000 --slip-factor 1.5 --out runs/dubins/pgd_states.npz
+    python -m training.analysis.pgd_states --env dubins --bundle exported_models/dubins \
+        --episodes 50 --seed 1000 --slip-factor 1.5 --out runs/dubins/pgd_states.npz
 """
 
 from __future__ import annotations
@@ -36,8 +37,9 @@ from service.bundle import Bundle, Manifest, SessionOptions, read_manifest
 from service.filters import FilterSettings, SafetyFilter
 from service.latent import LatentModel
 from service.protocol import FILTERS
-from training import franka, franka_data
+from training import franka_data
 from training.rssm import DynamicsRole
+from training.tasks import franka
 from training.world_model import load_world_model
 
 
@@ -122,7 +124,7 @@ def dubins_states(bundle_dir: Path, drive: DubinsDrive = DubinsDrive()) -> dict[
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m training.pgd_states", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m training.analysis.pgd_states", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", default="franka", choices=["franka", "dubins"])
     ap.add_argument("--bundle", type=Path, default=None,
