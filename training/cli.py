@@ -55,6 +55,86 @@ def _franka(args: argparse.Namespace) -> Manifest:
     return _pipeline(args, "franka")
 
 
+def _fit(args: argparse.Namespace) -> Manifest:
+    """A bundle from recorded trajectories (training/tasks/recorded.py), no code."""
+    from training.pipeline import Job, run
+    from training.recordings import ReadOptions
+    from training.tasks.recorded import FitData, task
+
+    if args.calib and args.calib_fraction is not None:
+        raise SystemExit("error: give --calib or --calib-fraction, not both")
+    changes: dict[str, object] = {}
+    if args.wm_steps is not None:
+        if args.wm_steps < 1:
+            raise SystemExit(f"error: --wm-steps must be >= 1, got {args.wm_steps}")
+        changes["wm"] = {"steps": args.wm_steps}
+    if args.margin_clip is not None:
+        changes["value"] = {"margin_clip": args.margin_clip if args.margin_clip > 0 else None}
+    if args.calib_fraction is not None:
+        if not 0 < args.calib_fraction < 1:
+            raise SystemExit(f"error: --calib-fraction must be in (0, 1), got "
+                             f"{args.calib_fraction}")
+        changes["calib_fraction"] = args.calib_fraction
+    if args.margin_scale is not None:
+        if args.margin_scale <= 0:
+            raise SystemExit(f"error: --margin-scale must be > 0, got {args.margin_scale}")
+        changes["margin_scale"] = args.margin_scale
+    opts = ReadOptions(cameras=tuple(args.cameras) if args.cameras else None,
+                       state=tuple(args.state) if args.state else None, action=args.action or "",
+                       failure=args.failure, distance=args.distance,
+                       privileged=tuple(args.privileged or ()), progress=not args.no_progress)
+    spec = FitData(data=tuple(args.data), read=opts, calib=tuple(args.calib or ()),
+                   shift=tuple(args.shift or ()), name=args.name, action_low=args.action_low,
+                   action_high=args.action_high)
+    t = task(spec, args.preset, **changes)
+    work = args.work or Path("runs") / f"fit-{t.bundle_name}"
+    manifest = run(t, Job(work=work, out=args.out, seed=args.seed,
+                          progress=not args.no_progress, threads=args.threads,
+                          device=args.device))
+    signal = manifest.training.metrics["quality"]["signal"]
+    print(("quality: " if signal["usable"] else "WARNING: ") + signal["message"])
+    return manifest
+
+
+def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    help_ = ("a bundle from recorded trajectories, no code: a ManiSkill trajectory file (.h5 "
+             "with its .json) or a LeRobot dataset folder, with a per-frame failure label")
+    p = sub.add_parser("fit", help=help_, description=help_)
+    p.add_argument("--data", type=Path, nargs="+", required=True, metavar="PATH",
+                   help="trajectory file(s) or dataset folder(s)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="bundle folder")
+    p.add_argument("--name", default=None, help="bundle name (default: the data's file name)")
+    p.add_argument("--work", type=Path, default=None,
+                   help="work folder (default runs/fit-NAME[-PRESET])")
+    p.add_argument("--calib", type=Path, nargs="+", default=None, metavar="PATH",
+                   help="nominal episodes that calibrate q_max (default: a held-out fraction)")
+    p.add_argument("--calib-fraction", type=float, default=None,
+                   help="fraction of the episodes held out for calibration (default 0.2)")
+    p.add_argument("--shift", type=Path, nargs="+", default=None, metavar="PATH",
+                   help="episodes recorded under a shift, for the quality gate")
+    p.add_argument("--cameras", nargs="+", default=None,
+                   help="camera names (ManiSkill: under obs/sensor_data; LeRobot: image/video "
+                        "features; default: all)")
+    p.add_argument("--state", nargs="+", default=None, metavar="KEY",
+                   help="state keys, concatenated (default: obs/agent/qpos; LeRobot: "
+                        "observation.state)")
+    p.add_argument("--action", default=None, metavar="KEY",
+                   help="action key (default: actions; LeRobot: action)")
+    p.add_argument("--failure", default="fail", metavar="KEY",
+                   help="per-step (ManiSkill) or per-frame (LeRobot) failure label")
+    p.add_argument("--distance", default=None, metavar="KEY",
+                   help="a privileged signed distance to failure per frame, for the margin "
+                        "(default: graded by steps to the next failure)")
+    p.add_argument("--privileged", nargs="+", default=None, metavar="KEY",
+                   help="privileged training targets (default: the standardised state)")
+    p.add_argument("--margin-scale", type=float, default=None,
+                   help="steps (or distance units) over which the margin grades (default 10)")
+    p.add_argument("--action-low", type=float, default=None)
+    p.add_argument("--action-high", type=float, default=None)
+    _add_pipeline_options(p, "fit", full="a deployable bundle", work=False)
+    p.set_defaults(build=_fit)
+
+
 def _add_bundle(
     sub: argparse._SubParsersAction[argparse.ArgumentParser],
     name: str,
@@ -146,6 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     f = _add_bundle(sub, "franka", "the Franka GlobeShelf bundle (ManiSkill3): collect, world "
                     "model, value, calibrate, quality, export (each stage resumable)", _franka)
     _add_pipeline_options(f, "franka")
+    _add_fit(sub)
     _add_signing(sub)
     return parser
 
@@ -168,11 +249,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if hasattr(args, "run"):  # keygen, sign: no torch needed
         return int(args.run(args))
+    from training.recordings import RecordingError
     from training.world_model import CheckpointMismatchError
 
     try:
         manifest = args.build(args)
-    except CheckpointMismatchError as err:
+    except (CheckpointMismatchError, RecordingError) as err:
         raise SystemExit(f"error: {err}") from None
     print(summary(Path(args.out), manifest))
     return 0

@@ -1,0 +1,350 @@
+"""A lab's recorded trajectories as a pipeline task: `python -m training fit --data PATH`.
+
+No simulator and no code of the lab's: the data come from a ManiSkill trajectory file or a LeRobot
+dataset (training/recordings.py) with a per-frame failure label. What the task decides:
+
+- Observations: every camera (stacked on the channel axis inside the model, one bundle input
+  each) and one state vector (`state`).
+- Privileged targets: the file's own (`--privileged KEY`) if it has them, else the standardised
+  state, so the stochastic latent stays tied to something measured (training/rssm.py).
+- Margin: graded without privileged data, from the number of steps to the next failed frame:
+  d = steps to the next failure (a large number in an episode without one), -scale on failed
+  frames, so l* = clip(d / scale, -1, 1) is -1 exactly on failed frames and rises over the
+  `margin_scale` steps before a failure. A privileged signed distance (`--distance KEY`) replaces
+  it where the file has one.
+- Calibration: the episodes of `--calib PATH` (nominal operation) or a held-out fraction.
+- Quality gate: the AUROC of e_t between the calibration episodes and the same episodes with the
+  observations `staleness` steps old (a synthetic shift every recording provides), and against
+  the episodes of `--shift PATH` where a recorded shift exists; the verdict says plainly when the
+  error signal is too weak for the method to help.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from training.pipeline import (
+    TINY,
+    EpisodeInputs,
+    Job,
+    Preset,
+    Run,
+    Task,
+    episode_errors,
+    imminent_failure_scores,
+    merge,
+    overlay,
+)
+from training.quality import auroc, to_tensor
+from training.recordings import ReadOptions, Recording, RecordingError, concat, read
+from training.robust_actor import RobustActorConfig
+from training.rssm import RSSM, RSSMConfig
+from training.value import ValueTrainConfig
+from training.world_model import Stream, WMTrainConfig
+
+NO_FAILURE = 1e3
+"""Steps to failure recorded for frames of episodes that never fail (beyond any scale)."""
+
+
+@dataclass(frozen=True)
+class RecordedPreset(Preset):
+    calib_fraction: float = 0.2
+    """Episodes held out for calibration when no --calib file is given."""
+    staleness: tuple[int, ...] = (2, 4)
+    fail_horizon: int = 10
+    """V's score: does V(feat) <= 0 flag the frames within this many steps of a failure?"""
+    weak_auroc: float = 0.6
+    """Below this best AUROC of e_t under the shifts, the error signal is too weak to help."""
+
+
+DEFAULTS = RecordedPreset(
+    rssm=RSSMConfig(deter=128, stoch=32, hidden=256, embed=128, cnn_depth=32, keypoints=12,
+                    decoder_depth=24),
+    wm=WMTrainConfig(steps=9000, chunk=16),
+    value=ValueTrainConfig(steps=8000, tau=0.02, actor="ddpg"),
+    margin_scale=10.0,  # steps before a failure over which the margin grades
+    robust_actor=RobustActorConfig(),
+    policy="actor",
+    pgd_steps=2,
+    pgd_restarts=4,
+    pgd_warm_start=True,
+    export_before_baselines=True,
+)
+
+TINY_RECORDED: dict[str, Any] = {
+    "wm": {"steps": 20, "batch": 4, "chunk": 6},
+    "value": {"steps": 40, "warmup_steps": 10, "ckpt_every": 20},
+    "alpha_cal": 0.5, "alpha_traj": 0.5,
+    "margin_fit": {"steps": 30, "batch": 64},
+    "baselines": {"ensemble": {"steps": 20}},
+    "robust_actor": {"steps": 10, "batch": 64, "pgd_steps": 2, "log_every": 5, "ckpt_every": 5},
+}
+
+PRESETS: dict[str, RecordedPreset] = {
+    "full": DEFAULTS,
+    "tiny": overlay(DEFAULTS, merge(TINY, TINY_RECORDED)),
+}
+
+
+@dataclass(frozen=True)
+class FitData:
+    """Where the episodes come from and how to read them."""
+
+    data: tuple[Path, ...]
+    read: ReadOptions = field(default_factory=ReadOptions)
+    calib: tuple[Path, ...] = ()
+    shift: tuple[Path, ...] = ()
+    name: str | None = None
+    action_low: float | None = None
+    action_high: float | None = None
+
+
+def bundle_stem(paths: tuple[Path, ...]) -> str:
+    stem = re.sub(r"[^A-Za-z0-9_.-]", "-", paths[0].stem if paths[0].is_file()
+                  else paths[0].name).strip("-.") or "recorded"
+    return stem[:48]
+
+
+class RecordedTask(Task):
+    version = "1.0.0"
+    calibration_source = "held-out recorded episodes"
+
+    def __init__(self, preset: RecordedPreset, spec: FitData) -> None:
+        self.spec = spec
+        self.name = spec.name or bundle_stem(spec.data)
+        self.p = preset
+        self.recordings = self._read()
+        train = self.recordings["train"]
+        cams = list(train.cameras.values())
+        sizes = {tuple(c.shape[1:3]) for c in cams}
+        if len(sizes) != 1:
+            raise RecordingError(f"cameras differ in size: {sorted(sizes)}; record them at one "
+                                 "size")
+        (h, w), = sizes
+        if h != w or h % 16:
+            raise RecordingError(f"cameras are {h}x{w}; the world model takes square images with "
+                                 "a side divisible by 16 (record at 64x64, e.g. ManiSkill's "
+                                 "sensor_configs=dict(width=64, height=64))")
+        self.cameras = tuple(train.cameras)
+        self._priv_mean, self._priv_std = self._privileged_stats(train)
+        preset = overlay(preset, {"rssm": {
+            "image_size": h, "image_channels": 3 * len(cams), "proprio_size": train.state.shape[1],
+            "action_size": train.action.shape[1],
+            "privileged_size": len(self._priv_mean)}})
+        super().__init__(preset)
+        self.p = preset
+        act = np.concatenate([r.action for r in self.recordings.values()])
+        self.action_low = spec.action_low if spec.action_low is not None else float(
+            min(-1.0, np.floor(act.min())))
+        self.action_high = spec.action_high if spec.action_high is not None else float(
+            max(1.0, np.ceil(act.max())))
+        if not self.action_low < self.action_high:
+            raise RecordingError(f"action bounds [{self.action_low}, {self.action_high}] are empty")
+        states = np.concatenate([r.state for r in self.recordings.values()])
+        span = float(states.max() - states.min())
+        self.state_low = float(np.floor(states.min() - span - 1.0))
+        self.state_high = float(np.ceil(states.max() + span + 1.0))
+
+    # -- data
+    def _read(self) -> dict[str, Recording]:
+        spec, opts = self.spec, self.spec.read
+        data = concat([read(p, opts) for p in spec.data])
+        short = [i for i, n in enumerate(data.episode_frames) if n < 2]
+        if short:
+            raise RecordingError(f"episodes {[data.episode_ids[i] for i in short[:5]]} have "
+                                 "fewer than 2 frames")
+        if spec.calib:
+            train, calib = data, concat([read(p, opts) for p in spec.calib])
+        else:
+            n = len(data.episode_frames)
+            k = max(1, round(self.p.calib_fraction * n))
+            if n - k < 1:
+                raise RecordingError(f"{n} episode(s): too few to hold out calibration episodes; "
+                                     "give --calib PATH")
+            order = np.random.default_rng(0).permutation(n)
+            calib_idx = sorted(order[:k].tolist())
+            train = data.select([i for i in range(n) if i not in set(calib_idx)])
+            calib = data.select(calib_idx)
+        out = {"train": train, "calib": calib}
+        if spec.shift:
+            out["shift"] = concat([read(p, opts) for p in spec.shift])
+        for split, rec in out.items():
+            if list(rec.cameras) != list(train.cameras) or rec.state.shape[1] != \
+                    train.state.shape[1] or rec.action.shape[1] != train.action.shape[1]:
+                raise RecordingError(f"the {split} episodes have other observations or actions "
+                                     f"than the training ones: {rec.summary()} vs "
+                                     f"{train.summary()}")
+        if not train.fail.any():
+            raise RecordingError(f"no failed frame in the training episodes (label "
+                                 f"{spec.read.failure!r}): a safety value needs failures to learn "
+                                 "from")
+        return out
+
+    def _privileged_stats(self, train: Recording) -> tuple[np.ndarray, np.ndarray]:
+        x = train.privileged if train.privileged is not None else train.state
+        return x.mean(0), np.maximum(x.std(0), 1e-3)
+
+    def privileged(self, rec: Recording) -> np.ndarray:
+        x = rec.privileged if rec.privileged is not None else rec.state
+        return ((x - self._priv_mean) / self._priv_std).astype(np.float32)
+
+    def collect(self, job: Job) -> dict[str, Recording]:
+        record = job.work / "data.json"
+        summary = {k: v.summary() for k, v in self.recordings.items()}
+        if record.is_file() and json.loads(record.read_text()) != json.loads(json.dumps(summary)):
+            raise RecordingError(f"{job.work} was trained on other data "
+                                 f"({json.loads(record.read_text())}); give this data its own "
+                                 "--work folder")
+        record.write_text(json.dumps(summary, indent=2))
+        for k, v in summary.items():
+            self.log(f"data {k}: {v}")
+        return dict(self.recordings)
+
+    def stream(self, train: Recording, job: Job) -> Stream:
+        return Stream(image=self.images(train), proprio=train.state.astype(np.float32),
+                      action=train.action.astype(np.float32), privileged=self.privileged(train),
+                      failure=train.fail.astype(bool), first=train.first)
+
+    def images(self, rec: Recording, idx: np.ndarray | slice | None = None) -> np.ndarray:
+        sel = slice(None) if idx is None else idx
+        cams = [rec.cameras[c][sel] for c in self.cameras]
+        return cams[0] if len(cams) == 1 else np.concatenate(cams, axis=-1)
+
+    def episode_inputs(self, split: Recording, staleness: int = 0) -> Iterator[EpisodeInputs]:
+        for sl in split.slices():
+            idx = np.arange(sl.start, sl.stop)
+            obs = np.maximum(idx - staleness, sl.start)
+            yield (to_tensor(self.images(split, obs)), to_tensor(split.state[obs]),
+                   to_tensor(split.action[idx]))
+
+    def margin_distance(self, split: Recording) -> list[np.ndarray]:
+        if split.distance is not None:
+            return [split.distance[sl] for sl in split.slices()]
+        assert self.p.margin_scale is not None
+        return [steps_to_failure(split.fail[sl], self.p.margin_scale) for sl in split.slices()]
+
+    def failures(self, split: Recording) -> list[np.ndarray]:
+        return [split.fail[sl].astype(bool) for sl in split.slices()]
+
+    def candidate_actions(self) -> np.ndarray:
+        """The middle of the action box and a half-range move along each axis either way."""
+        a = self.recordings["train"].action.shape[1]
+        mid, half = (self.action_low + self.action_high) / 2, (self.action_high - self.action_low)
+        acts = [np.full(a, mid, dtype=np.float32)]
+        for k in range(a):
+            for sign in (1.0, -1.0):
+                v = np.full(a, mid, dtype=np.float32)
+                v[k] += sign * 0.25 * half
+                acts.append(v)
+        return np.stack(acts)
+
+    # -- quality
+    def quality(self, run: Run) -> dict[str, Any]:
+        p, model, data = self.p, run.model, run.data
+        assert run.learner is not None
+        nominal = data["calib"]
+        e_nom = np.concatenate(episode_errors(model, self, nominal))
+        res: dict[str, Any] = {"transitions": len(e_nom), "e_nominal_mean": float(e_nom.mean()),
+                               "e_nominal_p90": float(np.quantile(e_nom, 0.9))}
+        shifts: dict[str, float] = {}
+        if "shift" in data:
+            e = np.concatenate(episode_errors(model, self, data["shift"]))
+            res["auroc_recorded_shift"] = shifts["recorded shift"] = auroc(e_nom, e)
+            res["e_recorded_shift_mean"] = float(e.mean())
+        for L in p.staleness:
+            e = np.concatenate(episode_errors(model, self, nominal, staleness=L))
+            res[f"auroc_staleness_{L}"] = shifts[f"staleness {L}"] = auroc(e_nom, e)
+            res[f"e_staleness_{L}_mean"] = float(e.mean())
+        splits = [data["calib"], *([data["shift"]] if "shift" in data else [])]
+        res.update(imminent_failure_scores(model, run.learner.value, self, splits,
+                                           p.fail_horizon))
+        res["signal"] = verdict(shifts, p.weak_auroc)
+        self.log("quality: " + json.dumps(res))
+        return res
+
+    # -- export
+    def observation(self) -> list[dict[str, Any]]:
+        size = self.p.rssm.image_size
+        cams = [{"name": c, "shape": [size, size, 3], "dtype": "uint8", "low": 0, "high": 255}
+                for c in self.cameras]
+        state = {"name": "state", "shape": [self.p.rssm.proprio_size], "dtype": "float32",
+                 "low": self.state_low, "high": self.state_high}
+        return [*cams, state]
+
+    def encoder_examples(self, data: dict[str, Any]) -> tuple[Tensor, ...]:
+        d: Recording = data["calib"]
+        return (*(to_tensor(np.ascontiguousarray(d.cameras[c][:2])) for c in self.cameras),
+                to_tensor(d.state[:2].astype(np.float32)))
+
+    def example_actions(self) -> Tensor:
+        return torch.from_numpy(self.candidate_actions()[1:3].copy())
+
+    def description(self) -> str:
+        train = self.recordings["train"]
+        return (f"Fitted from recorded trajectories ({train.source}): cameras "
+                f"{list(self.cameras)} at {self.p.rssm.image_size}x{self.p.rssm.image_size}, "
+                f"{train.state.shape[1]}-D state, {train.action.shape[1]}-D actions, failure "
+                f"label {self.spec.read.failure!r}. RSSM with Gaussian stochastic units, margin "
+                f"graded by {'the recorded distance' if train.distance is not None else 'steps to the next failure'}, "  # noqa: E501
+                "value and safety policy by actor-critic in imagination, q_max by "
+                "trajectory-level conformal calibration.")
+
+    def dataset(self, data: dict[str, Any]) -> str:
+        return f"{self.recordings['train'].source}: " + json.dumps(
+            {k: v.summary() for k, v in self.recordings.items()})
+
+    def metrics(self, quality: dict[str, Any], model: RSSM) -> dict[str, Any]:
+        return {"quality": quality, "preset": self.preset.name, "rssm": asdict(model.cfg),
+                "read": {k: (list(v) if isinstance(v, tuple) else v)
+                         for k, v in asdict(self.spec.read).items() if k != "progress"}}
+
+
+def steps_to_failure(fail: np.ndarray, scale: float) -> np.ndarray:
+    """Per frame: the number of steps to the next failed frame (NO_FAILURE when none follows),
+    -scale on failed frames (so the graded margin is -1 there)."""
+    fail = np.asarray(fail, dtype=bool)
+    out = np.full(len(fail), NO_FAILURE, dtype=np.float32)
+    nxt = None
+    for k in range(len(fail) - 1, -1, -1):
+        if fail[k]:
+            nxt = k
+            out[k] = -scale
+        elif nxt is not None:
+            out[k] = nxt - k
+    return out
+
+
+def verdict(shifts: dict[str, float], threshold: float) -> dict[str, Any]:
+    """Whether e_t separates shifted from nominal transitions well enough for the method."""
+    finite = {k: v for k, v in shifts.items() if np.isfinite(v)}
+    if not finite:
+        return {"usable": False, "best_shift": None, "best_auroc": None, "threshold": threshold,
+                "message": "no shift could be scored (too few transitions)"}
+    best = max(finite, key=lambda k: finite[k])
+    ok = finite[best] >= threshold
+    msg = (f"the prediction error separates {best} from nominal transitions (AUROC "
+           f"{finite[best]:.2f} >= {threshold}): the pessimistic filter can react to it"
+           if ok else
+           f"the prediction error is too weak for the method to help: its best AUROC is "
+           f"{finite[best]:.2f} ({best}), below {threshold}, so the ACI radius will not grow "
+           "when the model is wrong and the pessimistic filter will act like latentsafe. "
+           "More episodes, longer training (--wm-steps) or images that show what matters help")
+    return {"usable": bool(ok), "best_shift": best, "best_auroc": float(finite[best]),
+            "threshold": threshold, "aurocs": finite, "message": msg}
+
+
+def task(spec: FitData, preset: str = "full", **changes: Any) -> RecordedTask:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
+    base = overlay(PRESETS[preset], changes) if changes else PRESETS[preset]
+    return RecordedTask(base, spec)
+
