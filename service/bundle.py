@@ -471,3 +471,9 @@ class Bundle:
             raise BundleError(f"bundle {root} does not match its manifest: " + "; ".join(problems))
         return cls(root, manifest, sessions, digest=digest, verified=signer is not None,
                    signer=signer)
+
+
+if __name__ == "__main__":  # python -m service.bundle check DIR (service/bundle_check.py)
+    from service.bundle_check import main
+
+    raise SystemExit(main())

@@ -109,7 +109,7 @@ def test_pgd_states_cli_errors(tmp_path: Path) -> None:
         (["--env", "dubins", "--episodes", "0"], "--episodes"),
         (["--env", "franka", "--work", str(tmp_path)], "world_model.pt"),
     ):
-        r = subprocess.run([sys.executable, "-m", "training.pgd_states", *args, "--out",
+        r = subprocess.run([sys.executable, "-m", "training.analysis.pgd_states", *args, "--out",
                             str(tmp_path / "x.npz")], capture_output=True, text=True, cwd=ROOT)
         assert r.returncode == 2 and msg in r.stderr, (args, r.stderr)
 
