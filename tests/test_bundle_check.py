@@ -124,3 +124,32 @@ def test_finite_differences_of_a_known_function() -> None:
     fd = finite_difference_gradient(v, feat, eps=1e-3)
     np.testing.assert_allclose(fd, feat / np.linalg.norm(feat, axis=1, keepdims=True),
                                atol=1e-3)
+
+
+@pytest.mark.train  # the script exports torch modules
+def test_the_docs_export_script_writes_a_bundle_that_passes(tmp_path: Path) -> None:
+    """docs/bundle.md's script (a world model written outside training/) gives a bundle the
+    checker passes and the service steps."""
+    import re
+
+    from service.latent import LatentModel
+
+    doc = (ROOT / "docs" / "bundle.md").read_text()
+    section = doc.split("## Exporting a world model trained elsewhere", 1)[1]
+    script = re.search(r"```python\n(.*?)```", section, re.S)
+    assert script is not None
+    (tmp_path / "export_lab.py").write_text(script.group(1))
+    out = tmp_path / "lab-arm"
+    r = subprocess.run([sys.executable, str(tmp_path / "export_lab.py"), str(out)],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    report = check(out)
+    assert report.ok, [c.line() for c in report.checks if c.status == "FAIL"]
+    from service.bundle import Bundle
+
+    lm = LatentModel(Bundle.load(out))
+    obs = {"image": np.zeros((1, 16, 16, 3), np.uint8), "proprio": np.zeros((1, 3), np.float32)}
+    s = lm.posterior(lm.initial(1), lm.embed(obs))
+    h2, prior = lm.dynamics(lm.initial(1), s, np.zeros((1, 2), np.float32))
+    v, g = lm.value_and_grad(np.concatenate([h2, prior], -1))
+    assert v.shape == (1,) and g.shape == (1, 20) and np.isfinite(g).all()
