@@ -137,9 +137,16 @@ def _franka(**kw: Any) -> EnvAdapter:
     return FrankaAdapter(**kw)
 
 
+def _stack_cube(**kw: Any) -> EnvAdapter:
+    from clients.stack_cube import StackCubeAdapter  # ManiSkill only when one is driven
+
+    return StackCubeAdapter(**kw)
+
+
 ADAPTERS: dict[str, Callable[..., EnvAdapter]] = {
     "dubins": lambda **kw: DubinsAdapter(dubins_config(**kw)),
     "franka": _franka,
+    "stack_cube": _stack_cube,
 }
 
 

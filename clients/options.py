@@ -130,10 +130,11 @@ def check_service_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> Non
     slip = any(v is not None for v in (a.slip_factor, a.slip_centre, a.slip_radius))
     if a.env != "dubins" and slip:
         p.error(f"the slippery zone is a dubins shift, not one of {a.env}")
-    if a.env != "franka" and (a.dt is not None or a.staleness is not None
-                              or a.detour_lift is not None or a.detour_mirror is not None):
-        p.error(f"--dt, --staleness, --detour-lift and --detour-mirror are franka options, not "
-                f"ones of {a.env}")
+    if a.env != "franka" and (a.detour_lift is not None or a.detour_mirror is not None):
+        p.error(f"--detour-lift and --detour-mirror are franka options, not ones of {a.env}")
+    if a.env not in ("franka", "stack_cube") and (a.dt is not None or a.staleness is not None):
+        p.error(f"--dt and --staleness are franka options (and stack_cube's), not ones of "
+                f"{a.env}")
     if a.detour_lift is not None and not (math.isfinite(a.detour_lift) and a.detour_lift >= 0):
         p.error(f"--detour-lift must be a finite number >= 0 (got {a.detour_lift})")
     if a.dt is not None:
@@ -152,6 +153,9 @@ def shift_kwargs(a: argparse.Namespace, slip_factor: float | None = None) -> dic
         return {"control_dt": 0.1 if a.dt is None else a.dt,
                 "staleness": a.staleness or 0, "max_steps": a.max_steps,
                 "detour_lift": a.detour_lift, "detour_mirror": a.detour_mirror}
+    if a.env == "stack_cube":
+        return {"control_dt": 0.1 if a.dt is None else a.dt, "staleness": a.staleness or 0,
+                "max_steps": a.max_steps}
     return {
         "slip_factor": slip_factor,
         "slip_centre": None if a.slip_centre is None else tuple(a.slip_centre),

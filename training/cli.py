@@ -131,7 +131,7 @@ def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="steps (or distance units) over which the margin grades (default 10)")
     p.add_argument("--action-low", type=float, default=None)
     p.add_argument("--action-high", type=float, default=None)
-    _add_pipeline_options(p, "fit", full="a deployable bundle", work=False)
+    _add_pipeline_options(p, "fit", full="a deployable bundle", work=False, small=True)
     p.set_defaults(build=_fit)
 
 
@@ -153,10 +153,12 @@ def _add_bundle(
 
 
 def _add_pipeline_options(p: argparse.ArgumentParser, name: str, full: str = "the case study",
-                          work: bool = True) -> None:
+                          work: bool = True, small: bool = False) -> None:
     """What every trained bundle's pipeline takes (training/pipeline.py)."""
-    p.add_argument("--preset", default="full", choices=["full", "tiny"],
-                   help=f"full: {full}; tiny: minutes, for tests")
+    p.add_argument("--preset", default="full", choices=["full", "small", "tiny"] if small
+                   else ["full", "tiny"],
+                   help=f"full: {full}; " + ("small: a third of the updates; " if small else "")
+                   + "tiny: minutes, for tests")
     if work:
         p.add_argument("--work", type=Path, default=None, help="work folder for data, "
                        f"checkpoints, logs (default runs/{name}[-PRESET])")

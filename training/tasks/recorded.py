@@ -89,8 +89,20 @@ TINY_RECORDED: dict[str, Any] = {
     "robust_actor": {"steps": 10, "batch": 64, "pgd_steps": 2, "log_every": 5, "ckpt_every": 5},
 }
 
+SMALL: dict[str, Any] = {
+    "name": "small",
+    "wm": {"steps": 3000, "ckpt_every": 250},
+    "value": {"steps": 3000, "warmup_steps": 300, "ckpt_every": 500},
+    "margin_fit": {"steps": 1500},
+    "baselines": {"ensemble": {"steps": 1000}},
+    "robust_actor": {"steps": 500},
+}
+"""A modest run (about half an hour on two cores for a few thousand frames): a third of the full
+preset's world-model and value updates."""
+
 PRESETS: dict[str, RecordedPreset] = {
     "full": DEFAULTS,
+    "small": overlay(DEFAULTS, SMALL),
     "tiny": overlay(DEFAULTS, merge(TINY, TINY_RECORDED)),
 }
 
