@@ -198,14 +198,14 @@ def main(argv: list[str] | None = None) -> int:
     if a.slip_factor == 1.0:
         p.error("--slip-factor 1.0 is no zone: the study compares no zone with a zone")
     filters = list(dict.fromkeys(a.filters)) if a.filters else []
-    if a.env == "franka":
+    if a.env in ("franka", "stack_cube"):  # the same shifts: control period, staleness
         try:
             shifts = [parse_condition(c) for c in (a.conditions or list(FRANKA_CONDITIONS))]
         except ValueError as e:
             p.error(str(e))
-        adapters = [make_adapter(a.env, **sh, max_steps=a.max_steps,
-                                 detour_lift=a.detour_lift, detour_mirror=a.detour_mirror)
-                    for sh in shifts]
+        policy = ({"detour_lift": a.detour_lift, "detour_mirror": a.detour_mirror}
+                  if a.env == "franka" else {})
+        adapters = [make_adapter(a.env, **sh, max_steps=a.max_steps, **policy) for sh in shifts]
     else:
         adapters = [make_adapter(a.env, **shift_kwargs(a, None)),
                     make_adapter(a.env, **shift_kwargs(a, a.slip_factor))]

@@ -190,6 +190,7 @@ def test_fit_builds_a_served_bundle_from_a_lerobot_folder(
                           "--preset", "tiny", "--work", str(tmp_path / "work"), "--threads", "1",
                           "--no-progress", "--name", "point"]) == 0
     m = Bundle.load(out).manifest
+    assert m.name == "point"  # --name is the bundle's name as given
     assert [o.name for o in m.observation] == ["images_top", "state"]
     assert m.calibration.n_cal == 4  # the --calib folder's episodes
     _step_through_service(out, make_client, eps[1], "images_top")

@@ -103,7 +103,8 @@ def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--data", type=Path, nargs="+", required=True, metavar="PATH",
                    help="trajectory file(s) or dataset folder(s)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="bundle folder")
-    p.add_argument("--name", default=None, help="bundle name (default: the data's file name)")
+    p.add_argument("--name", default=None,
+                   help="bundle name (default: the data's file name, with -PRESET unless full)")
     p.add_argument("--work", type=Path, default=None,
                    help="work folder (default runs/fit-NAME[-PRESET])")
     p.add_argument("--calib", type=Path, nargs="+", default=None, metavar="PATH",

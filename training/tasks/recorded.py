@@ -166,6 +166,11 @@ class RecordedTask(Task):
         self.state_low = float(np.floor(states.min() - span - 1.0))
         self.state_high = float(np.ceil(states.max() + span + 1.0))
 
+    @property
+    def bundle_name(self) -> str:
+        """--name as given; else the data's name, with the preset unless it is the full one."""
+        return self.spec.name or super().bundle_name
+
     # -- data
     def _read(self) -> dict[str, Recording]:
         spec, opts = self.spec, self.spec.read
