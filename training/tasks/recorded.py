@@ -91,14 +91,17 @@ TINY_RECORDED: dict[str, Any] = {
 
 SMALL: dict[str, Any] = {
     "name": "small",
-    "wm": {"steps": 3000, "ckpt_every": 250},
-    "value": {"steps": 3000, "warmup_steps": 300, "ckpt_every": 500},
-    "margin_fit": {"steps": 1500},
-    "baselines": {"ensemble": {"steps": 1000}},
-    "robust_actor": {"steps": 500},
+    "rssm": {"deter": 64, "stoch": 16, "hidden": 128, "embed": 64, "cnn_depth": 16,
+             "keypoints": 8, "decoder_depth": 16},
+    "wm": {"steps": 800, "batch": 8, "chunk": 8, "ckpt_every": 100},
+    "value": {"steps": 1500, "hidden": 128, "warmup_steps": 200, "ckpt_every": 250},
+    "margin_fit": {"steps": 800},
+    "baselines": {"ensemble": {"steps": 500, "hidden": 128}},
+    "robust_actor": {"steps": 300},
 }
-"""A modest run (about half an hour on two cores for a few thousand frames): a third of the full
-preset's world-model and value updates."""
+"""A modest run for a first look (minutes on a loaded two-core machine): half-width networks, a
+tenth of the full preset's world-model updates on an eighth of its batch, a fifth of the value's.
+A bundle to see whether the data carry a signal, not one to deploy."""
 
 PRESETS: dict[str, RecordedPreset] = {
     "full": DEFAULTS,
