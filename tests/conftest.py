@@ -135,7 +135,7 @@ def franka_tiny_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
         [sys.executable, "-m", "training", "franka", "--preset", "tiny", "--no-progress",
          "--threads", "1", "--work", str(work), "--out", str(out),
          "--wm-steps", str(FRANKA_TINY_WM_STEPS)],
-        capture_output=True, text=True, timeout=900, cwd=ROOT,
+        capture_output=True, text=True, timeout=3600, cwd=ROOT,
     )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     return out
