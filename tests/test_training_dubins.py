@@ -17,9 +17,9 @@ from envs.dubins import DubinsConfig, DubinsEnv, in_slip_zone, nominal_action
 from service.bundle import Bundle, read_manifest
 from service.latent import LatentModel
 from tests.conftest import ROOT
-from training import dubins
-from training.pgd_states import main as pgd_states
+from training.analysis.pgd_states import main as pgd_states
 from training.quality import auroc, binary_scores
+from training.tasks import dubins
 from training.world_model import load_world_model
 
 pytestmark = pytest.mark.train
@@ -109,7 +109,7 @@ def test_pgd_states_cli_errors(tmp_path: Path) -> None:
         (["--env", "dubins", "--episodes", "0"], "--episodes"),
         (["--env", "franka", "--work", str(tmp_path)], "world_model.pt"),
     ):
-        r = subprocess.run([sys.executable, "-m", "training.pgd_states", *args, "--out",
+        r = subprocess.run([sys.executable, "-m", "training.analysis.pgd_states", *args, "--out",
                             str(tmp_path / "x.npz")], capture_output=True, text=True, cwd=ROOT)
         assert r.returncode == 2 and msg in r.stderr, (args, r.stderr)
 

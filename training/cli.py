@@ -1,9 +1,10 @@
 """Command line for building bundles: ``python -m training <bundle> [--out DIR]``.
 
-One subcommand per bundle so later bundles (dubins, franka) plug in beside ``toy`` with their own
-options; argparse rejects an unknown one with the list of known ones. Two more sign bundles
-(training/signing.py): ``keygen --out DIR`` writes an ed25519 key pair, ``sign --bundle DIR --key
-PRIVATE.pem`` writes the bundle's detached manifest.sig.
+One subcommand per bundle: ``toy`` (analytic), the case studies ``dubins`` and ``franka`` (tasks
+of training/pipeline.py, in training/tasks/), and ``fit`` (a bundle from a recorded trajectory
+file, training/tasks/recorded.py); argparse rejects an unknown one with the list of known ones.
+Two more sign bundles (training/signing.py): ``keygen --out DIR`` writes an ed25519 key pair,
+``sign --bundle DIR --key PRIVATE.pem`` writes the bundle's detached manifest.sig.
 """
 
 from __future__ import annotations
@@ -24,34 +25,115 @@ def _toy(args: argparse.Namespace) -> Manifest:
     return build_toy(args.out)
 
 
-def _dubins(args: argparse.Namespace) -> Manifest:
-    from training.dubins import PRESETS, DubinsJob, run
+def _pipeline(args: argparse.Namespace, module_name: str) -> Manifest:
+    """A case study's task through training/pipeline.py, with the command line's overrides."""
+    import importlib
 
-    if args.preset not in PRESETS:
-        raise SystemExit(f"error: unknown preset {args.preset!r}; known: {sorted(PRESETS)}")
-    default = "dubins" if args.preset == "full" else f"dubins-{args.preset}"
-    work = args.work or Path("runs") / default
-    out = args.out
-    if args.preset != "full" and out == Path("exported_models") / "dubins":
-        out = work / "bundle"  # a test preset never overwrites the shipped bundle
-    args.out = out
-    return run(DubinsJob(work=work, out=out, preset=args.preset, seed=args.seed,
-                         progress=not args.no_progress, threads=args.threads,
-                         margin_clip=args.margin_clip))
+    from training.pipeline import Job, run
+
+    module = importlib.import_module(f"training.tasks.{module_name}")
+    changes: dict[str, object] = {}
+    if args.wm_steps is not None:
+        if args.wm_steps < 1:
+            raise SystemExit(f"error: --wm-steps must be >= 1, got {args.wm_steps}")
+        changes["wm"] = {"steps": args.wm_steps}
+    if args.margin_clip is not None:
+        changes["value"] = {"margin_clip": args.margin_clip if args.margin_clip > 0 else None}
+    task = module.task(args.preset, **changes)
+    work = args.work or Path("runs") / task.bundle_name
+    if args.preset != "full" and args.out == Path("exported_models") / task.name:
+        args.out = work / "bundle"  # a test preset never overwrites the shipped bundle
+    return run(task, Job(work=work, out=args.out, seed=args.seed, progress=not args.no_progress,
+                         threads=args.threads, device=args.device))
+
+
+def _dubins(args: argparse.Namespace) -> Manifest:
+    return _pipeline(args, "dubins")
 
 
 def _franka(args: argparse.Namespace) -> Manifest:
-    from training.franka import PRESETS, FrankaJob, run
+    return _pipeline(args, "franka")
 
-    if args.preset not in PRESETS:
-        raise SystemExit(f"error: unknown preset {args.preset!r}; known: {sorted(PRESETS)}")
-    default = "franka" if args.preset == "full" else f"franka-{args.preset}"
-    work = args.work or Path("runs") / default
-    if args.preset != "full" and args.out == Path("exported_models") / "franka":
-        args.out = work / "bundle"  # a test preset never overwrites the shipped bundle
-    return run(FrankaJob(work=work, out=args.out, preset=args.preset, seed=args.seed,
-                         progress=not args.no_progress, threads=args.threads,
-                         wm_steps=args.wm_steps))
+
+def _fit(args: argparse.Namespace) -> Manifest:
+    """A bundle from recorded trajectories (training/tasks/recorded.py), no code."""
+    from training.pipeline import Job, run
+    from training.recordings import ReadOptions
+    from training.tasks.recorded import FitData, task
+
+    if args.calib and args.calib_fraction is not None:
+        raise SystemExit("error: give --calib or --calib-fraction, not both")
+    changes: dict[str, object] = {}
+    if args.wm_steps is not None:
+        if args.wm_steps < 1:
+            raise SystemExit(f"error: --wm-steps must be >= 1, got {args.wm_steps}")
+        changes["wm"] = {"steps": args.wm_steps}
+    if args.margin_clip is not None:
+        changes["value"] = {"margin_clip": args.margin_clip if args.margin_clip > 0 else None}
+    if args.calib_fraction is not None:
+        if not 0 < args.calib_fraction < 1:
+            raise SystemExit(f"error: --calib-fraction must be in (0, 1), got "
+                             f"{args.calib_fraction}")
+        changes["calib_fraction"] = args.calib_fraction
+    if args.margin_scale is not None:
+        if args.margin_scale <= 0:
+            raise SystemExit(f"error: --margin-scale must be > 0, got {args.margin_scale}")
+        changes["margin_scale"] = args.margin_scale
+    opts = ReadOptions(cameras=tuple(args.cameras) if args.cameras else None,
+                       state=tuple(args.state) if args.state else None, action=args.action or "",
+                       failure=args.failure, distance=args.distance,
+                       privileged=tuple(args.privileged or ()), progress=not args.no_progress)
+    spec = FitData(data=tuple(args.data), read=opts, calib=tuple(args.calib or ()),
+                   shift=tuple(args.shift or ()), name=args.name, action_low=args.action_low,
+                   action_high=args.action_high)
+    t = task(spec, args.preset, **changes)
+    work = args.work or Path("runs") / f"fit-{t.bundle_name}"
+    manifest = run(t, Job(work=work, out=args.out, seed=args.seed,
+                          progress=not args.no_progress, threads=args.threads,
+                          device=args.device))
+    signal = manifest.training.metrics["quality"]["signal"]
+    print(("quality: " if signal["usable"] else "WARNING: ") + signal["message"])
+    return manifest
+
+
+def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    help_ = ("a bundle from recorded trajectories, no code: a ManiSkill trajectory file (.h5 "
+             "with its .json) or a LeRobot dataset folder, with a per-frame failure label")
+    p = sub.add_parser("fit", help=help_, description=help_)
+    p.add_argument("--data", type=Path, nargs="+", required=True, metavar="PATH",
+                   help="trajectory file(s) or dataset folder(s)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="bundle folder")
+    p.add_argument("--name", default=None,
+                   help="bundle name (default: the data's file name, with -PRESET unless full)")
+    p.add_argument("--work", type=Path, default=None,
+                   help="work folder (default runs/fit-NAME[-PRESET])")
+    p.add_argument("--calib", type=Path, nargs="+", default=None, metavar="PATH",
+                   help="nominal episodes that calibrate q_max (default: a held-out fraction)")
+    p.add_argument("--calib-fraction", type=float, default=None,
+                   help="fraction of the episodes held out for calibration (default 0.2)")
+    p.add_argument("--shift", type=Path, nargs="+", default=None, metavar="PATH",
+                   help="episodes recorded under a shift, for the quality gate")
+    p.add_argument("--cameras", nargs="+", default=None,
+                   help="camera names (ManiSkill: under obs/sensor_data; LeRobot: image/video "
+                        "features; default: all)")
+    p.add_argument("--state", nargs="+", default=None, metavar="KEY",
+                   help="state keys, concatenated (default: obs/agent/qpos; LeRobot: "
+                        "observation.state)")
+    p.add_argument("--action", default=None, metavar="KEY",
+                   help="action key (default: actions; LeRobot: action)")
+    p.add_argument("--failure", default="fail", metavar="KEY",
+                   help="per-step (ManiSkill) or per-frame (LeRobot) failure label")
+    p.add_argument("--distance", default=None, metavar="KEY",
+                   help="a privileged signed distance to failure per frame, for the margin "
+                        "(default: graded by steps to the next failure)")
+    p.add_argument("--privileged", nargs="+", default=None, metavar="KEY",
+                   help="privileged training targets (default: the standardised state)")
+    p.add_argument("--margin-scale", type=float, default=None,
+                   help="steps (or distance units) over which the margin grades (default 10)")
+    p.add_argument("--action-low", type=float, default=None)
+    p.add_argument("--action-high", type=float, default=None)
+    _add_pipeline_options(p, "fit", full="a deployable bundle", work=False, small=True)
+    p.set_defaults(build=_fit)
 
 
 def _add_bundle(
@@ -71,15 +153,27 @@ def _add_bundle(
     return p
 
 
-def _add_pipeline_options(p: argparse.ArgumentParser, name: str) -> None:
-    """What every trained bundle's pipeline takes (training/dubins.py, training/franka.py)."""
-    p.add_argument("--preset", default="full", choices=["full", "tiny"],
-                   help="full: the case study; tiny: minutes, for tests")
-    p.add_argument("--work", type=Path, default=None,
-                   help=f"work folder for data, checkpoints, logs (default runs/{name}[-PRESET])")
+def _add_pipeline_options(p: argparse.ArgumentParser, name: str, full: str = "the case study",
+                          work: bool = True, small: bool = False) -> None:
+    """What every trained bundle's pipeline takes (training/pipeline.py)."""
+    p.add_argument("--preset", default="full", choices=["full", "small", "tiny"] if small
+                   else ["full", "tiny"],
+                   help=f"full: {full}; " + ("small: a third of the updates; " if small else "")
+                   + "tiny: minutes, for tests")
+    if work:
+        p.add_argument("--work", type=Path, default=None, help="work folder for data, "
+                       f"checkpoints, logs (default runs/{name}[-PRESET])")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
+                   help="where the world model trains (default: cpu; autocast per device)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (logs only)")
+    p.add_argument("--wm-steps", type=int, default=None, metavar="N",
+                   help="world-model updates (default: the preset's); use a fresh --work and "
+                        "--out, since every later stage depends on the world model (a work "
+                        "folder trained toward another count is refused)")
+    p.add_argument("--margin-clip", type=float, default=None,
+                   help="clip of the margin in the value backups (0: none; default: preset's)")
 
 
 def _keygen(args: argparse.Namespace) -> int:
@@ -132,15 +226,10 @@ def build_parser() -> argparse.ArgumentParser:
     d = _add_bundle(sub, "dubins", "the Dubins car bundle: collect, world model, value, "
                     "calibrate, quality, export (each stage resumable)", _dubins)
     _add_pipeline_options(d, "dubins")
-    d.add_argument("--margin-clip", type=float, default=None,
-                   help="clip of the margin in the value backups (0: none; default: preset's)")
     f = _add_bundle(sub, "franka", "the Franka GlobeShelf bundle (ManiSkill3): collect, world "
                     "model, value, calibrate, quality, export (each stage resumable)", _franka)
     _add_pipeline_options(f, "franka")
-    f.add_argument("--wm-steps", type=int, default=None, metavar="N",
-                   help="world-model updates (default: the preset's); use a fresh --work and "
-                        "--out, since every later stage depends on the world model (a work "
-                        "folder trained toward another count is refused)")
+    _add_fit(sub)
     _add_signing(sub)
     return parser
 
@@ -163,11 +252,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if hasattr(args, "run"):  # keygen, sign: no torch needed
         return int(args.run(args))
+    from training.recordings import RecordingError
     from training.world_model import CheckpointMismatchError
 
     try:
         manifest = args.build(args)
-    except CheckpointMismatchError as err:
+    except (CheckpointMismatchError, RecordingError) as err:
         raise SystemExit(f"error: {err}") from None
     print(summary(Path(args.out), manifest))
     return 0
