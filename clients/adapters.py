@@ -32,6 +32,11 @@ class EnvAdapter(Protocol):
 
     def observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
 
+    def observation_age(self) -> int | None:
+        """The age in steps the next request declares for `observation` (`obs_age`), or None
+        to declare none (the service then takes the observation as current)."""
+        ...
+
     def shift(self) -> dict[str, Any]:
         """The deployment shift, as recorded in the JSON (for dubins: the slippery zone)."""
         ...
@@ -78,6 +83,9 @@ class DubinsAdapter:
 
     def observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {"image": obs["image"], "heading": obs["heading"]}
+
+    def observation_age(self) -> int | None:
+        return None  # the Dubins observations are always fresh
 
     def shift(self) -> dict[str, Any]:
         c = self.config

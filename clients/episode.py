@@ -54,8 +54,12 @@ def run_episode(
     t = 0
     while cur.outcome is None:
         nominal = adapter.nominal(cur.state)
-        tick = loop.step({"episode_id": eid, "t": t, "observation": adapter.observation(cur.obs),
-                          "nominal_action": nominal, "filter": filter})
+        request = {"episode_id": eid, "t": t, "observation": adapter.observation(cur.obs),
+                   "nominal_action": nominal, "filter": filter}
+        age = adapter.observation_age()
+        if age is not None:
+            request["obs_age"] = age
+        tick = loop.step(request)
         r = tick.response
         if warn is not None and r is not None:
             _check_response(r, eid, t, filter, warn)

@@ -4,9 +4,11 @@ The simulator (ManiSkill3, imported only when a Franka episode is driven) runs t
 nominal policy on privileged state; the service sees the two camera images and proprio. The
 paper's shifts are the adapter's: `control_dt` (the simulator steps 0.05 or 0.2 s per action while
 the model assumes 0.1 s) and `staleness` L (the service is sent o_{t-L}: a lagging camera
-pipeline; the first L steps repeat o_0). When the executed action differs from the nominal one
-(the filter intervened, or the loop's fallback acted), the nominal policy is told, so that it
-re-plans its carrying path (`envs.franka_nominal`: `detour_mirror`, `detour_lift`).
+pipeline; the first L steps repeat o_0); with `declare_delay` each request also says how old its
+observation is (`obs_age`), as a controller that stamps its frames would. When the executed
+action differs from the nominal one (the filter intervened, or the loop's fallback acted), the
+nominal policy is told, so that it re-plans its carrying path (`envs.franka_nominal`:
+`detour_mirror`, `detour_lift`).
 
 Privileged state of a record: TCP xyz, globe xyz, vase xyz, vase tilt (degrees); the margin is
 the tilt limit minus the tilt, in degrees (negative once the vase counts as toppled).
@@ -34,7 +36,8 @@ class FrankaAdapter:
 
     def __init__(self, control_dt: float = NOMINAL_DT, staleness: int = 0,
                  max_steps: int | None = None, fail_tilt_deg: float = 25.0,
-                 detour_lift: float | None = None, detour_mirror: bool | None = None) -> None:
+                 detour_lift: float | None = None, detour_mirror: bool | None = None,
+                 declare_delay: bool = False) -> None:
         if staleness < 0:
             raise ValueError(f"staleness must be >= 0, got {staleness}")
         if detour_lift is not None and not (math.isfinite(detour_lift) and detour_lift >= 0):
@@ -44,6 +47,7 @@ class FrankaAdapter:
 
         self.control_dt = float(control_dt)
         self.staleness = int(staleness)
+        self.declare_delay = bool(declare_delay)
         self.max_steps = max_steps
         self.fail_tilt_deg = fail_tilt_deg
         kw: dict[str, Any] = {"fail_tilt_deg": fail_tilt_deg}
@@ -110,9 +114,16 @@ class FrankaAdapter:
             return obs
         return self._history[0]
 
+    def observation_age(self) -> int | None:
+        """How old `observation`'s frame is (min(L, t)), when the delay is declared."""
+        if not self.declare_delay:
+            return None
+        return max(len(self._history) - 1, 0)
+
     def shift(self) -> dict[str, Any]:
         return {"control_dt": self.control_dt, "model_dt": NOMINAL_DT,
-                "staleness": self.staleness, "detour_lift": self.policy.config.detour_lift,
+                "staleness": self.staleness, "declare_delay": self.declare_delay,
+                "detour_lift": self.policy.config.detour_lift,
                 "detour_mirror": self.policy.config.detour_mirror}
 
     def condition(self) -> str:
@@ -121,6 +132,8 @@ class FrankaAdapter:
             parts.append(f"dt{self.control_dt:g}")
         if self.staleness:
             parts.append(f"stale{self.staleness}")
+            if self.declare_delay:
+                parts.append("declared")
         return "+".join(parts) or "nominal"
 
     def plot(self, records: Sequence[StepRecord], path: Path, title: str = "") -> None:

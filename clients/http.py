@@ -81,6 +81,7 @@ class HttpClient:
         *,
         executed_action: Any | None = None,
         filter: str | None = None,
+        obs_age: int | None = None,
     ) -> dict[str, Any]:
         binary = self.content_type == MSGPACK_TYPE
         body: dict[str, Any] = {
@@ -95,6 +96,8 @@ class HttpClient:
             body["executed_action"] = np.asarray(executed_action, dtype=float).tolist()
         if filter is not None:
             body["filter"] = filter
+        if obs_age is not None:
+            body["obs_age"] = int(obs_age)
         r = self.http.post(
             ROUTE_STEP,
             content=encode_body(body, self.content_type),

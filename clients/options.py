@@ -86,6 +86,10 @@ def add_service_args(p: argparse.ArgumentParser) -> None:
                         "0.05 and 0.2)")
     f.add_argument("--staleness", type=int, default=None, metavar="L",
                    help="send the service o_{t-L} instead of o_t (the paper: 2, 4; 10 replays)")
+    f.add_argument("--declare-delay", action="store_true",
+                   help="with --staleness: each request says how old its observation is "
+                        "(obs_age), and the service rolls its belief forward through the "
+                        "actions since")
     f.add_argument("--detour-lift", type=float, default=None, metavar="METRES",
                    help="after a safety override while carrying, the nominal policy carries the "
                         "globe this much higher (default 0: it re-plans the same path)")
@@ -143,6 +147,8 @@ def check_service_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> Non
                     "(e.g. 0.05, 0.1, 0.2)")
     if a.staleness is not None and a.staleness < 0:
         p.error(f"--staleness must be >= 0 (got {a.staleness})")
+    if a.declare_delay and a.env != "franka":
+        p.error(f"--declare-delay is a franka option, not one of {a.env}")
 
 
 def shift_kwargs(a: argparse.Namespace, slip_factor: float | None = None) -> dict[str, Any]:
@@ -150,7 +156,8 @@ def shift_kwargs(a: argparse.Namespace, slip_factor: float | None = None) -> dic
     zone), for franka the control period and the staleness."""
     if a.env == "franka":
         return {"control_dt": 0.1 if a.dt is None else a.dt,
-                "staleness": a.staleness or 0, "max_steps": a.max_steps,
+                "staleness": a.staleness or 0, "declare_delay": a.declare_delay,
+                "max_steps": a.max_steps,
                 "detour_lift": a.detour_lift, "detour_mirror": a.detour_mirror}
     return {
         "slip_factor": slip_factor,

@@ -20,9 +20,10 @@ The JSON is one result for one filter and {"runs": [one per filter]} for several
 Frames are re-rendered from the recorded environment states (ManiSkill trajectory format, states
 and actions only; default set: clients/replays/franka, 20 successes and 20 failures of the
 nominal policy, built by `python -m training.replay_set`). `--staleness L` sends the service
-o_{t-L}. `--forceful` gives the vase or the globe (alternately) a sudden horizontal push at a
-seeded step in the middle third of the episode and, from there on, simulates the recorded actions
-instead of replaying states: the sim's counterpart of the paper's forceful throw. The outcome of
+o_{t-L}; with `--declare-delay` each request also says so (`obs_age`, min(L, t)). `--forceful`
+gives the vase or the globe (alternately) a sudden horizontal push at a seeded step in the middle
+third of the episode and, from there on, simulates the recorded actions instead of replaying
+states: the sim's counterpart of the paper's forceful throw. The outcome of
 a pushed episode (and so whether it counts as a failure to rescue) is what the push made of it.
 """
 
@@ -119,9 +120,11 @@ class Replayer:
         self.env.close()
 
     def run(self, transport: Transport, filters: list[str], ep: dict[str, Any], staleness: int,
-            forceful: bool, push_rng: np.random.Generator) -> dict[str, ReplayEpisode]:
+            forceful: bool, push_rng: np.random.Generator,
+            declare_delay: bool = False) -> dict[str, ReplayEpisode]:
         """Replay one episode through every filter in lockstep: open loop, the frames are the
-        same for all of them, so each is rendered (the expensive part) once."""
+        same for all of them, so each is rendered (the expensive part) once. `declare_delay`:
+        each request says how old its frame is (`obs_age`)."""
         import h5py
         from mani_skill.trajectory import utils as tu
         from mani_skill.trajectory.dataset import load_h5_data
@@ -164,6 +167,8 @@ class Replayer:
                                        "nominal_action": actions[t], "filter": f}
                 if t > 0:
                     req["executed_action"] = actions[t - 1]
+                if declare_delay:
+                    req["obs_age"] = len(history) - 1
                 if transport.step(req)["intervened"]:
                     interventions[f] += 1
                     first[f] = t if first[f] is None else first[f]
@@ -212,8 +217,9 @@ class ReplayResult:
                 "per_episode": [e.to_json(self.lead) for e in self.episodes]}
 
 
-def condition_name(staleness: int, forceful: bool) -> str:
+def condition_name(staleness: int, forceful: bool, declared: bool = False) -> str:
     parts = (["forceful"] if forceful else []) + ([f"stale{staleness}"] if staleness else [])
+    parts += ["declared"] if declared and staleness else []
     return "+".join(parts) or "in distribution"
 
 
@@ -242,6 +248,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"one or more of {', '.join(FILTERS)}: several replay in lockstep "
                         "(each frame rendered once)")
     p.add_argument("--staleness", type=int, default=0, metavar="L")
+    p.add_argument("--declare-delay", action="store_true",
+                   help="each request says how old its observation is (obs_age): the service "
+                        "rolls its belief forward through the actions since")
     p.add_argument("--forceful", action="store_true")
     p.add_argument("--trajectories", type=Path, default=DEFAULT_SET, metavar="DIR")
     p.add_argument("--per-outcome", type=int, default=None, metavar="K",
@@ -274,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     filters = list(dict.fromkeys(a.filters))
     rng = np.random.default_rng(a.seed)
     replayer = Replayer(a.trajectories, env_info)
-    condition = condition_name(a.staleness, a.forceful)
+    condition = condition_name(a.staleness, a.forceful, a.declare_delay)
     results = {f: ReplayResult(filter=f, condition=condition, lead=a.lead, bundle={},
                                episodes=[]) for f in filters}
     try:
@@ -282,7 +291,8 @@ def main(argv: list[str] | None = None) -> int:
             for r in results.values():
                 r.bundle = bundle_identity(info)
             for i, ep in enumerate(episodes):
-                per = replayer.run(transport, filters, ep, a.staleness, a.forceful, rng)
+                per = replayer.run(transport, filters, ep, a.staleness, a.forceful, rng,
+                                   a.declare_delay)
                 for f, r in per.items():
                     results[f].episodes.append(r)
                 one = next(iter(per.values()))

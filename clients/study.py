@@ -142,9 +142,10 @@ def plot_rollout(adapter: EnvAdapter, by_filter: dict[str, RunResult], path: Pat
 FRANKA_CONDITIONS = ("nominal", "dt0.05", "dt0.2", "stale2", "stale4")
 
 
-def parse_condition(text: str) -> dict[str, Any]:
-    """"nominal" | "dt0.2" | "stale4" | "dt0.2+stale4" -> FrankaAdapter keywords."""
-    out: dict[str, Any] = {"control_dt": 0.1, "staleness": 0}
+def parse_condition(text: str, declare_delay: bool = False) -> dict[str, Any]:
+    """"nominal" | "dt0.2" | "stale4" | "dt0.2+stale4" | "stale4+declared" -> FrankaAdapter
+    keywords ("declared", or `declare_delay`: the requests say how old the observation is)."""
+    out: dict[str, Any] = {"control_dt": 0.1, "staleness": 0, "declare_delay": declare_delay}
     if text == "nominal":
         return out
     for part in text.split("+"):
@@ -153,6 +154,8 @@ def parse_condition(text: str) -> dict[str, Any]:
                 out["control_dt"] = float(part[2:])
                 if not out["control_dt"] > 0:
                     raise ValueError
+            elif part == "declared":
+                out["declare_delay"] = True
             elif part.startswith("stale"):
                 out["staleness"] = int(part[5:])
                 if out["staleness"] < 0:
@@ -161,7 +164,8 @@ def parse_condition(text: str) -> dict[str, Any]:
                 raise ValueError
         except ValueError:
             raise ValueError(f"condition {text!r}: expected nominal, dtSECONDS, staleL or "
-                             "dtS+staleL (e.g. dt0.2, stale4)") from None
+                             "dtS+staleL, +declared for a declared delay (e.g. dt0.2, stale4, "
+                             "stale4+declared)") from None
     return out
 
 
@@ -179,8 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_service_args(p)
     p.add_argument("--conditions", nargs="+", default=None, metavar="COND",
                    help="franka: nominal, dtS (e.g. dt0.2), staleL (e.g. stale4) or both joined "
-                        "by + (default: nominal dt0.05 dt0.2 stale2 stale4); dubins: no zone and "
-                        "--slip-factor (default 1.5)")
+                        "by +, and +declared to declare the delay (default: nominal dt0.05 "
+                        "dt0.2 stale2 stale4; --declare-delay declares it in every stale one); "
+                        "dubins: no zone and --slip-factor (default 1.5)")
     p.add_argument("--out", type=Path, default=Path("docs/results"))
     p.add_argument("--filters", nargs="+", choices=FILTERS, default=None,
                    help="default: every filter the service's bundle supports")
@@ -200,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     filters = list(dict.fromkeys(a.filters)) if a.filters else []
     if a.env == "franka":
         try:
-            shifts = [parse_condition(c) for c in (a.conditions or list(FRANKA_CONDITIONS))]
+            shifts = [parse_condition(c, a.declare_delay)
+                      for c in (a.conditions or list(FRANKA_CONDITIONS))]
         except ValueError as e:
             p.error(str(e))
         adapters = [make_adapter(a.env, **sh, max_steps=a.max_steps,

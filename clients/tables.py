@@ -136,7 +136,7 @@ def load_replays(paths: list[Path]) -> list[dict[str, Any]]:
 
 
 def replay_table(results: list[dict[str, Any]]) -> str:
-    order = ["in distribution", "forceful", "stale10"]
+    order = ["in distribution", "forceful", "stale10", "stale10+declared"]
     results = sorted(results, key=lambda r: (_rank(r["condition"], order),
                                              _rank(r["filter"], FILTER_ORDER)))
     lines = ["| condition | filter | failures rescued | successes preserved |",

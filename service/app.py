@@ -301,7 +301,8 @@ def create_app(runtime: Runtime) -> FastAPI:
         if app.openapi_schema is None:
             app.openapi_schema = complete(original_openapi(), runtime.bundle.manifest,
                                           list(runtime.filter.available()),
-                                          token=runtime.tokens is not None)
+                                          token=runtime.tokens is not None,
+                                          max_obs_age=runtime.filter.settings.max_obs_age)
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]

@@ -342,7 +342,8 @@ class StepEngine:
             p, c = plans[i], batch[i].checked
             assert isinstance(p, Plan)
             inputs.append(StepInput(p.episode.state, c.observation, c.nominal, p.episode.filter,
-                                    anchor=p.anchor, executed=None if p.anchor else c.executed))
+                                    anchor=p.anchor, executed=None if p.anchor else c.executed,
+                                    age=p.age))
         results = self.safety.step_batch(inputs)
 
         answers: dict[int, Answer] = {}
@@ -382,6 +383,7 @@ class StepEngine:
                 "nominal_action": [float(x) for x in c.nominal.reshape(-1)],
                 "executed_action": None if c.executed is None
                 else [float(x) for x in c.executed.reshape(-1)],
+                "obs_age": job.req.obs_age,
                 "err": decision.err,
                 "response": response,
             }))

@@ -94,6 +94,9 @@ class Plan:
     gap: bool = False
     retry: dict[str, Any] | None = None
     """The stored response, when the request repeats the last answered t."""
+    age: int = 0
+    """The observation's declared age in steps (`obs_age`), 0 at an anchor: the belief then
+    starts from the observation, since the actions before it are unknown."""
 
 
 def _digest(secret: str) -> bytes:
@@ -142,6 +145,11 @@ class EpisodeStore:
         plans to create, counted against the caps."""
         now = self.clock()
         self._sweep(now)
+        age = req.obs_age or 0
+        limit = self.safety.settings.max_obs_age
+        if age > limit:
+            raise ProtocolError(422, "obs_too_old", f"obs_age {age} exceeds this service's "
+                                f"maximum of {limit} steps", "obs_age")
         ep = self.episodes.get(req.episode_id)
         if ep is None:
             live = len(self.episodes) + pending_new
@@ -185,7 +193,7 @@ class EpisodeStore:
                 409, "stale_step", f"t = {req.t} but episode {ep.id} is at t = {ep.last_t}", "t",
             )
         gap = req.t > ep.last_t + 1
-        return Plan(ep, is_new=False, anchor=gap, gap=gap)
+        return Plan(ep, is_new=False, anchor=gap, gap=gap, age=0 if gap else age)
 
     def commit(self, plan: Plan, t: int, state: FilterState, response: dict[str, Any],
                intervened: bool) -> None:

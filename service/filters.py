@@ -29,7 +29,7 @@ from service.aci import ACIConfig, AdaptiveConformal
 from service.bundle import FilterDefaults
 from service.latent import LatentModel
 from service.pgd import PessimisticValue, PGDConfig
-from service.protocol import FILTERS
+from service.protocol import FILTERS, MAX_OBS_AGE
 
 
 @dataclass(frozen=True)
@@ -47,6 +47,9 @@ class FilterSettings:
     start_radius: float | None = None
     """Radius while ACI's quantile is still +inf (an episode's first steps): None is the design's
     q_max. An operator override, for measuring the conservative start (docs/results/franka.md)."""
+    max_obs_age: int = MAX_OBS_AGE
+    """The oldest observation a step may declare (`obs_age`): it bounds the actions an episode
+    keeps to roll its belief forward."""
 
     @classmethod
     def from_defaults(
@@ -60,6 +63,7 @@ class FilterSettings:
         seed: int = 0,
         start_radius: float | None = None,
         max_window: int | None = None,
+        max_obs_age: int | None = None,
     ) -> FilterSettings:
         """`max_window` bounds ACI's score window (a bundle's `window: null` keeps every score):
         the service's state and step cost then stay flat in the episode's length."""
@@ -67,6 +71,8 @@ class FilterSettings:
             raise ValueError(f"start_radius must be a finite number >= 0, got {start_radius!r}")
         if max_window is not None and max_window < 1:
             raise ValueError(f"max_window must be >= 1, got {max_window!r}")
+        if max_obs_age is not None and not 0 <= max_obs_age <= MAX_OBS_AGE:
+            raise ValueError(f"max_obs_age must be in [0, {MAX_OBS_AGE}], got {max_obs_age!r}")
         acofi = None if d.acofi_q_max is None else _bounded(d.aci(d.acofi_q_max), max_window)
         return cls(
             delta=d.delta if delta is None else delta,
@@ -76,6 +82,7 @@ class FilterSettings:
             ood_threshold=d.ood_threshold,
             ood_penalty=d.ood_penalty,
             start_radius=start_radius,
+            max_obs_age=MAX_OBS_AGE if max_obs_age is None else max_obs_age,
             pgd=PGDConfig(
                 steps=d.pgd_steps if pgd_steps is None else pgd_steps,
                 restarts=d.pgd_restarts if pgd_restarts is None else pgd_restarts,
@@ -98,6 +105,8 @@ class FilterState:
 
     h: np.ndarray
     s: np.ndarray
+    """The posterior at the step of the last observation assimilated (with no declared delay:
+    the last step's)."""
     executed: np.ndarray
     """The action taken at the last step (rolls h forward at the next one)."""
     aci: AdaptiveConformal
@@ -110,6 +119,12 @@ class FilterState:
     """ACoFi: ACI over the critic's Bellman residuals."""
     margin: float | None = None
     """ACoFi: l(z_t) of this step, for the next step's realised backup R_t."""
+    pending: np.ndarray | None = None
+    """[n, A] the actions executed between the posterior (h, s) and `executed`, oldest first
+    (None: none; so h, s are the last step's). At most `max_obs_age` rows."""
+    belief: np.ndarray | None = None
+    """feat_t of the last step when it was rolled forward past (h, s) (a declared delay); None:
+    feat(h, s)."""
 
 
 @dataclass(frozen=True)
@@ -161,6 +176,8 @@ class StepInput:
     """Start from the initial state (t = 0, a gap, a restart)."""
     executed: np.ndarray | None = None
     """What the robot really did at t - 1 (default: what this service returned)."""
+    age: int = 0
+    """How many steps old the observation is (the request's `obs_age`; ignored at an anchor)."""
 
 
 @dataclass
@@ -171,7 +188,8 @@ class Observed:
     h: np.ndarray
     s: np.ndarray
     feat_t: np.ndarray
-    """[B, F] the current posterior's features (the safety policy acts on these)."""
+    """[B, F] the current belief's features (the safety policy acts on these): the posterior,
+    rolled forward through the actions executed since its observation when that is stale."""
     h_pred: np.ndarray
     s_pred: np.ndarray
     feat_pred: np.ndarray
@@ -183,6 +201,13 @@ class Observed:
     radius: np.ndarray
     """[B] the radius each row decides with (ACI's, or the start radius while q is infinite)."""
     a_prev: list[np.ndarray | None]
+    post_h: np.ndarray | None = None
+    post_s: np.ndarray | None = None
+    """[B, ...] the posterior at the observed step, kept as the episode's state (None: h, s)."""
+    pending: list[np.ndarray | None] = field(default_factory=list)
+    """Per row, the executed actions between the posterior and the current step."""
+    rolled: np.ndarray | None = None
+    """[B] bool, rows whose belief was rolled forward past their posterior."""
     failed: dict[int, str] = field(default_factory=dict)
     """Rows whose networks produced non-finite numbers, and what was non-finite."""
 
@@ -272,7 +297,8 @@ def _acofi(f: SafetyFilter, obs: Observed, rows: np.ndarray) -> dict[int, Verdic
     scored = np.array(sorted(prev), dtype=np.int64)
     scores: dict[int, float] = {}
     if len(scored):
-        feats_prev = np.stack([m.feat(prev[i].h, prev[i].s) for i in scored])
+        feats_prev = np.stack([m.feat(prev[i].h, prev[i].s) if prev[i].belief is None
+                               else prev[i].belief for i in scored])
         a_prev = np.stack([obs.a_prev[i] for i in scored])  # type: ignore[misc]
         q_prev = m.critic(feats_prev, a_prev)
         v_t = m.value(obs.feat_t[scored])
@@ -389,6 +415,9 @@ class SafetyFilter:
     ) -> list[tuple[Decision, FilterState] | NonFiniteOutputError]:
         """B steps of B different episodes; each row's answer as if it were stepped alone."""
         for inp in inputs:
+            if not 0 <= inp.age <= self.settings.max_obs_age:
+                raise ValueError(f"observation age {inp.age} outside [0, "
+                                 f"{self.settings.max_obs_age}]")
             if inp.mode not in UNITS:
                 raise ValueError(f"unknown filter {inp.mode!r}")
             if inp.mode not in self._available:
@@ -421,41 +450,58 @@ class SafetyFilter:
         return out
 
     def observe(self, inputs: Sequence[StepInput]) -> Observed:
-        """The shared first half: embed every observation, roll each belief forward through the
-        executed action, the prediction error e_t, ACI, and the nominal prediction feat'."""
+        """The shared first half: embed every new observation, roll each belief to the observed
+        step through the executed actions, the prediction error e_t there, ACI, the roll on to
+        the current step (a declared delay) and the nominal prediction feat'."""
         m = self.model
         B = len(inputs)
-        names = list(inputs[0].observation)
-        embed = m.embed({k: np.stack([inp.observation[k] for inp in inputs]) for k in names})
-        cont = [i for i, inp in enumerate(inputs) if not inp.anchor and inp.state is not None]
+        plan = [_belief_plan(inp) for inp in inputs]
         h = m.initial(B)
-        prior = None
+        s = np.zeros((B, m.stoch_size), dtype=np.float32)
         a_prev: list[np.ndarray | None] = [None] * B
-        if cont:
-            for i in cont:
-                st = inputs[i].state
-                assert st is not None
-                a_prev[i] = st.executed if inputs[i].executed is None else inputs[i].executed
-            h_c, prior = m.dynamics(
-                np.stack([inputs[i].state.h for i in cont]),  # type: ignore[union-attr]
-                np.stack([inputs[i].state.s for i in cont]),  # type: ignore[union-attr]
-                np.stack([a_prev[i] for i in cont]),  # type: ignore[misc]
-            )
-            h[cont] = h_c
-        s = m.posterior(h, embed)
+        for i, (inp, p) in enumerate(zip(inputs, plan, strict=True)):
+            if p is not None:
+                assert inp.state is not None
+                h[i], s[i] = inp.state.h, inp.state.s
+                a_prev[i] = p.actions[-1]
+        # to the observed step: one dynamics call per step of the longest roll, every row
+        # that still has an action to apply in it (with no delay: one call, as the design says)
+        h, s = _roll(m, h, s, [None if p is None else p.actions[:p.split] for p in plan])
+        fresh = [i for i, p in enumerate(plan) if p is None or p.split > 0]
+        cont = [i for i in fresh if plan[i] is not None]
+        prior = s[cont].copy()
+        if len(fresh) == B:
+            embed = m.embed({k: np.stack([inp.observation[k] for inp in inputs])
+                             for k in inputs[0].observation})
+            s = m.posterior(h, embed)
+        elif fresh:  # rows whose observation is no newer than their posterior skip the encoder
+            embed = m.embed({k: np.stack([inputs[i].observation[k] for i in fresh])
+                             for k in inputs[0].observation})
+            s[fresh] = m.posterior(h[fresh], embed)
+        # on to the current step, open loop through the actions executed since the observation
+        later = [None if p is None or p.split == len(p.actions) else p.actions[p.split:]
+                 for p in plan]
+        rolled = np.array([x is not None for x in later])
+        post_h = post_s = None
+        if rolled.any():
+            post_h, post_s = h.copy(), s.copy()
+            h, s = _roll(m, h, s, later)
         nominal = np.stack([inp.nominal for inp in inputs]).astype(np.float32, copy=False)
         h_pred, s_pred = m.dynamics(h, s, nominal)
         feat_t = m.feat(h, s)
         feat_pred = m.feat(h_pred, s_pred)
         obs = Observed(inputs=inputs, h=h, s=s, feat_t=feat_t, h_pred=h_pred, s_pred=s_pred,
                        feat_pred=feat_pred, nominal=nominal, errors=[None] * B, errs=[None] * B,
-                       aci=[], radius=np.zeros(B), a_prev=a_prev)
+                       aci=[], radius=np.zeros(B), a_prev=a_prev, post_h=post_h,
+                       post_s=post_s, pending=later, rolled=rolled)
         rows = np.arange(B)
         _finite_rows(obs, rows, feat_pred, "predicted latent")
-        if cont and prior is not None:
+        if cont:
             c = m.compared
-            e = np.linalg.norm(
-                m.feat(h[cont], s[cont])[:, c] - m.feat(h[cont], prior)[:, c], axis=1)
+            hp = h if post_h is None else post_h
+            sp = s if post_s is None else post_s
+            e = np.linalg.norm(m.feat(hp[cont], sp[cont])[:, c] - m.feat(hp[cont], prior)[:, c],
+                               axis=1)
             ok = _finite_rows(obs, np.array(cont), e, "prediction error")
             for j, i in enumerate(cont):
                 if ok[j]:
@@ -494,7 +540,52 @@ class SafetyFilter:
             acofi_score=v.acofi_score,
             ood_score=v.ood,
         )
-        state = FilterState(h=obs.h[i].copy(), s=obs.s[i].copy(), executed=action, aci=aci,
+        post_h = obs.h if obs.post_h is None else obs.post_h
+        post_s = obs.s if obs.post_s is None else obs.post_s
+        rolled = obs.rolled is not None and bool(obs.rolled[i])
+        state = FilterState(h=post_h[i].copy(), s=post_s[i].copy(), executed=action, aci=aci,
+                            pending=obs.pending[i] if obs.pending else None,
+                            belief=obs.feat_t[i].copy() if rolled else None,
                             warm_offset=v.offset, imagined=obs.feat_pred[i].copy(),
                             worst=v.worst, acofi=v.acofi, margin=v.margin)
         return decision, state
+
+
+@dataclass(frozen=True)
+class _BeliefPlan:
+    """A continuing row's actions since its posterior, and where its new observation falls."""
+
+    actions: np.ndarray
+    """[n, A] the executed actions since the stored posterior, oldest first; the last is
+    a_{t-1} (the request's `executed_action`, else the service's answer)."""
+    split: int
+    """The observation is of the step after actions[:split]: 0 means it is no newer than the
+    posterior already held (no error, nothing assimilated); with no delay, split = n = 1."""
+
+
+def _belief_plan(inp: StepInput) -> _BeliefPlan | None:
+    """None for an anchor (the observation starts the belief; a declared age is ignored, since
+    the actions before it are unknown)."""
+    st = inp.state
+    if inp.anchor or st is None:
+        return None
+    last = (st.executed if inp.executed is None else inp.executed).astype(np.float32, copy=False)
+    acts = (last[None] if st.pending is None
+            else np.concatenate([st.pending, last[None]]).astype(np.float32, copy=False))
+    return _BeliefPlan(acts, max(len(acts) - inp.age, 0))
+
+
+def _roll(m: LatentModel, h: np.ndarray, s: np.ndarray,
+          actions: Sequence[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's (h, s) open loop through its actions, s the prior summary after each: the k-th
+    dynamics call takes every row with more than k actions, so rows of different delays share
+    calls and a batched row equals the row stepped alone."""
+    counts = np.array([0 if a is None else len(a) for a in actions])
+    for k in range(int(counts.max(initial=0))):
+        rows = np.flatnonzero(counts > k)
+        a = np.stack([actions[i][k] for i in rows])  # type: ignore[index]
+        if len(rows) == len(counts):
+            h, s = m.dynamics(h, s, a)
+        else:  # h and s are the caller's own arrays: written in place
+            h[rows], s[rows] = m.dynamics(h[rows], s[rows], a)
+    return h, s

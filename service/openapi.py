@@ -15,7 +15,13 @@ import math
 from typing import Any
 
 from service.bundle import Manifest
-from service.protocol import EPISODE_SECRET_PATTERN, INT64_MAX, MIN_DEADLINE_MS, StepResponse
+from service.protocol import (
+    EPISODE_SECRET_PATTERN,
+    INT64_MAX,
+    MAX_OBS_AGE,
+    MIN_DEADLINE_MS,
+    StepResponse,
+)
 from service.wire import (
     EPISODE_ID_PATTERN,
     HEALTH_PREFIX,
@@ -56,7 +62,8 @@ STEP_ERRORS = {
            "(too_large)",
     "415": "a content type other than JSON or msgpack",
     "422": "a field does not match the bundle (name, shape, dtype, range, bounds, filter), a "
-           "number outside int64 or not finite (invalid_request, non_finite)",
+           "number outside int64 or not finite (invalid_request, non_finite), an obs_age past "
+           "the service's maximum (obs_too_old)",
     "503": "overloaded (the step would miss its deadline), or too many live episodes (in all, "
            "or of this token's client)",
 }
@@ -126,7 +133,8 @@ def action_schema(manifest: Manifest, description: str) -> dict[str, Any]:
     return {**_nested(a.shape, _number(min(a.low), max(a.high))), "description": description}
 
 
-def step_request_schema(manifest: Manifest, filters: list[str]) -> dict[str, Any]:
+def step_request_schema(manifest: Manifest, filters: list[str],
+                        max_obs_age: int = MAX_OBS_AGE) -> dict[str, Any]:
     return {
         "type": "object",
         "title": "StepRequest",
@@ -143,6 +151,12 @@ def step_request_schema(manifest: Manifest, filters: list[str]) -> dict[str, Any
             "executed_action": {"oneOf": [
                 action_schema(manifest, "what the robot really did at t - 1"),
                 {"type": "null"}]},
+            "obs_age": {"oneOf": [
+                {"type": "integer", "minimum": 0, "maximum": max_obs_age},
+                {"type": "null"}],
+                "description": "steps since the observation was taken (it is of step "
+                               "t - obs_age): the belief is rolled forward from there through "
+                               "the actions executed since; null or 0: of step t"},
             "filter": {"oneOf": [{"enum": filters}, {"type": "null"}],
                        "description": "honoured when the episode starts"},
             "episode_secret": {"oneOf": [
@@ -171,10 +185,10 @@ def _errors(codes: dict[str, str]) -> dict[str, Any]:
 
 
 def complete(schema: dict[str, Any], manifest: Manifest, filters: list[str],
-             token: bool) -> dict[str, Any]:
+             token: bool, max_obs_age: int = MAX_OBS_AGE) -> dict[str, Any]:
     """Fill FastAPI's generated document in with the bundle's contract (mutates and returns)."""
     comps = schema.setdefault("components", {}).setdefault("schemas", {})
-    comps["StepRequest"] = step_request_schema(manifest, filters)
+    comps["StepRequest"] = step_request_schema(manifest, filters, max_obs_age)
     comps["Error"] = ERROR_SCHEMA
     resp = StepResponse.model_json_schema(ref_template="#/components/schemas/{model}")
     comps.update(resp.pop("$defs", {}))

@@ -67,6 +67,10 @@ EPISODE_SECRET_PATTERN = r"^[A-Za-z0-9_.~+/=-]{16,128}$"
 MIN_DEADLINE_MS = 10.0
 """A deadline shorter than this (a 100 Hz loop) is a malformed request, not an overload."""
 INT64_MAX = 2**63 - 1
+MAX_OBS_AGE = 64
+"""The oldest observation (in steps) a request may declare: the service keeps the actions
+executed since the last observation it assimilated, so this bounds every episode's state (a
+service may set a lower bound, `python -m service --max-obs-age`)."""
 
 
 class _Model(BaseModel):
@@ -88,6 +92,10 @@ class StepRequest(_Model):
     observation: dict[str, ArrayPayload]
     nominal_action: ArrayPayload
     executed_action: ArrayPayload | None = None
+    obs_age: WireInt | None = Field(default=None, ge=0, le=MAX_OBS_AGE)
+    """How many steps old the observation is: it was taken at step t - obs_age (a camera
+    pipeline's latency, from the frame's timestamp). The service rolls its belief forward from
+    that step through the actions executed since; None or 0: the observation is of step t."""
     filter: FilterName | None = None
     episode_secret: str | None = Field(default=None, pattern=EPISODE_SECRET_PATTERN)
     """Set on an episode's first step, it makes the episode its robot's: every later step (and

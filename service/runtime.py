@@ -24,7 +24,7 @@ from service.episodes import EpisodeStore, StoreConfig
 from service.filters import FilterSettings, SafetyFilter, StepInput
 from service.latent import LatentModel
 from service.metrics import Metrics
-from service.protocol import JSON_TYPE, parse_step_request
+from service.protocol import JSON_TYPE, MAX_OBS_AGE, parse_step_request
 from service.validation import check_step
 
 log = logging.getLogger("skeptic.service")
@@ -64,6 +64,8 @@ class ServiceConfig:
     start_radius: float | None = None
     """Radius before ACI's quantile is finite (None: q_max, as the design says)."""
     aci_window: int = DEFAULT_ACI_WINDOW
+    max_obs_age: int = MAX_OBS_AGE
+    """The oldest observation (steps) a request may declare with `obs_age`."""
     intra_op_threads: int = 1
     encoder_threads: int = 2
     """The encoder is most of a batched step and gains from a second core; the small networks
@@ -127,6 +129,7 @@ class Runtime:
             seed=config.seed,
             start_radius=config.start_radius,
             max_window=config.aci_window,
+            max_obs_age=config.max_obs_age,
         )
         self.filter = SafetyFilter(LatentModel(self.bundle), settings)
         default = config.filter or m.filter.default_filter
@@ -245,6 +248,7 @@ class Runtime:
                 "warm_start": st.pgd.warm_start,
                 "start_radius": st.start_radius,
                 "aci_window": st.aci.window,
+                "max_obs_age": st.max_obs_age,
                 "max_batch": self.engine.config.max_batch,
                 "deadline_ms": self.engine.config.deadline_ms,
                 "max_body_bytes": self.max_body_bytes,

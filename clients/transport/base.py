@@ -123,6 +123,8 @@ def wire_request(request: Mapping[str, Any], *, packed: bool, binary: bool) -> d
         body["executed_action"] = np.asarray(request["executed_action"], dtype=float).tolist()
     if request.get("filter") is not None:
         body["filter"] = request["filter"]
+    if request.get("obs_age") is not None:
+        body["obs_age"] = int(request["obs_age"])
     return body
 
 
