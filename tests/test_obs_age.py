@@ -261,3 +261,21 @@ def test_obs_age_over_http(make_client: Callable[..., TestClient]) -> None:
     schema = c.get("/openapi.json").json()["components"]["schemas"]["StepRequest"]
     assert schema["properties"]["obs_age"]["oneOf"][0]["maximum"] == 3
     assert c.get("/model").json()["effective"]["max_obs_age"] == 3
+
+
+def test_clients_declare_the_age() -> None:
+    from clients.replay import condition_name
+    from clients.study import parse_condition
+    from clients.transport.base import wire_request
+
+    req = {"episode_id": "e", "t": 3, "observation": {"state": np.zeros(2)},
+           "nominal_action": np.zeros(2)}
+    assert "obs_age" not in wire_request(req, packed=False, binary=False)
+    assert wire_request({**req, "obs_age": np.int64(2)}, packed=False, binary=False)[
+        "obs_age"] == 2
+    assert parse_condition("stale4+declared") == {"control_dt": 0.1, "staleness": 4,
+                                                  "declare_delay": True}
+    assert parse_condition("stale4")["declare_delay"] is False
+    assert parse_condition("stale2", declare_delay=True)["declare_delay"] is True
+    assert condition_name(10, False, declared=True) == "stale10+declared"
+    assert condition_name(0, False, declared=True) == "in distribution"
