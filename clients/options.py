@@ -68,6 +68,9 @@ def add_service_args(p: argparse.ArgumentParser) -> None:
                     help="on a missed deadline: hold the last safe action (default) or zero")
     p.add_argument("--token-file", type=Path, default=None,
                    help="bearer token for a service started with --token-file")
+    p.add_argument("--request-timeout", type=float, default=30.0, metavar="SECONDS",
+                   help="give up on an answer after this long (default %(default)s; longer on a "
+                        "machine whose jobs get paused)")
     p.add_argument("--log-dir", type=Path, default=None,
                    help="with --bundle: the service's audit log folder (default: none)")
     p.add_argument("--episodes", type=int, required=True)
@@ -202,7 +205,8 @@ def service_session(a: argparse.Namespace) -> Iterator[tuple[Transport, dict[str
         else:
             where = svc.url if svc is not None else a.url
             try:
-                http = HttpClient(where, token=token, timeout=30.0, packed_arrays=True)
+                http = HttpClient(where, token=token, timeout=getattr(a, "request_timeout", 30.0),
+                                  packed_arrays=True)
             except httpx.InvalidURL as e:
                 raise DriveError(f"cannot reach the service at {where}: {e}") from e
             transport = HttpTransport(http, own=True)

@@ -242,6 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-path", choices=ZENOH_PATHS, default="pubsub")
     p.add_argument("--connect-timeout", type=float, default=15.0)
     p.add_argument("--token-file", type=Path, default=None)
+    p.add_argument("--request-timeout", type=float, default=30.0, metavar="SECONDS",
+                   help="give up on an answer after this long (default %(default)s)")
     p.add_argument("--log-dir", type=Path, default=None)
     p.add_argument("--filter", "--filters", dest="filters", nargs="+", required=True,
                    choices=FILTERS, metavar="F",
