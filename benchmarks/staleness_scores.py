@@ -109,6 +109,40 @@ def load_frames(path: Path) -> list[dict[str, Any]]:
     return out
 
 
+def filtered(m: LatentModel, embed: np.ndarray, actions: np.ndarray,
+             lag: int) -> tuple[np.ndarray, np.ndarray]:
+    """The undeclared filter's (h_t, s_t) along one episode fed o_{max(t - lag, 0)}."""
+    seen = embed[np.maximum(np.arange(len(embed)) - lag, 0)]
+    h = m.initial(1)
+    s = m.posterior(h, seen[:1])
+    hs, ss = [h[0]], [s[0]]
+    for t in range(1, len(embed)):
+        h, _ = m.dynamics(h, s, actions[t - 1][None])
+        s = m.posterior(h, seen[t:t + 1])
+        hs.append(h[0])
+        ss.append(s[0])
+    return np.stack(hs), np.stack(ss)
+
+
+def belief_gaps(m: LatentModel, embed: np.ndarray, actions: np.ndarray, lag: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Per step t >= lag, the distance on the perturbed coordinates from the belief fresh
+    observations give to the belief fed o_{t-lag}: undeclared (the stale posterior) and declared
+    (with a constant age the service's posterior at t - lag is the fresh one, rolled open loop
+    through a_{t-lag} .. a_{t-1})."""
+    p = m.perturbed
+    H0, S0 = filtered(m, embed, actions, 0)
+    _, SL = filtered(m, embed, actions, lag)
+    t = np.arange(lag, len(embed))
+    hk, sk = H0[t - lag], S0[t - lag]
+    for j in range(lag):
+        hk, sk = m.dynamics(hk, sk, actions[t - lag + j])
+    fresh = m.feat(H0[t], S0[t])[:, p]
+    undeclared = np.linalg.norm(m.feat(H0[t], SL[t])[:, p] - fresh, axis=1)
+    declared = np.linalg.norm(m.feat(hk, sk)[:, p] - fresh, axis=1)
+    return undeclared, declared
+
+
 def scores(m: LatentModel, embed: np.ndarray, actions: np.ndarray, lag: int,
            ks: Sequence[int], window: int) -> dict[str, np.ndarray]:
     """Scores at steps 1..T-1 of one episode fed o_{max(t - lag, 0)} (undeclared)."""
@@ -171,8 +205,13 @@ def run(cfg: Config) -> dict[str, Any]:
     m = LatentModel(Bundle.load(cfg.bundle))
     start = max(max(cfg.ks), cfg.window)
     per_lag: dict[int, dict[str, list[np.ndarray]]] = {}
+    gaps: dict[int, tuple[list[np.ndarray], list[np.ndarray]]] = {L: ([], []) for L in cfg.lags}
     for ep in episodes:
         emb = m.embed(ep["frames"])
+        for lag in cfg.lags:
+            u, d = belief_gaps(m, emb, ep["actions"], lag)
+            gaps[lag][0].append(u)
+            gaps[lag][1].append(d)
         for lag in (0, *cfg.lags):
             sc = scores(m, emb, ep["actions"], lag, cfg.ks, cfg.window)
             for name, v in sc.items():
@@ -186,8 +225,19 @@ def run(cfg: Config) -> dict[str, Any]:
                          "mean_fresh": float(fresh[name].mean()),
                          "mean_stale": float(stale[name].mean()),
                          "auroc": auroc(fresh[name], stale[name])})
+    q_max = m.bundle.manifest.filter.q_max
+    gap_rows = []
+    for lag, (u, d) in gaps.items():
+        uu, dd = np.concatenate(u), np.concatenate(d)
+        gap_rows.append({"staleness": lag, "steps": len(uu),
+                         "undeclared_p50": float(np.median(uu)),
+                         "declared_p50": float(np.median(dd)),
+                         "undeclared_p90": float(np.quantile(uu, 0.9)),
+                         "declared_p90": float(np.quantile(dd, 0.9)),
+                         "undeclared_within_q_max": float((uu <= q_max).mean()),
+                         "declared_within_q_max": float((dd <= q_max).mean())})
     return {"bundle": str(cfg.bundle), "episodes": len(episodes), "from_step": start,
-            "rows": rows}
+            "q_max": q_max, "rows": rows, "belief_gap": gap_rows}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -214,6 +264,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     for r in res["rows"]:
         print(f"| {r['staleness']} | {r['score']} | {r['transitions']} | "
               f"{r['mean_fresh']:.3f} / {r['mean_stale']:.3f} | {r['auroc']:.3f} |")
+    print(f"\nbelief gap to the fresh belief (perturbed coordinates), against q_max "
+          f"{res['q_max']:.3f}")
+    print("| staleness | steps | undeclared p50 / p90 | declared p50 / p90 | <= q_max undeclared "
+          "/ declared |")
+    print("| ---: | ---: | --- | --- | --- |")
+    for g in res["belief_gap"]:
+        print(f"| {g['staleness']} | {g['steps']} | {g['undeclared_p50']:.2f} / "
+              f"{g['undeclared_p90']:.2f} | {g['declared_p50']:.2f} / {g['declared_p90']:.2f} | "
+              f"{100 * g['undeclared_within_q_max']:.0f} % / "
+              f"{100 * g['declared_within_q_max']:.0f} % |")
     if cfg.json is not None:
         cfg.json.parent.mkdir(parents=True, exist_ok=True)
         cfg.json.write_text(json.dumps(res, indent=2) + "\n")
