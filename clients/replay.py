@@ -33,6 +33,7 @@ import argparse
 import json
 import math
 import sys
+import uuid
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -143,7 +144,10 @@ class Replayer:
         if forceful:
             push_step = int(push_rng.integers(T // 3, max(T // 3 + 1, 2 * T // 3)))
         history: deque[dict[str, np.ndarray]] = deque(maxlen=staleness + 1)
-        tag = f"s{ep['reset_kwargs']['seed']}-{push_rng.integers(1 << 30):x}"
+        # the push draw keeps its place in the seeded sequence; the uuid keeps two replays of
+        # the same set on one service apart
+        tag = (f"s{ep['reset_kwargs']['seed']}-{push_rng.integers(1 << 30):x}-"
+               f"{uuid.uuid4().hex[:6]}")
         eids = {f: f"replay-{f}-{tag}" for f in filters}
         failure_step = None
         first: dict[str, int | None] = dict.fromkeys(filters)
