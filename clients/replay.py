@@ -261,6 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trajectories", type=Path, default=DEFAULT_SET, metavar="DIR")
     p.add_argument("--per-outcome", type=int, default=None, metavar="K",
                    help="replay only the first K recorded successes and K failures")
+    p.add_argument("--skip", type=int, default=0, metavar="K",
+                   help="start at the set's (K+1)-th episode (resume a run that was cut off)")
     p.add_argument("--lead", type=int, default=3,
                    help="steps before the failure an intervention must come to rescue it")
     p.add_argument("--seed", type=int, default=0, help="seeds the forceful pushes")
@@ -277,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--staleness must be >= 0 (got {a.staleness})")
     if a.lead < 0:
         p.error(f"--lead must be >= 0 (got {a.lead})")
+    if a.skip < 0:
+        p.error(f"--skip must be >= 0 (got {a.skip})")
     if a.per_outcome is not None and a.per_outcome < 1:
         p.error(f"--per-outcome must be >= 1 (got {a.per_outcome})")
     if a.bundle is not None and not (a.bundle / "manifest.json").is_file():
@@ -285,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         env_info, episodes = load_set(a.trajectories)
     except FileNotFoundError as e:
         p.error(str(e))
-    episodes = select(episodes, a.per_outcome)
+    episodes = select(episodes, a.per_outcome)[a.skip:]
     filters = list(dict.fromkeys(a.filters))
     rng = np.random.default_rng(a.seed)
     replayer = Replayer(a.trajectories, env_info)
