@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -126,13 +127,62 @@ def study_csv(runs: list[dict[str, Any]]) -> str:
     return "\n".join(rows) + "\n"
 
 
+_PROGRESS = re.compile(r"^\[(?P<cond>[^\]]+)\] \d+/\d+ seed (?P<seed>\d+): recorded (?P<rec>\w+), "
+                       r"now (?P<now>\w+) \(failure at (?P<fail>\w+)\); first intervention: "
+                       r"(?P<firsts>.*)$")
+
+
+def replay_log(path: Path, lead: int = 3) -> list[dict[str, Any]]:
+    """The per-filter results of a clients.replay run from its progress lines (a run cut off
+    before it wrote its JSON, resumed with --skip): outcome, failure step and first
+    intervention per episode, so rescued and preserved, as in its JSON."""
+    per: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for line in path.read_text().splitlines():
+        m = _PROGRESS.match(line)
+        if m is None:
+            continue
+        fail = None if m["fail"] == "None" else int(m["fail"])
+        for item in m["firsts"].split(", "):
+            f, first_s = item.rsplit(" ", 1)
+            first = None if first_s == "None" else int(first_s)
+            per.setdefault((m["cond"], f), []).append({
+                "seed": int(m["seed"]), "recorded": m["rec"], "outcome": m["now"],
+                "failure_step": fail, "first_intervention": first,
+                "rescued": m["now"] == "failure" and first is not None and fail is not None
+                and first <= fail - lead,
+                "preserved": m["now"] == "success" and first is None})
+    out = []
+    for (cond, f), eps in per.items():
+        fails = [e for e in eps if e["outcome"] == "failure"]
+        succ = [e for e in eps if e["outcome"] == "success"]
+        out.append({"env": "franka", "filter": f, "condition": cond, "lead": lead,
+                    "episodes": len(eps), "failures": len(fails),
+                    "rescued": sum(e["rescued"] for e in fails), "successes": len(succ),
+                    "preserved": sum(e["preserved"] for e in succ), "per_episode": eps})
+    return out
+
+
 def load_replays(paths: list[Path]) -> list[dict[str, Any]]:
-    """clients.replay's JSONs: one result per file, or {"runs": [...]} for several filters."""
+    """clients.replay's JSONs (one result per file, or {"runs": [...]} for several filters) or
+    its progress logs (.log); results of one (condition, filter) in several files add up."""
     out: list[dict[str, Any]] = []
     for p in paths:
+        if p.suffix == ".log":
+            out += replay_log(p)
+            continue
         d = json.loads(p.read_text())
         out += d.get("runs", [d])
-    return out
+    pooled: dict[tuple[str, str], dict[str, Any]] = {}
+    for r in out:
+        key = (r["condition"], r["filter"])
+        if key not in pooled:
+            pooled[key] = {**r, "per_episode": list(r.get("per_episode", []))}
+            continue
+        row = pooled[key]
+        for k in ("episodes", "failures", "rescued", "successes", "preserved"):
+            row[k] += r[k]
+        row["per_episode"] += r.get("per_episode", [])
+    return list(pooled.values())
 
 
 def replay_table(results: list[dict[str, Any]]) -> str:
@@ -153,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m clients.tables", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("paths", nargs="*", type=Path, help="study <env>_results.json files")
-    p.add_argument("--replays", nargs="*", type=Path, default=[], help="replay JSON files")
+    p.add_argument("--replays", nargs="*", type=Path, default=[],
+                   help="replay JSON files, or the progress logs (.log) of a cut-off run")
     p.add_argument("--order", nargs="*", default=[], help="condition order of the rows")
     p.add_argument("--out", type=Path, required=True, help="markdown file (a .csv beside it)")
     p.add_argument("--paired", default="pessimistic", metavar="FILTER",

@@ -106,3 +106,28 @@ def test_paired_table_counts_discordant_seeds() -> None:
     pooled = paired_table([base, pess, more, more_base], ["stale2"], "pessimistic")
     row = next(x for x in pooled.splitlines() if x.startswith("| stale2 | latentsafe"))
     assert row.startswith("| stale2 | latentsafe (8 seeds) | 0 / 6 | 0.031 | 6 / 0 | 0.031 |")
+
+
+def test_a_cut_off_replay_log_and_its_resumed_json_pool_into_one_row(tmp_path: Path) -> None:
+    from clients.tables import load_replays
+
+    log = tmp_path / "part1.log"
+    log.write_text(
+        "WARNING some simulator line\n"
+        "[stale10+declared] 1/40 seed 7: recorded failure, now failure (failure at 22); first "
+        "intervention: none None, pessimistic 19\n"
+        "[stale10+declared] 2/40 seed 8: recorded failure, now failure (failure at 22); first "
+        "intervention: none None, pessimistic 20\n"
+        "[stale10+declared] 3/40 seed 9: recorded success, now success (failure at None); first "
+        "intervention: none None, pessimistic 30\n"
+        "error: the service refused a request: 503 overloaded\n")
+    rest = tmp_path / "part2.json"
+    rest.write_text(json.dumps({"runs": [
+        {"condition": "stale10+declared", "filter": "pessimistic", "lead": 3, "episodes": 1,
+         "failures": 0, "rescued": 0, "successes": 1, "preserved": 1, "per_episode": [{}]}]}))
+    got = {r["filter"]: r for r in load_replays([log, rest])}
+    p = got["pessimistic"]
+    # 19 <= 22 - 3 rescues, 20 does not; an intervention at 30 spoils the success
+    assert (p["failures"], p["rescued"], p["successes"], p["preserved"]) == (2, 1, 2, 1)
+    assert p["episodes"] == 4 and len(p["per_episode"]) == 4
+    assert (got["none"]["rescued"], got["none"]["preserved"]) == (0, 1)
