@@ -163,7 +163,8 @@ def test_closed_loop_through_the_service(franka_tiny_bundle: Path, tmp_path: Pat
     res = json.loads(out.read_text())
     assert res["env"] == "franka" and res["condition"] == "dt0.2" and res["episodes"] == 1
     assert res["slip"] == {"control_dt": 0.2, "model_dt": 0.1, "staleness": 0,
-                           "detour_lift": 0.0, "detour_mirror": True}  # the policy's default
+                           "declare_delay": False, "detour_lift": 0.0,
+                           "detour_mirror": True}  # the policy's default
     assert res["success"] + res["failure"] + res["incompletion"] == 1
     assert 1 <= res["steps"] <= 5
     assert (tmp_path / "franka_pessimistic_dt0.2.png").stat().st_size > 10_000
@@ -214,9 +215,12 @@ def test_study_condition_names() -> None:
 
     from clients.study import parse_condition
 
-    assert parse_condition("nominal") == {"control_dt": 0.1, "staleness": 0}
-    assert parse_condition("dt0.2+stale4") == {"control_dt": 0.2, "staleness": 4}
-    for bad in ("fast", "dt-1", "stale-2", "dtx"):
+    assert parse_condition("nominal") == {"control_dt": 0.1, "staleness": 0,
+                                          "declare_delay": False}
+    assert parse_condition("dt0.2+stale4") == {"control_dt": 0.2, "staleness": 4,
+                                               "declare_delay": False}
+    assert parse_condition("dt0.2+stale4+declared")["declare_delay"] is True
+    for bad in ("fast", "dt-1", "stale-2", "dtx", "declare"):
         with pytest.raises(ValueError, match="condition"):
             parse_condition(bad)
 
