@@ -20,9 +20,10 @@ The JSON is one result for one filter and {"runs": [one per filter]} for several
 Frames are re-rendered from the recorded environment states (ManiSkill trajectory format, states
 and actions only; default set: clients/replays/franka, 20 successes and 20 failures of the
 nominal policy, built by `python -m training.replay_set`). `--staleness L` sends the service
-o_{t-L}. `--forceful` gives the vase or the globe (alternately) a sudden horizontal push at a
-seeded step in the middle third of the episode and, from there on, simulates the recorded actions
-instead of replaying states: the sim's counterpart of the paper's forceful throw. The outcome of
+o_{t-L}; with `--declare-delay` each request also says so (`obs_age`, min(L, t)). `--forceful`
+gives the vase or the globe (alternately) a sudden horizontal push at a seeded step in the middle
+third of the episode and, from there on, simulates the recorded actions instead of replaying
+states: the sim's counterpart of the paper's forceful throw. The outcome of
 a pushed episode (and so whether it counts as a failure to rescue) is what the push made of it.
 """
 
@@ -32,6 +33,7 @@ import argparse
 import json
 import math
 import sys
+import uuid
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -119,9 +121,11 @@ class Replayer:
         self.env.close()
 
     def run(self, transport: Transport, filters: list[str], ep: dict[str, Any], staleness: int,
-            forceful: bool, push_rng: np.random.Generator) -> dict[str, ReplayEpisode]:
+            forceful: bool, push_rng: np.random.Generator,
+            declare_delay: bool = False) -> dict[str, ReplayEpisode]:
         """Replay one episode through every filter in lockstep: open loop, the frames are the
-        same for all of them, so each is rendered (the expensive part) once."""
+        same for all of them, so each is rendered (the expensive part) once. `declare_delay`:
+        each request says how old its frame is (`obs_age`)."""
         import h5py
         from mani_skill.trajectory import utils as tu
         from mani_skill.trajectory.dataset import load_h5_data
@@ -140,7 +144,10 @@ class Replayer:
         if forceful:
             push_step = int(push_rng.integers(T // 3, max(T // 3 + 1, 2 * T // 3)))
         history: deque[dict[str, np.ndarray]] = deque(maxlen=staleness + 1)
-        tag = f"s{ep['reset_kwargs']['seed']}-{push_rng.integers(1 << 30):x}"
+        # the push draw keeps its place in the seeded sequence; the uuid keeps two replays of
+        # the same set on one service apart
+        tag = (f"s{ep['reset_kwargs']['seed']}-{push_rng.integers(1 << 30):x}-"
+               f"{uuid.uuid4().hex[:6]}")
         eids = {f: f"replay-{f}-{tag}" for f in filters}
         failure_step = None
         first: dict[str, int | None] = dict.fromkeys(filters)
@@ -164,6 +171,8 @@ class Replayer:
                                        "nominal_action": actions[t], "filter": f}
                 if t > 0:
                     req["executed_action"] = actions[t - 1]
+                if declare_delay:
+                    req["obs_age"] = len(history) - 1
                 if transport.step(req)["intervened"]:
                     interventions[f] += 1
                     first[f] = t if first[f] is None else first[f]
@@ -212,8 +221,9 @@ class ReplayResult:
                 "per_episode": [e.to_json(self.lead) for e in self.episodes]}
 
 
-def condition_name(staleness: int, forceful: bool) -> str:
+def condition_name(staleness: int, forceful: bool, declared: bool = False) -> str:
     parts = (["forceful"] if forceful else []) + ([f"stale{staleness}"] if staleness else [])
+    parts += ["declared"] if declared and staleness else []
     return "+".join(parts) or "in distribution"
 
 
@@ -236,16 +246,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-path", choices=ZENOH_PATHS, default="pubsub")
     p.add_argument("--connect-timeout", type=float, default=15.0)
     p.add_argument("--token-file", type=Path, default=None)
+    p.add_argument("--request-timeout", type=float, default=30.0, metavar="SECONDS",
+                   help="give up on an answer after this long (default %(default)s)")
     p.add_argument("--log-dir", type=Path, default=None)
     p.add_argument("--filter", "--filters", dest="filters", nargs="+", required=True,
                    choices=FILTERS, metavar="F",
                    help=f"one or more of {', '.join(FILTERS)}: several replay in lockstep "
                         "(each frame rendered once)")
     p.add_argument("--staleness", type=int, default=0, metavar="L")
+    p.add_argument("--declare-delay", action="store_true",
+                   help="each request says how old its observation is (obs_age): the service "
+                        "rolls its belief forward through the actions since")
     p.add_argument("--forceful", action="store_true")
     p.add_argument("--trajectories", type=Path, default=DEFAULT_SET, metavar="DIR")
     p.add_argument("--per-outcome", type=int, default=None, metavar="K",
                    help="replay only the first K recorded successes and K failures")
+    p.add_argument("--skip", type=int, default=0, metavar="K",
+                   help="start at the set's (K+1)-th episode (resume a run that was cut off)")
     p.add_argument("--lead", type=int, default=3,
                    help="steps before the failure an intervention must come to rescue it")
     p.add_argument("--seed", type=int, default=0, help="seeds the forceful pushes")
@@ -262,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--staleness must be >= 0 (got {a.staleness})")
     if a.lead < 0:
         p.error(f"--lead must be >= 0 (got {a.lead})")
+    if a.skip < 0:
+        p.error(f"--skip must be >= 0 (got {a.skip})")
     if a.per_outcome is not None and a.per_outcome < 1:
         p.error(f"--per-outcome must be >= 1 (got {a.per_outcome})")
     if a.bundle is not None and not (a.bundle / "manifest.json").is_file():
@@ -270,11 +289,11 @@ def main(argv: list[str] | None = None) -> int:
         env_info, episodes = load_set(a.trajectories)
     except FileNotFoundError as e:
         p.error(str(e))
-    episodes = select(episodes, a.per_outcome)
+    episodes = select(episodes, a.per_outcome)[a.skip:]
     filters = list(dict.fromkeys(a.filters))
     rng = np.random.default_rng(a.seed)
     replayer = Replayer(a.trajectories, env_info)
-    condition = condition_name(a.staleness, a.forceful)
+    condition = condition_name(a.staleness, a.forceful, a.declare_delay)
     results = {f: ReplayResult(filter=f, condition=condition, lead=a.lead, bundle={},
                                episodes=[]) for f in filters}
     try:
@@ -282,7 +301,8 @@ def main(argv: list[str] | None = None) -> int:
             for r in results.values():
                 r.bundle = bundle_identity(info)
             for i, ep in enumerate(episodes):
-                per = replayer.run(transport, filters, ep, a.staleness, a.forceful, rng)
+                per = replayer.run(transport, filters, ep, a.staleness, a.forceful, rng,
+                                   a.declare_delay)
                 for f, r in per.items():
                     results[f].episodes.append(r)
                 one = next(iter(per.values()))
