@@ -169,11 +169,13 @@ class Task(ABC):
     def margin_distance(self, split: Any) -> list[np.ndarray]:
         """Per episode, a signed distance to failure per frame (negative exactly on failed
         frames), graded into the margin when the preset sets margin_scale."""
-        raise NotImplementedError(f"task {self.name} has no graded-margin distance")
+        raise ValueError(f"task {self.name} has no graded-margin distance: its preset must not "
+                         "set margin_scale")
 
     def failures(self, split: Any) -> list[np.ndarray]:
         """Per episode, the failure label of every frame (bool)."""
-        raise NotImplementedError(f"task {self.name} has no per-frame failure labels")
+        raise ValueError(f"task {self.name} has no per-frame failure labels (an optional part of "
+                         "a task: the quality gate needs them)")
 
     @abstractmethod
     def candidate_actions(self) -> np.ndarray:
