@@ -84,18 +84,79 @@ def test_a_graph_without_the_pattern_is_left_alone() -> None:
     assert [x.op_type for x in fused.graph.node] == [x.op_type for x in model.graph.node]
 
 
+def _unfuse(model: onnx.ModelProto) -> onnx.ModelProto:
+    """The inverse of `fuse_matvecs` on one group: the centroid products as exported."""
+    g = model.graph
+    mm = next(n for n in g.node if n.name.endswith("/FusedMatMul"))
+    x, wname = mm.input
+    inits = {t.name: t for t in g.initializer}
+    w = numpy_helper.to_array(inits[wname])
+    split = next(n for n in g.node if n.name.endswith("/FusedSplit"))
+    squeezes = {n.input[0]: n for n in g.node if n.op_type == "Squeeze"
+                and n.input[0] in split.output}
+    outs = [squeezes[p].output[0] for p in split.output]
+    new = []
+    for j, o in enumerate(outs):
+        col = w[:, j].astype(np.float32)
+        if np.all(col == 1.0):
+            g.initializer.append(numpy_helper.from_array(np.array([-1], dtype=np.int64),
+                                                         f"{o}/axes"))
+            new.append(helper.make_node("ReduceSum", [x, f"{o}/axes"], [o], keepdims=0))
+        else:
+            g.initializer.append(numpy_helper.from_array(col, f"{o}/vector"))
+            new.append(helper.make_node("MatMul", [x, f"{o}/vector"], [o]))
+    gone = {id(mm), id(split), *(id(n) for n in squeezes.values())}
+    at = next(i for i, n in enumerate(g.node) if id(n) == id(mm))
+    nodes = [n for n in g.node if id(n) not in gone]
+    nodes[at:at] = new
+    del g.node[:]
+    g.node.extend(nodes)
+    used = {i for n in g.node for i in n.input}
+    for t in [t for t in g.initializer if t.name not in used]:
+        g.initializer.remove(t)
+    onnx.checker.check_model(model)
+    return model
+
+
+def _unfused_copy(tmp_path: Path) -> Path:
+    """The shipped Dubins bundle with its encoder as the exporter writes it (unfused)."""
+    import hashlib
+
+    dst = tmp_path / "dubins"
+    shutil.copytree(REPO / "exported_models" / "dubins", dst)
+    model = _unfuse(onnx.load(str(dst / "encoder.onnx")))
+    raw = model.SerializeToString()
+    (dst / "encoder.onnx").write_bytes(raw)
+    m = json.loads((dst / "manifest.json").read_text())
+    m["networks"]["encoder"]["sha256"] = hashlib.sha256(raw).hexdigest()
+    (dst / "manifest.json").write_text(json.dumps(m, indent=2) + "\n")
+    (dst / "manifest.sig").unlink(missing_ok=True)
+    return dst
+
+
+def test_the_shipped_bundles_are_already_rewritten(tmp_path: Path) -> None:
+    for name in ("dubins", "franka", "toy"):
+        dst = tmp_path / name
+        shutil.copytree(REPO / "exported_models" / name, dst)
+        manifest = (dst / "manifest.json").read_bytes()
+        assert rewrite_bundle(dst, "9.9.9") == []
+        assert (dst / "manifest.json").read_bytes() == manifest
+
+
 def test_rewriting_a_bundle_keeps_its_outputs_and_updates_its_hashes(tmp_path: Path) -> None:
     src = REPO / "exported_models" / "dubins"
-    dst = tmp_path / "dubins"
-    shutil.copytree(src, dst)
-    before = json.loads((src / "manifest.json").read_text())
+    dst = _unfused_copy(tmp_path)
+    before = json.loads((dst / "manifest.json").read_text())
+    assert [n.op_type for n in onnx.load(str(dst / "encoder.onnx")).graph.node].count(
+        "MatMul") == 2
     results = rewrite_bundle(dst, "9.9.9")
     assert [r.role for r in results] == ["encoder"] and results[0].max_abs < 1e-5
     after = json.loads((dst / "manifest.json").read_text())
     assert after["version"] == "9.9.9"
     assert after["networks"]["encoder"]["sha256"] != before["networks"]["encoder"]["sha256"]
     assert after["networks"]["value"] == before["networks"]["value"]
-    b_old, b_new = Bundle.load(src), Bundle.load(dst)  # the loader checks every hash
+    b_old, b_new = Bundle.load(src), Bundle.load(dst)  # the loader checks every hash (the
+    # shipped bundle is the fused one: the rewrite must give back its function)
     spec = b_old.sessions["encoder"].get_inputs()
     rng = np.random.default_rng(3)
     feed = {i.name: (rng.integers(0, 256, [16, *i.shape[1:]], dtype=np.uint8) if "uint8" in i.type
@@ -107,8 +168,7 @@ def test_rewriting_a_bundle_keeps_its_outputs_and_updates_its_hashes(tmp_path: P
 
 def test_a_rewrite_outside_the_tolerance_leaves_the_bundle_unchanged(tmp_path: Path,
                                                                     capsys) -> None:
-    dst = tmp_path / "dubins"
-    shutil.copytree(REPO / "exported_models" / "dubins", dst)
+    dst = _unfused_copy(tmp_path)
     manifest = (dst / "manifest.json").read_bytes()
     encoder = (dst / "encoder.onnx").read_bytes()
     assert main(["--bundle", str(dst), "--version", "9.9.9", "--tolerance", "-1"]) == 1
