@@ -35,6 +35,12 @@ MAX_STEPS = 50
 KNOCK_SHIFT = 0.025
 """Metres cube B may move horizontally before it counts as knocked (placing A nudges it less)."""
 KNOCK_TILT_DEG = 20.0
+CAMERA_EYE = (0.25, 0.0, 0.42)
+CAMERA_TARGET = (-0.03, 0.0, 0.0)
+CAMERA_FOV = 1.25
+"""The base camera moved closer than the stock pose (eye 0.3, 0, 0.6, fov 90 degrees), through
+ManiSkill's own `sensor_configs`: at 64 x 64 a 4 cm cube is about 5 pixels instead of 1.5, so a
+knock is visible to the world model; the cubes' spawn region stays in view."""
 HALF = 0.02
 """The cubes' half size (ManiSkill's StackCube)."""
 ACTION_SCALE = 0.1
@@ -85,9 +91,13 @@ def make_env(max_episode_steps: int = MAX_STEPS, obs_mode: str = "rgb",
              control_freq: int = CONTROL_FREQ, **kw: Any) -> gym.Env:
     """The stock task at 10 Hz with one 64 x 64 camera, wrapped with the knock label."""
     import mani_skill.envs  # noqa: F401  (registers the stock tasks)
+    from mani_skill.utils import sapien_utils
 
+    pose = sapien_utils.look_at(list(CAMERA_EYE), list(CAMERA_TARGET)).raw_pose[0].tolist()
+    camera = {"pose": pose, "fov": CAMERA_FOV}
     env = gym.make(ENV_ID, obs_mode=obs_mode, robot_uids="panda", control_mode=CONTROL_MODE,
-                   sensor_configs={"width": IMAGE_SIZE, "height": IMAGE_SIZE},
+                   sensor_configs={"width": IMAGE_SIZE, "height": IMAGE_SIZE,
+                                   "base_camera": camera},
                    sim_backend="cpu", sim_config={"sim_freq": 100, "control_freq": control_freq},
                    max_episode_steps=max_episode_steps, **kw)
     return KnockLabel(env)
@@ -201,9 +211,11 @@ control at 5 Hz while the model assumes 10 Hz (the quality gate's recorded shift
 
 
 def record(out: str, split: str, episodes: int, shard_size: int = 25, failure_tail: int = 5,
-           progress: bool = True) -> list[str]:
+           progress: bool = True, worker: tuple[int, int] = (0, 1)) -> list[str]:
     """ManiSkill trajectory files (RecordEpisode's .h5 + .json) of one split, in shards written
-    under a .part name and renamed when complete, so a killed run resumes at the next shard."""
+    under a .part name and renamed when complete, so a killed run resumes at the next shard.
+    `worker` (k, n) records only the shards whose index is k modulo n: n processes fill one
+    folder in parallel, each episode's seed fixed by its index whoever records it."""
     from pathlib import Path
 
     from mani_skill.utils.wrappers import RecordEpisode
@@ -214,9 +226,13 @@ def record(out: str, split: str, episodes: int, shard_size: int = 25, failure_ta
     folder.mkdir(parents=True, exist_ok=True)
     written = []
     bar = tqdm(total=episodes, desc=f"record {split}", disable=not progress)
+    k, n = worker
     for first in range(0, episodes, shard_size):
         stem = f"{split}_{first // shard_size:03d}"
         count = min(shard_size, episodes - first)
+        if (first // shard_size) % n != k:
+            bar.update(count)
+            continue
         if (folder / f"{stem}.h5").is_file() and (folder / f"{stem}.json").is_file():
             bar.update(count)
             written.append(str(folder / f"{stem}.h5"))
@@ -259,11 +275,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--split", choices=sorted(SPLITS), required=True)
     p.add_argument("--episodes", type=int, required=True)
     p.add_argument("--shard-size", type=int, default=25)
+    p.add_argument("--worker", default="0/1", metavar="K/N",
+                   help="record only shards K, K+N, ... (N processes in parallel; default 0/1)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     if a.episodes < 1 or a.shard_size < 1:
         p.error("--episodes and --shard-size must be >= 1")
-    for path in record(a.out, a.split, a.episodes, a.shard_size, progress=not a.no_progress):
+    try:
+        k, n = (int(x) for x in a.worker.split("/"))
+    except ValueError:
+        p.error(f"--worker wants K/N such as 0/2, got {a.worker!r}")
+    if not 0 <= k < n:
+        p.error(f"--worker {a.worker}: K must be in 0..N-1")
+    for path in record(a.out, a.split, a.episodes, a.shard_size, progress=not a.no_progress,
+                       worker=(k, n)):
         print(path)
     return 0
 

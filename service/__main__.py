@@ -26,6 +26,7 @@ from types import FrameType
 
 from service.app import create_app
 from service.bundle import BundleError
+from service.filters import MAX_ERROR_STEPS
 from service.protocol import FILTERS, MAX_OBS_AGE
 from service.runtime import DEFAULT_ACI_WINDOW, Runtime, ServiceConfig
 from service.wire import ANY_ROBOT, ROBOT_PATTERN
@@ -89,6 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the oldest observation a step may declare with obs_age (the belief is "
                         "rolled forward through the actions since; default and most: "
                         f"{MAX_OBS_AGE})")
+    p.add_argument("--error-steps", type=int, default=d.error_steps, metavar="K",
+                   help="prediction error fed to ACI: 1 is the one-step e_t (default); K >= 2 "
+                        "the K-step error, which sees an undeclared delay (needs the bundle's "
+                        "filter.k_step_q_max[K], from python -m training.calibrate_score)")
     p.add_argument("--max-batch", type=int, default=d.max_batch,
                    help="steps of different episodes answered in one batch at most")
     p.add_argument("--deadline-ms", type=float, default=d.deadline_ms,
@@ -150,6 +155,8 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
     for name in ("encoder_threads", "aci_window", "max_batch", "threads"):
         if getattr(a, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
+    if not 1 <= a.error_steps <= MAX_ERROR_STEPS:
+        p.error(f"--error-steps must be in [1, {MAX_ERROR_STEPS}] (got {a.error_steps})")
     if not 0 <= a.max_obs_age <= MAX_OBS_AGE:
         p.error(f"--max-obs-age must be in [0, {MAX_OBS_AGE}] (got {a.max_obs_age})")
     for name in ("deadline_ms", "header_timeout", "body_timeout", "audit_segment_mb"):
@@ -179,7 +186,7 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         pgd_steps=a.pgd_steps, pgd_restarts=a.pgd_restarts, warm_start=a.warm_start,
         seed=a.seed, start_radius=a.start_radius, intra_op_threads=a.threads, fsync=a.fsync,
         encoder_threads=a.encoder_threads, aci_window=a.aci_window, max_batch=a.max_batch,
-        max_obs_age=a.max_obs_age,
+        max_obs_age=a.max_obs_age, error_steps=a.error_steps,
         deadline_ms=a.deadline_ms, max_body_bytes=a.max_body_bytes,
         header_timeout=a.header_timeout, body_timeout=a.body_timeout,
         audit_segment_bytes=int(a.audit_segment_mb * 2**20),

@@ -183,6 +183,20 @@ class FilterDefaults(_Model):
     """UNISafe: above this ensemble divergence a transition is out of distribution."""
     ood_penalty: float = Field(1.0, gt=0.0)
     """UNISafe: the margin (and so the value) is -ood_penalty for an OOD transition."""
+    k_step_q_max: dict[int, float] = Field(default_factory=dict)
+    """q_max of the k-step prediction error, by k >= 2, each calibrated like q_max on its own
+    score (`python -m training.calibrate_score`): a service started with `--error-steps K`
+    needs K here, since the radius is in that score's units."""
+
+    @field_validator("k_step_q_max")
+    @classmethod
+    def _k_steps(cls, v: dict[int, float]) -> dict[int, float]:
+        for k, q in v.items():
+            if k < 2:
+                raise ValueError(f"k_step_q_max: k must be >= 2 (1 is q_max itself), got {k}")
+            if not (math.isfinite(q) and q >= 0):
+                raise ValueError(f"k_step_q_max[{k}] must be a finite number >= 0, got {q}")
+        return v
 
     @field_validator("q_max")
     @classmethod

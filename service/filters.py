@@ -31,6 +31,9 @@ from service.latent import LatentModel
 from service.pgd import PessimisticValue, PGDConfig
 from service.protocol import FILTERS, MAX_OBS_AGE
 
+MAX_ERROR_STEPS = 16
+"""The longest k-step error a service computes (each step keeps k posteriors)."""
+
 
 @dataclass(frozen=True)
 class FilterSettings:
@@ -50,6 +53,11 @@ class FilterSettings:
     max_obs_age: int = MAX_OBS_AGE
     """The oldest observation a step may declare (`obs_age`): it bounds the actions an episode
     keeps to roll its belief forward."""
+    error_steps: int = 1
+    """k of the prediction error ACI is fed: 1 is the paper's one-step e_t; k >= 2 compares the
+    posterior with the prior rolled k steps open loop from the posterior k steps back, which
+    accumulates the lag of an undeclared delay (docs/design.md, "An undeclared delay"). ACI's
+    cap is then the bundle's `k_step_q_max[k]`."""
 
     @classmethod
     def from_defaults(
@@ -64,9 +72,22 @@ class FilterSettings:
         start_radius: float | None = None,
         max_window: int | None = None,
         max_obs_age: int | None = None,
+        error_steps: int = 1,
     ) -> FilterSettings:
         """`max_window` bounds ACI's score window (a bundle's `window: null` keeps every score):
-        the service's state and step cost then stay flat in the episode's length."""
+        the service's state and step cost then stay flat in the episode's length. `error_steps`
+        k >= 2 needs the bundle's calibrated `k_step_q_max[k]`."""
+        if not 1 <= error_steps <= MAX_ERROR_STEPS:
+            raise ValueError(f"error_steps must be in [1, {MAX_ERROR_STEPS}], got {error_steps!r}")
+        q_max = d.q_max
+        if error_steps > 1:
+            if error_steps not in d.k_step_q_max:
+                have = ", ".join(str(k) for k in sorted(d.k_step_q_max)) or "none"
+                raise ValueError(
+                    f"the bundle has no q_max calibrated for a {error_steps}-step error "
+                    f"(filter.k_step_q_max has: {have}); calibrate one with python -m "
+                    f"training.calibrate_score --bundle DIR --k {error_steps} --data CALIB...")
+            q_max = d.k_step_q_max[error_steps]
         if start_radius is not None and not (math.isfinite(start_radius) and start_radius >= 0):
             raise ValueError(f"start_radius must be a finite number >= 0, got {start_radius!r}")
         if max_window is not None and max_window < 1:
@@ -76,7 +97,8 @@ class FilterSettings:
         acofi = None if d.acofi_q_max is None else _bounded(d.aci(d.acofi_q_max), max_window)
         return cls(
             delta=d.delta if delta is None else delta,
-            aci=_bounded(d.aci(), max_window),
+            aci=_bounded(d.aci(q_max), max_window),
+            error_steps=error_steps,
             gamma=d.gamma,
             acofi_aci=acofi,
             ood_threshold=d.ood_threshold,
@@ -125,6 +147,10 @@ class FilterState:
     belief: np.ndarray | None = None
     """feat_t of the last step when it was rolled forward past (h, s) (a declared delay); None:
     feat(h, s)."""
+    past: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
+    """k-step error only: the posteriors before (h, s), newest last, each as (h, s, the actions
+    executed from its step to the next posterior's), at most k of them: the k-step prior rolls
+    from the one exactly k steps before the new observation."""
 
 
 @dataclass(frozen=True)
@@ -210,6 +236,9 @@ class Observed:
     """[B] bool, rows whose belief was rolled forward past their posterior."""
     failed: dict[int, str] = field(default_factory=dict)
     """Rows whose networks produced non-finite numbers, and what was non-finite."""
+    past: list[tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...]] = field(
+        default_factory=list)
+    """Per row, the episode's next `FilterState.past` (k-step error only; else empty)."""
 
 
 @dataclass
@@ -496,16 +525,24 @@ class SafetyFilter:
                        post_s=post_s, pending=later, rolled=rolled)
         rows = np.arange(B)
         _finite_rows(obs, rows, feat_pred, "predicted latent")
+        k = self.settings.error_steps
+        if k > 1:
+            obs.past = [_next_past(inp, p, k) for inp, p in zip(inputs, plan, strict=True)]
         if cont:
             c = m.compared
             hp = h if post_h is None else post_h
             sp = s if post_s is None else post_s
-            e = np.linalg.norm(m.feat(hp[cont], sp[cont])[:, c] - m.feat(hp[cont], prior)[:, c],
-                               axis=1)
-            ok = _finite_rows(obs, np.array(cont), e, "prediction error")
-            for j, i in enumerate(cont):
-                if ok[j]:
-                    obs.errors[i] = float(e[j])
+            if k > 1:  # the k-step prior replaces the one-step prior where k steps are held
+                starts = {i: _k_back(inputs[i], plan[i], k) for i in cont}
+                cont = [i for i in cont if starts[i] is not None]
+                prior = self._k_step_prior(cont, starts)
+            if cont:
+                e = np.linalg.norm(m.feat(hp[cont], sp[cont])[:, c]
+                                   - m.feat(hp[cont], prior)[:, c], axis=1)
+                ok = _finite_rows(obs, np.array(cont), e, "prediction error")
+                for j, i in enumerate(cont):
+                    if ok[j]:
+                        obs.errors[i] = float(e[j])
         start = self.settings.start_radius
         for i, inp in enumerate(inputs):
             aci = inp.state.aci.copy() if inp.state is not None else self.new_aci()
@@ -518,6 +555,19 @@ class SafetyFilter:
             obs.aci.append(aci)
             obs.radius[i] = r
         return obs
+
+    def _k_step_prior(self, rows: list[int], starts: Mapping[int, tuple[np.ndarray, np.ndarray,
+                      np.ndarray] | None]) -> np.ndarray:
+        """[len(rows), S] the prior summary after rolling each row's posterior of k steps
+        before through the k actions executed since (one dynamics call a step for all rows)."""
+        m = self.model
+        if not rows:
+            return np.zeros((0, m.stoch_size), dtype=np.float32)
+        got = [starts[i] for i in rows]
+        h = np.stack([g[0] for g in got if g is not None])
+        s = np.stack([g[1] for g in got if g is not None])
+        _, s = _roll(m, h, s, [g[2] for g in got if g is not None])
+        return s
 
     def _finish(self, obs: Observed, i: int, inp: StepInput, v: Verdict,
                 safe: np.ndarray | None) -> tuple[Decision, FilterState]:
@@ -547,7 +597,8 @@ class SafetyFilter:
                             pending=obs.pending[i] if obs.pending else None,
                             belief=obs.feat_t[i].copy() if rolled else None,
                             warm_offset=v.offset, imagined=obs.feat_pred[i].copy(),
-                            worst=v.worst, acofi=v.acofi, margin=v.margin)
+                            worst=v.worst, acofi=v.acofi, margin=v.margin,
+                            past=obs.past[i] if obs.past else ())
         return decision, state
 
 
@@ -573,6 +624,47 @@ def _belief_plan(inp: StepInput) -> _BeliefPlan | None:
     acts = (last[None] if st.pending is None
             else np.concatenate([st.pending, last[None]]).astype(np.float32, copy=False))
     return _BeliefPlan(acts, max(len(acts) - inp.age, 0))
+
+
+def _k_back(inp: StepInput, p: _BeliefPlan | None, k: int
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(h, s) of the posterior exactly k steps before the new observation and the k actions
+    executed since it, oldest first; None while the episode holds no posterior exactly k steps
+    back (its first k - 1 steps, or observations that skipped that step)."""
+    st = inp.state
+    if p is None or st is None or p.split == 0:
+        return None
+    chain = [*st.past, (st.h, st.s, p.actions[:p.split])]
+    acts: list[np.ndarray] = []
+    dist = 0
+    for h, s, a in reversed(chain):
+        acts.insert(0, a)
+        dist += len(a)
+        if dist == k:
+            return h, s, np.concatenate(acts).astype(np.float32, copy=False)
+        if dist > k:
+            return None
+    return None
+
+
+def _next_past(inp: StepInput, p: _BeliefPlan | None, k: int
+               ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...]:
+    """The posteriors the next steps may need: those at most k - 1 steps before the posterior
+    this step keeps (a new observation is at least one step later), newest last."""
+    st = inp.state
+    if p is None or st is None:
+        return ()
+    if p.split == 0:
+        return st.past
+    chain = [*st.past, (st.h, st.s, p.actions[:p.split].copy())]
+    kept: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    dist = 0
+    for entry in reversed(chain):
+        dist += len(entry[2])
+        if dist > k - 1:
+            break
+        kept.insert(0, entry)
+    return tuple(kept)
 
 
 def _roll(m: LatentModel, h: np.ndarray, s: np.ndarray,

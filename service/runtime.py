@@ -66,6 +66,9 @@ class ServiceConfig:
     aci_window: int = DEFAULT_ACI_WINDOW
     max_obs_age: int = MAX_OBS_AGE
     """The oldest observation (steps) a request may declare with `obs_age`."""
+    error_steps: int = 1
+    """k of the prediction error fed to ACI (1: the paper's e_t; k >= 2 needs the bundle's
+    calibrated k_step_q_max[k])."""
     intra_op_threads: int = 1
     encoder_threads: int = 2
     """The encoder is most of a batched step and gains from a second core; the small networks
@@ -134,6 +137,7 @@ class Runtime:
             start_radius=config.start_radius,
             max_window=config.aci_window,
             max_obs_age=config.max_obs_age,
+            error_steps=config.error_steps,
         )
         self.filter = SafetyFilter(LatentModel(self.bundle), settings)
         default = config.filter or m.filter.default_filter
@@ -254,6 +258,8 @@ class Runtime:
                 "start_radius": st.start_radius,
                 "aci_window": st.aci.window,
                 "max_obs_age": st.max_obs_age,
+                "error_steps": st.error_steps,
+                "q_max": st.aci.q_max,
                 "max_batch": self.engine.config.max_batch,
                 "deadline_ms": self.engine.config.deadline_ms,
                 "max_body_bytes": self.max_body_bytes,
