@@ -7,6 +7,7 @@ observation and nominal action and gets back the action to execute.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping
 from typing import Any
 
@@ -50,7 +51,15 @@ class HttpClient:
         timeout: float = 5.0,
         msgpack: bool = False,
         packed_arrays: bool = False,
+        overload_retries: int = 0,
+        max_retry_wait: float = 2.0,
     ) -> None:
+        """`overload_retries`: how often a step refused with 503 `overloaded` is sent again after
+        the service's Retry-After (capped at `max_retry_wait` seconds); a refused step changed
+        no state, so sending it again is safe."""
+        if overload_retries < 0:
+            raise ValueError(f"overload_retries must be >= 0, got {overload_retries}")
+        self.overload_retries, self.max_retry_wait = overload_retries, max_retry_wait
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         self.http = httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout)
         self.content_type = MSGPACK_TYPE if msgpack else JSON_TYPE
@@ -99,12 +108,18 @@ class HttpClient:
             body["filter"] = filter
         if obs_age is not None:
             body["obs_age"] = int(obs_age)
-        r = self.http.post(
-            ROUTE_STEP,
-            content=encode_body(body, self.content_type),
-            headers={"content-type": self.content_type, "accept": self.content_type,
-                     EPISODE_HEADER: episode_id},
-        )
+        content = encode_body(body, self.content_type)
+        headers = {"content-type": self.content_type, "accept": self.content_type,
+                   EPISODE_HEADER: episode_id}
+        for attempt in range(self.overload_retries + 1):
+            r = self.http.post(ROUTE_STEP, content=content, headers=headers)
+            if r.status_code != 503 or attempt == self.overload_retries:
+                break
+            try:
+                wait = float(r.headers.get("retry-after", "1"))
+            except ValueError:
+                wait = 1.0
+            time.sleep(min(max(wait, 0.0), self.max_retry_wait))
         return self._check(r)
 
     def end(self, episode_id: str) -> dict[str, Any]:

@@ -50,6 +50,9 @@ def add_service_args(p: argparse.ArgumentParser) -> None:
     src.add_argument("--url", default=None, help="a running service, e.g. http://127.0.0.1:8000")
     src.add_argument("--bundle", type=Path, default=None,
                      help="start the service on this bundle folder (and stop it afterwards)")
+    src.add_argument("--service-arg", action="append", default=[], metavar="ARG",
+                     help="with --bundle: one more argument for python -m service, repeatable "
+                          "(e.g. --service-arg=--error-steps=4)")
     src.add_argument("--zenoh", default=None, metavar="ENDPOINT",
                      help="a service's zenoh endpoint (or a router's), e.g. tcp/127.0.0.1:7447")
     z = p.add_argument_group("zenoh (with --zenoh)")
@@ -124,6 +127,8 @@ def check_service_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> Non
         p.error(f"--connect-timeout must be > 0 (got {a.connect_timeout})")
     if a.rate is not None and not (math.isfinite(a.rate) and a.rate > 0):
         p.error(f"--rate must be a finite number > 0 (got {a.rate})")
+    if getattr(a, "service_arg", None) and a.bundle is None:
+        p.error("--service-arg goes with --bundle (the service this command starts)")
     if a.bundle is not None and not (a.bundle / "manifest.json").is_file():
         p.error(f"--bundle {a.bundle} is not a bundle folder (no manifest.json)")
     if a.token_file is not None and not a.token_file.is_file():
@@ -205,6 +210,7 @@ def service_session(a: argparse.Namespace) -> Iterator[tuple[Transport, dict[str
     try:
         if a.bundle is not None:
             extra = ["--token-file", str(a.token_file)] if a.token_file else []
+            extra += list(getattr(a, "service_arg", []) or [])
             svc = ServiceProcess(a.bundle, log_dir=a.log_dir, extra_args=extra)
             try:
                 svc.start()
@@ -216,8 +222,12 @@ def service_session(a: argparse.Namespace) -> Iterator[tuple[Transport, dict[str
         else:
             where = svc.url if svc is not None else a.url
             try:
+                # without a control rate nothing waits on the answer's time: a step the
+                # service refused as overloaded (no state changed) is sent again after its
+                # Retry-After; with a rate the loop's fallback takes over instead
                 http = HttpClient(where, token=token, timeout=getattr(a, "request_timeout", 30.0),
-                                  packed_arrays=True)
+                                  packed_arrays=True,
+                                  overload_retries=0 if getattr(a, "rate", None) else 5)
             except httpx.InvalidURL as e:
                 raise DriveError(f"cannot reach the service at {where}: {e}") from e
             transport = HttpTransport(http, own=True)

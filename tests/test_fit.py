@@ -15,6 +15,7 @@ from fastapi.testclient import TestClient
 
 from service.bundle import Bundle
 from service.protocol import encode_array
+from service.wire import ROUTE_MODEL
 from training.cli import main as training_main
 from training.recordings import ReadOptions, RecordingError, read
 
@@ -194,6 +195,31 @@ def test_fit_builds_a_served_bundle_from_a_lerobot_folder(
     assert [o.name for o in m.observation] == ["images_top", "state"]
     assert m.calibration.n_cal == 4  # the --calib folder's episodes
     _step_through_service(out, make_client, eps[1], "images_top")
+    # the k-step error's cap, from the same calibration episodes through the ONNX networks: k = 1
+    # reproduces the pipeline's q_max (torch), and the service then runs --error-steps 2
+    from training.calibrate_score import main as calibrate_main
+
+    k_out = tmp_path / "bundle_k"
+    assert calibrate_main(["--bundle", str(out), "--k", "2", "--data", str(calib),
+                           "--out", str(k_out), "--json", str(tmp_path / "k.json")]) == 0
+    got = json.loads((tmp_path / "k.json").read_text())["scores"]
+    assert got["1"]["q_max"] == pytest.approx(m.filter.q_max, rel=1e-4)
+    mk = Bundle.load(k_out).manifest
+    assert mk.filter.k_step_q_max == {2: pytest.approx(got["2"]["q_max"])}
+    assert not (k_out / "manifest.sig").exists()  # the old signature signed another manifest
+    client = make_client(bundle=k_out, error_steps=2)
+    errs = []
+    for t in range(4):
+        body = {"episode_id": "k-1", "t": t, "filter": "pessimistic",
+                "observation": {"images_top": encode_array(eps[1]["rgb"][t]),
+                                "state": eps[1]["pos"][t].tolist()},
+                "nominal_action": eps[1]["actions"][t].tolist()}
+        r = client.post("/step", json=body)
+        assert r.status_code == 200, r.text
+        errs.append(r.json()["diagnostics"]["prediction_error"])
+        assert r.json()["diagnostics"]["radius"] <= mk.filter.k_step_q_max[2] + 1e-9
+    assert errs[:2] == [None, None] and None not in errs[2:]
+    assert client.get(ROUTE_MODEL).json()["effective"]["error_steps"] == 2
 
 
 def test_the_two_formats_read_the_same_episodes(tmp_path: Path) -> None:

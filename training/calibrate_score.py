@@ -23,7 +23,7 @@ import json
 import math
 import sys
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +32,7 @@ import numpy as np
 from service.bundle import Bundle, BundleError, Manifest
 from service.signature import MANIFEST_NAME, SIGNATURE_NAME
 from training.quality import trajectory_q_max
+from training.recordings import ReadOptions
 
 Episode = tuple[dict[str, np.ndarray], np.ndarray]
 """One episode: the encoder's inputs by name, each [T, ...], and the actions [>= T - 1, A]."""
@@ -45,6 +46,7 @@ class Config:
     """A `python -m training.franka_data` folder: its calib split (the Franka bundle's own)."""
     data: tuple[Path, ...] = ()
     """Recorded nominal episodes (ManiSkill .h5 or LeRobot folders), read as `fit` reads them."""
+    read: ReadOptions = field(default_factory=ReadOptions)
     out: Path | None = None
     """Write the bundle here (a copy with the new manifest); None: report only."""
     version: str | None = None
@@ -61,13 +63,19 @@ def franka_episodes(folder: Path) -> Iterator[Episode]:
                 "proprio": d.proprio[sl].astype(np.float32)}, d.action[sl].astype(np.float32))
 
 
-def recorded_episodes(paths: Sequence[Path], names: Sequence[str]) -> Iterator[Episode]:
-    """Cameras by the manifest's names, the last (vector) input from the recording's state."""
-    from training.recordings import ReadOptions, read
+def recorded_episodes(paths: Sequence[Path], names: Sequence[str],
+                      opts: ReadOptions | None = None) -> Iterator[Episode]:
+    """Cameras by the manifest's names, the last (vector) input from the recording's state;
+    `opts` reads the files as `fit` did (its --cameras and --state)."""
+    from training.recordings import read
 
     cams, state = tuple(names[:-1]), names[-1]
     for path in paths:
-        rec = read(path, ReadOptions(cameras=cams, progress=False))
+        rec = read(path, replace(opts or ReadOptions(), progress=False))
+        missing = [c for c in cams if c not in rec.cameras]
+        if missing:
+            raise ValueError(f"{path}: no camera {missing} of the bundle's inputs (the file "
+                             f"has {sorted(rec.cameras)}; give --cameras as fit was given)")
         for sl in rec.slices():
             obs = {c: rec.cameras[c][sl] for c in cams}
             obs[state] = rec.state[sl].astype(np.float32)
@@ -130,7 +138,7 @@ def calibrate(cfg: Config) -> dict[str, Any]:
     if (cfg.franka_data is None) == (not cfg.data):
         raise ValueError("give exactly one of --franka-data or --data")
     episodes = (franka_episodes(cfg.franka_data) if cfg.franka_data is not None
-                else recorded_episodes(cfg.data, names))
+                else recorded_episodes(cfg.data, names, cfg.read))
     ks = sorted({1, *cfg.ks})
     scorer = Scorer(bundle)
     per_k: dict[int, list[np.ndarray]] = {k: [] for k in ks}
@@ -193,6 +201,10 @@ def main(argv: list[str] | None = None) -> int:
                      help="a python -m training.franka_data folder (its calib split)")
     src.add_argument("--data", type=Path, nargs="+", default=(), metavar="PATH",
                      help="recorded nominal episodes: ManiSkill .h5 files or LeRobot folders")
+    src.add_argument("--cameras", nargs="+", default=None, metavar="KEY",
+                     help="with --data: the camera keys fit was given (default: every camera)")
+    src.add_argument("--state", nargs="+", default=None, metavar="KEY",
+                     help="with --data: the state keys fit was given (default: the format's)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="write the bundle with the caps here (may be --bundle itself); then "
                         "sign it again")
@@ -202,7 +214,10 @@ def main(argv: list[str] | None = None) -> int:
     if any(k < 2 for k in a.k):
         p.error("--k values must be >= 2 (k = 1 is the bundle's own q_max, always checked)")
     cfg = Config(bundle=a.bundle, ks=tuple(a.k), franka_data=a.franka_data,
-                 data=tuple(a.data), out=a.out, version=a.version, json=a.json)
+                 data=tuple(a.data), out=a.out,
+                 read=ReadOptions(cameras=tuple(a.cameras) if a.cameras else None,
+                                  state=tuple(a.state) if a.state else None),
+                 version=a.version, json=a.json)
     try:
         result = calibrate(cfg)
     except (BundleError, ValueError, OSError) as e:
