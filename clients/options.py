@@ -110,6 +110,14 @@ def add_service_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no per-episode progress lines")
 
 
+def score_tag(model: dict[str, Any]) -> str:
+    """"" for the paper's one-step error, "+kK" when the service feeds ACI the K-step error
+    (`python -m service --error-steps K`): appended to a run's condition, so that tables keep
+    the two apart."""
+    k = int((model.get("effective") or {}).get("error_steps") or 1)
+    return "" if k == 1 else f"+k{k}"
+
+
 def check_service_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> None:
     """Refuse bad arguments before anything starts (argparse error, exit 2)."""
     if sum(x is not None for x in (a.url, a.bundle, a.zenoh)) != 1:

@@ -47,6 +47,7 @@ from clients.options import (
     ZENOH_PATHS,
     bundle_identity,
     client_error_line,
+    score_tag,
     service_session,
 )
 from clients.records import write_json
@@ -241,6 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--url", default=None)
     src.add_argument("--bundle", type=Path, default=None)
     src.add_argument("--zenoh", default=None, metavar="ENDPOINT")
+    src.add_argument("--service-arg", action="append", default=[], metavar="ARG",
+                     help="with --bundle: one more argument for python -m service, repeatable "
+                          "(e.g. --service-arg=--error-steps=4)")
     p.add_argument("--robot", default="robot")
     p.add_argument("--zenoh-mode", choices=ZENOH_MODES, default="peer")
     p.add_argument("--zenoh-path", choices=ZENOH_PATHS, default="pubsub")
@@ -275,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if sum(x is not None for x in (a.url, a.bundle, a.zenoh)) != 1:
         p.error("give exactly one of --url, --bundle and --zenoh")
+    if a.service_arg and a.bundle is None:
+        p.error("--service-arg goes with --bundle (the service this command starts)")
     if a.staleness < 0:
         p.error(f"--staleness must be >= 0 (got {a.staleness})")
     if a.lead < 0:
@@ -298,8 +304,10 @@ def main(argv: list[str] | None = None) -> int:
                                episodes=[]) for f in filters}
     try:
         with service_session(a) as (transport, info):
+            condition += score_tag(info["_model"])
             for r in results.values():
                 r.bundle = bundle_identity(info)
+                r.condition = condition
             for i, ep in enumerate(episodes):
                 per = replayer.run(transport, filters, ep, a.staleness, a.forceful, rng,
                                    a.declare_delay)

@@ -34,6 +34,7 @@ from clients.options import (
     check_bundle_fits,
     check_service_args,
     client_error_line,
+    score_tag,
     service_session,
     shift_kwargs,
 )
@@ -222,12 +223,14 @@ def main(argv: list[str] | None = None) -> int:
             check_bundle_fits(adapters[0], info["_model"], adapters[0].reset(a.seed))
             if not filters:
                 filters = list(info["_model"].get("filters") or FILTERS[:3])
+            tag = score_tag(info["_model"])
             for adapter in adapters:
                 for f in filters:
-                    results.append(run_filter(client, adapter, f, a.episodes, a.seed,
-                                              bundle_identity(info), out=progress,
-                                              max_steps=a.max_steps, rate=a.rate,
-                                              fallback=a.fallback))
+                    r = run_filter(client, adapter, f, a.episodes, a.seed,
+                                   bundle_identity(info), out=progress,
+                                   max_steps=a.max_steps, rate=a.rate, fallback=a.fallback)
+                    r.condition += tag
+                    results.append(r)
     except CLIENT_ERRORS as e:
         print(client_error_line(e), file=sys.stderr)
         return 1

@@ -195,3 +195,27 @@ def test_wrong_bundle_for_env_is_refused(capsys: pytest.CaptureFixture[str]) -> 
     rc = _drive("--bundle", str(TOY), "--filter", "none", "--episodes", "1", "--quiet")
     err = capsys.readouterr().err
     assert rc == 1 and "wrong bundle for this env" in err
+
+
+def test_study_with_a_k_step_service_tags_its_conditions(tiny_bundle: Path,
+                                                         tmp_path: Path) -> None:
+    """--service-arg reaches the service this command starts; a service feeding ACI the K-step
+    error tags the run's conditions +kK, so tables keep it apart from the one-step runs."""
+    import shutil
+
+    b = tmp_path / "bundle"
+    shutil.copytree(tiny_bundle, b)
+    doc = json.loads((b / "manifest.json").read_text())
+    doc["filter"]["k_step_q_max"] = {"3": doc["filter"]["q_max"]}
+    (b / "manifest.json").write_text(json.dumps(doc))
+    (b / "manifest.sig").unlink(missing_ok=True)
+    out = tmp_path / "results"
+    rc = study.main(["--env", "dubins", "--bundle", str(b), "--service-arg=--error-steps=3",
+                     "--episodes", "1", "--seed", "0", "--max-steps", "5", "--out", str(out),
+                     "--filters", "pessimistic", "--quiet"])
+    assert rc == 0
+    rows = list(csv.DictReader((out / "dubins_results.csv").open()))
+    assert [r["condition"] for r in rows] == ["noslip+k3", "slip1.5+k3"]
+    with pytest.raises(SystemExit):
+        study.main(["--env", "dubins", "--url", "http://127.0.0.1:1", "--episodes", "1",
+                    "--service-arg=--error-steps=3"])
