@@ -204,8 +204,12 @@ def test_fit_builds_a_served_bundle_from_a_lerobot_folder(
                            "--out", str(k_out), "--json", str(tmp_path / "k.json")]) == 0
     got = json.loads((tmp_path / "k.json").read_text())["scores"]
     assert got["1"]["q_max"] == pytest.approx(m.filter.q_max, rel=1e-4)
+    # fit calibrated the k-step caps itself (torch); the tool's ONNX numbers agree
+    assert set(m.filter.k_step_q_max) == {2, 4, 8}
+    assert m.filter.k_step_q_max[2] == pytest.approx(got["2"]["q_max"], rel=1e-4)
     mk = Bundle.load(k_out).manifest
-    assert mk.filter.k_step_q_max == {2: pytest.approx(got["2"]["q_max"])}
+    assert mk.filter.k_step_q_max[2] == pytest.approx(got["2"]["q_max"])
+    assert mk.filter.k_step_q_max[4] == m.filter.k_step_q_max[4]  # kept
     assert not (k_out / "manifest.sig").exists()  # the old signature signed another manifest
     client = make_client(bundle=k_out, error_steps=2)
     errs = []

@@ -181,7 +181,9 @@ def write(cfg: Config, result: dict[str, Any]) -> Path:
     if bad:
         raise ValueError(f"too few calibration trajectories for a finite cap at k = "
                          f"{sorted(bad)}")
-    doc["filter"]["k_step_q_max"] = {str(k): caps[k] for k in sorted(caps)}
+    merged = {int(k): v for k, v in (doc["filter"].get("k_step_q_max") or {}).items()}
+    merged.update(caps)  # other k the bundle already has stay
+    doc["filter"]["k_step_q_max"] = {str(k): merged[k] for k in sorted(merged)}
     if cfg.version:
         doc["version"] = cfg.version
     (dst / MANIFEST_NAME).write_text(json.dumps(doc, indent=2) + "\n")

@@ -66,6 +66,9 @@ class Preset:
     export_before_baselines: bool = False
     """Write the method's bundle before the baselines train (usable during a long run), then
     again with them."""
+    k_steps: tuple[int, ...] = (2, 4, 8)
+    """k of the k-step prediction errors whose caps are calibrated beside q_max (the manifest's
+    `filter.k_step_q_max`, for a service run with `--error-steps K`)."""
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
@@ -251,6 +254,28 @@ def episode_errors(model: RSSM, task: Task, split: Any, staleness: int = 0) -> l
             for _, post, prior in filtered_episodes(model, task, split, staleness)]
 
 
+@torch.no_grad()
+def episode_k_step_errors(model: RSSM, task: Task, split: Any,
+                          ks: tuple[int, ...]) -> dict[int, list[np.ndarray]]:
+    """Per k, each episode's k-step errors at steps k..T-1: the posterior against the prior
+    rolled open loop k steps from the posterior k steps before, through the executed actions
+    (docs/design.md, "An undeclared delay"; k = 1 is e_t)."""
+    out: dict[int, list[np.ndarray]] = {k: [] for k in ks}
+    for image, proprio, action in task.episode_inputs(split):
+        h, post, _ = filter_means(model, image, proprio, action)
+        T = len(h)
+        for k in ks:
+            if k >= T:
+                out[k].append(np.zeros(0, dtype=np.float32))
+                continue
+            t = torch.arange(k, T)
+            hk, sk = h[t - k], post[t - k]
+            for j in range(k):
+                hk, sk, _ = model.step(hk, sk, action[t - k + j])
+            out[k].append((post[t] - sk).norm(dim=-1).numpy())
+    return out
+
+
 def feature_bank(model: RSSM, task: Task, split: Any) -> Tensor:
     """Posterior features along every episode of a split."""
     return torch.cat([torch.cat([h, post], -1)
@@ -375,10 +400,19 @@ def stage_calibrate(run: Run) -> dict[str, Any]:
     run.task.log(f"calibration: q_max = {q_max:.4f} from {len(q_i)} trajectories "
                  f"({len(finite)} finite Q_i, median "
                  f"{np.median(finite) if finite else float('nan'):.4f})")
+    k_caps: dict[int, float] = {}
+    if p.k_steps:
+        for k, ek in episode_k_step_errors(run.model, run.task, run.data["calib"],
+                                           p.k_steps).items():
+            cap, _ = trajectory_q_max(ek, p.alpha_traj, p.alpha_cal)
+            if math.isfinite(cap):  # too few long-enough trajectories: no cap for this k
+                k_caps[k] = cap
+        run.task.log("calibration: k-step caps " + ", ".join(
+            f"k={k}: {q:.4f}" for k, q in k_caps.items()))
     return {"alpha_cal": p.alpha_cal, "alpha_traj": p.alpha_traj, "n_cal": len(q_i),
             "trajectory_quantiles": [q if math.isfinite(q) else 1e9 for q in q_i],
             "method": f"trajectory-level conformal over {run.task.calibration_source}",
-            "q_max": q_max}
+            "q_max": q_max, "k_step_q_max": k_caps}
 
 
 def stage_robust_actor(run: Run, q_max: float) -> dict[str, Any] | None:
@@ -517,6 +551,9 @@ def export_bundle(run: Run, calibration: dict[str, Any], quality: dict[str, Any]
         extra = baselines.filter_defaults()
         calibration["method"] += "; baselines: " + json.dumps(baselines.record)
     q_max = calibration.pop("q_max")
+    k_caps = calibration.pop("k_step_q_max", None) or {}
+    if k_caps:
+        extra = {**extra, "k_step_q_max": {str(k): q for k, q in sorted(k_caps.items())}}
     return write_bundle(
         run.job.out,
         name=task.bundle_name,
