@@ -111,11 +111,14 @@ def add_service_args(p: argparse.ArgumentParser) -> None:
 
 
 def score_tag(model: dict[str, Any]) -> str:
-    """"" for the paper's one-step error, "+kK" when the service feeds ACI the K-step error
-    (`python -m service --error-steps K`): appended to a run's condition, so that tables keep
-    the two apart."""
-    k = int((model.get("effective") or {}).get("error_steps") or 1)
-    return "" if k == 1 else f"+k{k}"
+    """"" for the design's ACI (the one-step error, the start at q_max); "+kK" when the service
+    feeds ACI the K-step error (`python -m service --error-steps K`) and "+startR" when an
+    operator bounds the start radius (`--start-radius R`): appended to a run's condition, so
+    that tables keep the settings apart."""
+    eff = model.get("effective") or {}
+    k = int(eff.get("error_steps") or 1)
+    start = eff.get("start_radius")
+    return ("" if k == 1 else f"+k{k}") + ("" if start is None else f"+start{start:g}")
 
 
 def check_service_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> None:
