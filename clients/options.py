@@ -118,7 +118,11 @@ def score_tag(model: dict[str, Any]) -> str:
     eff = model.get("effective") or {}
     k = int(eff.get("error_steps") or 1)
     start = eff.get("start_radius")
-    return ("" if k == 1 else f"+k{k}") + ("" if start is None else f"+start{start:g}")
+    # the service's own start: q_max's ball (k = 1), the one-step q_max for a K-step score
+    default = None if k == 1 else (model.get("filter_defaults") or {}).get("q_max")
+    same = start is None if default is None else (start is not None
+                                                  and math.isclose(start, default))
+    return ("" if k == 1 else f"+k{k}") + ("" if same else f"+start{start:g}")
 
 
 def check_service_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> None:

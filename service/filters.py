@@ -57,7 +57,8 @@ class FilterSettings:
     """k of the prediction error ACI is fed: 1 is the paper's one-step e_t; k >= 2 compares the
     posterior with the prior rolled k steps open loop from the posterior k steps back, which
     accumulates the lag of an undeclared delay (docs/design.md, "An undeclared delay"). ACI's
-    cap is then the bundle's `k_step_q_max[k]`."""
+    cap is then the bundle's `k_step_q_max[k]`, and the start radius (while ACI's quantile is
+    infinite) the one-step q_max unless `start_radius` says otherwise."""
 
     @classmethod
     def from_defaults(
@@ -88,6 +89,11 @@ class FilterSettings:
                     f"(filter.k_step_q_max has: {have}); calibrate one with python -m "
                     f"training.calibrate_score --bundle DIR --k {error_steps} --data CALIB...")
             q_max = d.k_step_q_max[error_steps]
+            if start_radius is None:
+                # before ACI's quantile is finite the ball surrounds the one-step prediction
+                # with nothing observed yet: the one-step cap, not k steps of drift (at the
+                # k-step cap the filter alarmed on every recorded episode, docs/results)
+                start_radius = d.q_max
         if start_radius is not None and not (math.isfinite(start_radius) and start_radius >= 0):
             raise ValueError(f"start_radius must be a finite number >= 0, got {start_radius!r}")
         if max_window is not None and max_window < 1:

@@ -103,12 +103,26 @@ def test_one_step_setting_is_the_papers_score() -> None:
 
 
 def test_aci_is_capped_at_the_k_step_calibration() -> None:
-    f = _filter(DUBINS, 3, cap=0.123)
-    assert f.settings.aci.q_max == pytest.approx(0.123)
+    f = _filter(DUBINS, 3, cap=0.05)  # below the one-step q_max (0.120)
+    assert f.settings.aci.q_max == pytest.approx(0.05)
     obs, acts = _world(DUBINS, 6)
     out = _run(f, obs, acts, mode="pessimistic")
-    assert all(d.radius <= 0.123 + 1e-9 for d, _ in out)
-    assert out[0][0].radius == pytest.approx(0.123)  # the start: q_max, as the design says
+    assert all(d.radius <= 0.05 + 1e-9 for d, _ in out)
+    assert out[0][0].radius == pytest.approx(0.05)  # the start: never past the cap
+
+
+def test_the_start_radius_is_the_one_step_cap() -> None:
+    """Before ACI's quantile is finite the ball is the one-step q_max's (not the larger k-step
+    cap), unless the operator sets --start-radius."""
+    b = Bundle.load(DUBINS)
+    q1 = b.manifest.filter.q_max
+    f = _filter(DUBINS, 4, cap=3 * q1)
+    assert f.settings.start_radius == pytest.approx(q1)
+    obs, acts = _world(DUBINS, 3)
+    assert _run(f, obs, acts, mode="pessimistic")[0][0].radius == pytest.approx(q1)
+    d = b.manifest.filter.model_copy(update={"k_step_q_max": {4: 3 * q1}})
+    own = FilterSettings.from_defaults(d, error_steps=4, start_radius=2 * q1)
+    assert own.start_radius == pytest.approx(2 * q1)
 
 
 def test_constant_declared_delay_scores_the_episode_behind() -> None:
