@@ -38,6 +38,22 @@ def load_runs(paths: list[Path]) -> list[dict[str, Any]]:
     return runs
 
 
+SETTING_TAG = re.compile(r"(?:\+k\d+)?(?:\+start[0-9.eE+-]+)?$")
+"""The service settings a run's condition carries (clients.options.score_tag)."""
+
+
+def settings_as_filters(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """A run under `stale4+k4` becomes filter `pessimistic+k4` under `stale4`, so the paired
+    table compares a service setting with the default seed by seed."""
+    out = []
+    for r in runs:
+        m = SETTING_TAG.search(r["condition"])
+        tag = m.group(0) if m else ""
+        out.append(r if not tag else {**r, "condition": r["condition"][: -len(tag)],
+                                      "filter": r["filter"] + tag})
+    return out
+
+
 def _cell(k: int, n: int) -> str:
     return f"{k} ({100 * k / n:.0f}%)" if n else str(k)
 
@@ -210,6 +226,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--paired", default="pessimistic", metavar="FILTER",
                    help="compare this filter seed by seed with the others, when the runs have it"
                         " (default pessimistic)")
+    p.add_argument("--settings-as-filters", action="store_true",
+                   help="runs of a service setting (a condition such as stale4+k4) become rows of "
+                        "a filter such as pessimistic+k4 under the plain condition, paired with "
+                        "the others seed by seed")
     a = p.parse_args(argv)
     missing = [x for x in [*a.paths, *a.replays] if not x.is_file()]
     if missing:
@@ -220,6 +240,8 @@ def main(argv: list[str] | None = None) -> int:
     a.out.parent.mkdir(parents=True, exist_ok=True)
     if a.paths:
         runs = load_runs(a.paths)
+        if a.settings_as_filters:
+            runs = settings_as_filters(runs)
         parts.append(study_table(runs, a.order))
         if any(r["filter"] == a.paired for r in runs):
             parts.append(paired_table(runs, a.order, a.paired))

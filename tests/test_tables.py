@@ -131,3 +131,25 @@ def test_a_cut_off_replay_log_and_its_resumed_json_pool_into_one_row(tmp_path: P
     assert (p["failures"], p["rescued"], p["successes"], p["preserved"]) == (2, 1, 2, 1)
     assert p["episodes"] == 4 and len(p["per_episode"]) == 4
     assert (got["none"]["rescued"], got["none"]["preserved"]) == (0, 1)
+
+
+def test_a_service_setting_becomes_a_filter_paired_with_the_default() -> None:
+    from clients.tables import settings_as_filters
+
+    def run(cond: str, outcomes: list[str]) -> dict:
+        r = _run(cond, "pessimistic", outcomes.count("failure"))
+        r["per_episode"] = [{"seed": i, "outcome": o} for i, o in enumerate(outcomes)]
+        return r
+
+    plain = run("stale4", ["failure", "failure", "success", "success"])
+    k4 = run("stale4+k4+start1.0463", ["success", "failure", "success", "incompletion"])
+    declared = run("stale4+declared", ["success"] * 4)
+    runs = settings_as_filters([plain, k4, declared])
+    assert [(r["condition"], r["filter"]) for r in runs] == [
+        ("stale4", "pessimistic"), ("stale4", "pessimistic+k4+start1.0463"),
+        ("stale4+declared", "pessimistic")]
+    table = paired_table(runs, ["stale4"], "pessimistic")
+    row = next(x for x in table.splitlines() if x.startswith("| stale4 | pessimistic+k4"))
+    # failed only pessimistic: seed 0; only k4: none; succeeded only pessimistic: seed 3
+    assert row == ("| stale4 | pessimistic+k4+start1.0463 (4 seeds) | 1 / 0 | 1.000 | "
+                   "1 / 1 | 1.000 |")
