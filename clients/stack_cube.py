@@ -29,7 +29,7 @@ class StackCubeAdapter:
     name = "stack_cube"
 
     def __init__(self, control_dt: float = NOMINAL_DT, staleness: int = 0,
-                 max_steps: int | None = None) -> None:
+                 max_steps: int | None = None, declare_delay: bool = False) -> None:
         if staleness < 0:
             raise ValueError(f"staleness must be >= 0, got {staleness}")
         freq = round(1.0 / control_dt)
@@ -39,6 +39,7 @@ class StackCubeAdapter:
 
         self.control_dt = float(control_dt)
         self.staleness = int(staleness)
+        self.declare_delay = bool(declare_delay)
         self.knock = KNOCK_SHIFT
         self.env = make_env(max_episode_steps=max_steps or MAX_STEPS, control_freq=freq)
         self.policy = ScriptedStacker()
@@ -80,9 +81,15 @@ class StackCubeAdapter:
         """o_{t-L}: the oldest of the last L + 1 observations (o_0 until L steps have passed)."""
         return self._history[0] if self._history else obs
 
+    def observation_age(self) -> int | None:
+        """How old `observation`'s frame is (min(L, t)), when the delay is declared."""
+        if not self.declare_delay:
+            return None
+        return max(len(self._history) - 1, 0)
+
     def shift(self) -> dict[str, Any]:
         return {"control_dt": self.control_dt, "model_dt": NOMINAL_DT,
-                "staleness": self.staleness}
+                "staleness": self.staleness, "declare_delay": self.declare_delay}
 
     def condition(self) -> str:
         parts = []
@@ -90,6 +97,8 @@ class StackCubeAdapter:
             parts.append(f"dt{self.control_dt:g}")
         if self.staleness:
             parts.append(f"stale{self.staleness}")
+            if self.declare_delay:
+                parts.append("declared")
         return "+".join(parts) or "nominal"
 
     def plot(self, records: Sequence[StepRecord], path: Path, title: str = "") -> None:

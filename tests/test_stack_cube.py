@@ -63,3 +63,24 @@ def test_drive_options_of_the_stack_cube_env() -> None:
     assert r.returncode == 2 and "dubins shift" in r.stderr
     r = run("--staleness", "-2")
     assert r.returncode == 2 and "--staleness" in r.stderr
+
+
+@pytest.mark.parametrize("condition", ["nominal", "dt0.2", "stale2", "stale2+declared"])
+def test_every_study_condition_builds_the_adapter(condition: str) -> None:
+    """clients.study's conditions (control period, staleness, a declared delay) reach the
+    adapter; a declared delay stamps each observation with its age, min(L, t)."""
+    from clients.adapters import close_adapter, make_adapter
+    from clients.study import parse_condition
+
+    ad = make_adapter("stack_cube", **parse_condition(condition, False), max_steps=4)
+    try:
+        assert ad.condition() == condition
+        step = ad.reset(0)
+        ages = []
+        for _ in range(3):
+            ad.observation(step.obs)
+            ages.append(ad.observation_age())
+            step = ad.step(ad.nominal(step.state))
+        assert ages == ([0, 1, 2] if condition.endswith("declared") else [None] * 3)
+    finally:
+        close_adapter(ad)
