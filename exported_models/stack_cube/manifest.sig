@@ -1,7 +1,7 @@
 {
   "format": "skeptic-bundle-signature/1",
   "algorithm": "ed25519",
-  "digest": "7d6fec05e93937754a73cde769d1d9d08445f2f4be27b1bb53f680bad5cfe853",
+  "digest": "3903061068c2f92c50e76679e86ab233d6f67c21aff2d3425d06164d2703bd90",
   "key_id": "ff91e6ed2f0be265",
-  "signature": "/XFsY2Bqgx6ugWiyrHBamyc+WKZN+49dVYRq6JSs54MHvNNIVpq1Fyfs6nYF/B1ixO3spkm8niK8w8+E4JdoCQ=="
+  "signature": "Fgtj6l3WrN/ofrZ354FvIZb2v6rk6zUQz/PHVXyjS93hoKq6U4/BFHfnVNmpXhgiX4Ug0s7E+SHjfKyIgqwMAQ=="
 }
