@@ -247,7 +247,7 @@ class Runtime:
             },
             "action": {"shape": m.action.shape, "low": m.action.low, "high": m.action.high},
             "latent": m.latent.model_dump(),
-            "filter_defaults": m.filter.model_dump(),
+            "filter_defaults": m.filter.model_dump(mode="json"),  # k_step_q_max keys as str
             "default_filter": self.store.config.default_filter,
             "filters": list(self.filter.available()),
             "effective": {

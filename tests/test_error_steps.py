@@ -194,3 +194,27 @@ def test_a_bundle_without_the_calibration_is_refused_in_words() -> None:
     assert "training.calibrate_score" in r.stderr
     with pytest.raises(ValueError, match="k must be >= 2"):
         FilterDefaults(q_max=1.0, k_step_q_max={1: 0.5})
+
+
+def test_the_model_info_of_a_k_step_bundle_encodes_for_every_transport(tmp_path: Path) -> None:
+    """k_step_q_max has integer keys in the schema; /model (HTTP and zenoh) sends them as
+    strings (orjson refuses non-string keys, which left zenoh's model query unanswered)."""
+    import json
+    import shutil
+
+    from service.protocol import decode_body, encode_body
+    from service.runtime import Runtime, ServiceConfig
+    from service.wire import JSON_TYPE, MSGPACK_TYPE
+
+    b = tmp_path / "dubins_k"
+    shutil.copytree(DUBINS, b)
+    doc = json.loads((b / "manifest.json").read_text())
+    doc["filter"]["k_step_q_max"] = {"3": 0.3}
+    (b / "manifest.json").write_text(json.dumps(doc))
+    (b / "manifest.sig").unlink()
+    rt = Runtime(ServiceConfig(bundle=b, error_steps=3, log_dir=tmp_path / "audit"))
+    info = rt.model_info()
+    sent = decode_body(encode_body(info), JSON_TYPE)
+    assert sent["filter_defaults"]["k_step_q_max"] == {"3": 0.3}
+    assert decode_body(encode_body(info, MSGPACK_TYPE), MSGPACK_TYPE)["effective"][
+        "error_steps"] == 3
