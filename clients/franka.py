@@ -24,9 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from clients.conditions import NOMINAL_DT, condition_name
 from clients.records import EnvStep, StepRecord
-
-NOMINAL_DT = 0.1
 
 
 class FrankaAdapter:
@@ -127,14 +126,7 @@ class FrankaAdapter:
                 "detour_mirror": self.policy.config.detour_mirror}
 
     def condition(self) -> str:
-        parts = []
-        if abs(self.control_dt - NOMINAL_DT) > 1e-9:
-            parts.append(f"dt{self.control_dt:g}")
-        if self.staleness:
-            parts.append(f"stale{self.staleness}")
-            if self.declare_delay:
-                parts.append("declared")
-        return "+".join(parts) or "nominal"
+        return condition_name(self.control_dt, self.staleness, self.declare_delay)
 
     def plot(self, records: Sequence[StepRecord], path: Path, title: str = "") -> None:
         plot_franka_episode(records, path, title=title)

@@ -20,9 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from clients.conditions import NOMINAL_DT, condition_name
 from clients.records import EnvStep, StepRecord
-
-NOMINAL_DT = 0.1
 
 
 class StackCubeAdapter:
@@ -92,14 +91,7 @@ class StackCubeAdapter:
                 "staleness": self.staleness, "declare_delay": self.declare_delay}
 
     def condition(self) -> str:
-        parts = []
-        if abs(self.control_dt - NOMINAL_DT) > 1e-9:
-            parts.append(f"dt{self.control_dt:g}")
-        if self.staleness:
-            parts.append(f"stale{self.staleness}")
-            if self.declare_delay:
-                parts.append("declared")
-        return "+".join(parts) or "nominal"
+        return condition_name(self.control_dt, self.staleness, self.declare_delay)
 
     def plot(self, records: Sequence[StepRecord], path: Path, title: str = "") -> None:
         plot_stack_cube_episode(records, path, title)

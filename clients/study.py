@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from clients.adapters import EnvAdapter, close_adapter, make_adapter
+from clients.conditions import parse_condition
 from clients.episode import run_filter
 from clients.options import (
     CLIENT_ERRORS,
@@ -141,33 +142,6 @@ def plot_rollout(adapter: EnvAdapter, by_filter: dict[str, RunResult], path: Pat
 
 
 FRANKA_CONDITIONS = ("nominal", "dt0.05", "dt0.2", "stale2", "stale4")
-
-
-def parse_condition(text: str, declare_delay: bool = False) -> dict[str, Any]:
-    """"nominal" | "dt0.2" | "stale4" | "dt0.2+stale4" | "stale4+declared" -> FrankaAdapter
-    keywords ("declared", or `declare_delay`: the requests say how old the observation is)."""
-    out: dict[str, Any] = {"control_dt": 0.1, "staleness": 0, "declare_delay": declare_delay}
-    if text == "nominal":
-        return out
-    for part in text.split("+"):
-        try:
-            if part.startswith("dt"):
-                out["control_dt"] = float(part[2:])
-                if not out["control_dt"] > 0:
-                    raise ValueError
-            elif part == "declared":
-                out["declare_delay"] = True
-            elif part.startswith("stale"):
-                out["staleness"] = int(part[5:])
-                if out["staleness"] < 0:
-                    raise ValueError
-            else:
-                raise ValueError
-        except ValueError:
-            raise ValueError(f"condition {text!r}: expected nominal, dtSECONDS, staleL or "
-                             "dtS+staleL, +declared for a declared delay (e.g. dt0.2, stale4, "
-                             "stale4+declared)") from None
-    return out
 
 
 def rollout_adapter(adapters: Sequence[EnvAdapter], results: Sequence[RunResult]) -> EnvAdapter:

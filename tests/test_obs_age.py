@@ -264,8 +264,8 @@ def test_obs_age_over_http(make_client: Callable[..., TestClient]) -> None:
 
 
 def test_clients_declare_the_age() -> None:
+    from clients.conditions import parse_condition
     from clients.replay import condition_name
-    from clients.study import parse_condition
     from clients.transport.base import wire_request
 
     req = {"episode_id": "e", "t": 3, "observation": {"state": np.zeros(2)},

@@ -70,7 +70,7 @@ def test_every_study_condition_builds_the_adapter(condition: str) -> None:
     """clients.study's conditions (control period, staleness, a declared delay) reach the
     adapter; a declared delay stamps each observation with its age, min(L, t)."""
     from clients.adapters import close_adapter, make_adapter
-    from clients.study import parse_condition
+    from clients.conditions import parse_condition
 
     ad = make_adapter("stack_cube", **parse_condition(condition, False), max_steps=4)
     try:

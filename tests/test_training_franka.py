@@ -217,7 +217,7 @@ def test_study_runs_every_condition(franka_tiny_bundle: Path, tmp_path: Path) ->
 def test_study_condition_names() -> None:
     import pytest
 
-    from clients.study import parse_condition
+    from clients.conditions import parse_condition
 
     assert parse_condition("nominal") == {"control_dt": 0.1, "staleness": 0,
                                           "declare_delay": False}
