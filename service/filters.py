@@ -155,8 +155,8 @@ class FilterState:
     feat(h, s)."""
     past: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...] = ()
     """k-step error only: the posteriors before (h, s), newest last, each as (h, s, the actions
-    executed from its step to the next posterior's), at most k of them: the k-step prior rolls
-    from the one exactly k steps before the new observation."""
+    executed from its step to the next posterior's), at most k - 1 of them: the k-step prior
+    rolls from the one exactly k steps before the new observation."""
 
 
 @dataclass(frozen=True)
@@ -539,9 +539,10 @@ class SafetyFilter:
             hp = h if post_h is None else post_h
             sp = s if post_s is None else post_s
             if k > 1:  # the k-step prior replaces the one-step prior where k steps are held
-                starts = {i: _k_back(inputs[i], plan[i], k) for i in cont}
-                cont = [i for i in cont if starts[i] is not None]
-                prior = self._k_step_prior(cont, starts)
+                held = [(i, st) for i in cont
+                        if (st := _k_back(inputs[i], plan[i], k)) is not None]
+                cont = [i for i, _ in held]
+                prior = self._k_step_prior([st for _, st in held])
             if cont:
                 e = np.linalg.norm(m.feat(hp[cont], sp[cont])[:, c]
                                    - m.feat(hp[cont], prior)[:, c], axis=1)
@@ -562,17 +563,15 @@ class SafetyFilter:
             obs.radius[i] = r
         return obs
 
-    def _k_step_prior(self, rows: list[int], starts: Mapping[int, tuple[np.ndarray, np.ndarray,
-                      np.ndarray] | None]) -> np.ndarray:
-        """[len(rows), S] the prior summary after rolling each row's posterior of k steps
+    def _k_step_prior(self, starts: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]
+                      ) -> np.ndarray:
+        """[len(starts), S] the prior summary after rolling each row's posterior of k steps
         before through the k actions executed since (one dynamics call a step for all rows)."""
-        m = self.model
-        if not rows:
-            return np.zeros((0, m.stoch_size), dtype=np.float32)
-        got = [starts[i] for i in rows]
-        h = np.stack([g[0] for g in got if g is not None])
-        s = np.stack([g[1] for g in got if g is not None])
-        _, s = _roll(m, h, s, [g[2] for g in got if g is not None])
+        if not starts:
+            return np.zeros((0, self.model.stoch_size), dtype=np.float32)
+        h = np.stack([g[0] for g in starts])
+        s = np.stack([g[1] for g in starts])
+        _, s = _roll(self.model, h, s, [g[2] for g in starts])
         return s
 
     def _finish(self, obs: Observed, i: int, inp: StepInput, v: Verdict,
