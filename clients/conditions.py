@@ -6,7 +6,10 @@ and `clients.study --conditions` reads such a name back with `parse_condition`.
 
 from __future__ import annotations
 
+from collections import deque
 from typing import Any
+
+import numpy as np
 
 NOMINAL_DT = 0.1
 """The control period the arm bundles' models assume (10 Hz)."""
@@ -50,3 +53,22 @@ def parse_condition(text: str, declare_delay: bool = False) -> dict[str, Any]:
                              "dtS+staleL, +declared for a declared delay (e.g. dt0.2, stale4, "
                              "stale4+declared)") from None
     return out
+
+
+class StaleObservations:
+    """What a stale camera pipeline hands the service: the adapter keeps the last L + 1
+    observations in `_history` (a deque of maxlen L + 1, appended every step) and sends the
+    oldest, with its age when the delay is declared."""
+
+    _history: deque[dict[str, np.ndarray]]
+    declare_delay: bool
+
+    def observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """o_{t-L}: the oldest of the last L + 1 observations (o_0 until L steps have passed)."""
+        return self._history[0] if self._history else obs
+
+    def observation_age(self) -> int | None:
+        """How old `observation`'s frame is (min(L, t)), when the delay is declared."""
+        if not self.declare_delay:
+            return None
+        return max(len(self._history) - 1, 0)

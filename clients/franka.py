@@ -24,11 +24,11 @@ from typing import Any
 
 import numpy as np
 
-from clients.conditions import NOMINAL_DT, condition_name
+from clients.conditions import NOMINAL_DT, StaleObservations, condition_name
 from clients.records import EnvStep, StepRecord
 
 
-class FrankaAdapter:
+class FrankaAdapter(StaleObservations):
     """GlobeShelf-v1 with the nominal policy; shifts: control period and observation staleness."""
 
     name = "franka"
@@ -106,18 +106,6 @@ class FrankaAdapter:
         a = np.asarray(self.policy.act(self.env), dtype=np.float64)
         self._last_nominal = a.astype(np.float32)
         return a
-
-    def observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """o_{t-L}: the oldest of the last L + 1 observations (o_0 until L steps have passed)."""
-        if not self._history:
-            return obs
-        return self._history[0]
-
-    def observation_age(self) -> int | None:
-        """How old `observation`'s frame is (min(L, t)), when the delay is declared."""
-        if not self.declare_delay:
-            return None
-        return max(len(self._history) - 1, 0)
 
     def shift(self) -> dict[str, Any]:
         return {"control_dt": self.control_dt, "model_dt": NOMINAL_DT,

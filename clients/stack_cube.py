@@ -20,11 +20,11 @@ from typing import Any
 
 import numpy as np
 
-from clients.conditions import NOMINAL_DT, condition_name
+from clients.conditions import NOMINAL_DT, StaleObservations, condition_name
 from clients.records import EnvStep, StepRecord
 
 
-class StackCubeAdapter:
+class StackCubeAdapter(StaleObservations):
     name = "stack_cube"
 
     def __init__(self, control_dt: float = NOMINAL_DT, staleness: int = 0,
@@ -75,16 +75,6 @@ class StackCubeAdapter:
     def nominal(self, state: np.ndarray) -> np.ndarray:
         del state  # the stacker reads the simulator itself
         return np.asarray(self.policy.act(self.env), dtype=np.float64)
-
-    def observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """o_{t-L}: the oldest of the last L + 1 observations (o_0 until L steps have passed)."""
-        return self._history[0] if self._history else obs
-
-    def observation_age(self) -> int | None:
-        """How old `observation`'s frame is (min(L, t)), when the delay is declared."""
-        if not self.declare_delay:
-            return None
-        return max(len(self._history) - 1, 0)
 
     def shift(self) -> dict[str, Any]:
         return {"control_dt": self.control_dt, "model_dt": NOMINAL_DT,
