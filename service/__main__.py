@@ -83,6 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder-threads", type=int, default=d.encoder_threads,
                    help="intra-op threads of the encoder, most of a batched step "
                         "(default: %(default)s)")
+    p.add_argument("--fast-path", action=argparse.BooleanOptionalAction, default=d.fast_path,
+                   help="answer small POST /step requests from the HTTP parser's callbacks, "
+                        "without ASGI (default: on)")
+    p.add_argument("--linger-ms", type=float, default=d.linger_ms,
+                   help="under load, how long a batch may wait for more steps to join it; never "
+                        "past a step's deadline, never for a lone robot (default: %(default)s)")
     p.add_argument("--aci-window", type=int, default=d.aci_window,
                    help="scores ACI keeps per episode at most, whatever the bundle says "
                         f"(default: {DEFAULT_ACI_WINDOW}; bounds memory and step time)")
@@ -159,6 +165,8 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         p.error(f"--error-steps must be in [1, {MAX_ERROR_STEPS}] (got {a.error_steps})")
     if not 0 <= a.max_obs_age <= MAX_OBS_AGE:
         p.error(f"--max-obs-age must be in [0, {MAX_OBS_AGE}] (got {a.max_obs_age})")
+    if not a.linger_ms >= 0:
+        p.error(f"--linger-ms must be >= 0 (got {a.linger_ms})")
     for name in ("deadline_ms", "header_timeout", "body_timeout", "audit_segment_mb"):
         if not getattr(a, name) > 0:
             p.error(f"--{name.replace('_', '-')} must be > 0")
@@ -185,7 +193,9 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         max_episodes_per_client=a.max_episodes_per_client, delta=a.delta,
         pgd_steps=a.pgd_steps, pgd_restarts=a.pgd_restarts, warm_start=a.warm_start,
         seed=a.seed, start_radius=a.start_radius, intra_op_threads=a.threads, fsync=a.fsync,
-        encoder_threads=a.encoder_threads, aci_window=a.aci_window, max_batch=a.max_batch,
+        encoder_threads=a.encoder_threads, fast_path=a.fast_path,
+        linger_ms=a.linger_ms,
+        aci_window=a.aci_window, max_batch=a.max_batch,
         max_obs_age=a.max_obs_age, error_steps=a.error_steps,
         deadline_ms=a.deadline_ms, max_body_bytes=a.max_body_bytes,
         header_timeout=a.header_timeout, body_timeout=a.body_timeout,
@@ -244,9 +254,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"skeptic: serving bundle {runtime.bundle.name} {runtime.bundle.version} on "
                   f"http://{config.host}:{config.port} "
                   f"(filter {runtime.store.config.default_filter})", flush=True)
-            serve(create_app(runtime), HttpSettings(
+            app = create_app(runtime)
+            route = app.step_route
+            serve(app, HttpSettings(
                 host=config.host, port=config.port, header_timeout=config.header_timeout,
-                max_connections=config.max_connections))
+                body_timeout=config.body_timeout, max_connections=config.max_connections),
+                fast=route.fast_route() if config.fast_path and route is not None else None)
         else:
             print(f"skeptic: serving bundle {runtime.bundle.name} {runtime.bundle.version} over "
                   f"zenoh only (filter {runtime.store.config.default_filter})", flush=True)

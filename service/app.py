@@ -4,9 +4,12 @@
 15 Hz steps are the hot path, and the handler refuses an oversized body from its Content-Length
 before reading it, reads the body under a timeout, parses it (large bodies on a worker thread, so
 one client's megabytes never hold up the others' steps), hands it to the runtime's step engine
-and awaits the answer without blocking the event loop. The same parser serves JSON and msgpack
-(and zenoh), and every refusal has the one error body of the wire protocol. FastAPI still declares
-the route, so the OpenAPI document describes it. The bearer-token check is plain ASGI too.
+and awaits the answer without blocking the event loop. Small steps on an idle keep-alive
+connection skip ASGI altogether: `StepRoute.fast_route()` gives the HTTP server the same checks,
+parse and submit to run from its parser's callbacks (service.http_server, the fast path). The
+same parser serves JSON and msgpack (and zenoh), and every refusal has the one error body of the
+wire protocol. FastAPI still declares the route, so the OpenAPI document describes it. The
+bearer-token check is plain ASGI too.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import logging
 import re
 import time
 from collections.abc import Awaitable, Callable, MutableMapping
+from concurrent.futures import Future
 from contextlib import asynccontextmanager
 from typing import Any
 
@@ -26,6 +30,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.auth import bearer
 from service.engine import Answer
+from service.http_server import FastRoute, Reply
 from service.logs import RateLimitedLog
 from service.openapi import complete
 from service.protocol import (
@@ -87,6 +92,10 @@ async def send_error(send: Send, e: ProtocolError) -> None:
     await _send(send, e.status, encode_body(e.body()), JSON_TYPE, _error_headers(e))
 
 
+def error_reply(e: ProtocolError) -> Reply:
+    return Reply(e.status, JSON_TYPE, encode_body(e.body()), tuple(_error_headers(e)))
+
+
 class TokenGuard:
     """Every route but /health/* needs `Authorization: Bearer <token>` when a token is set
     (compared in constant time)."""
@@ -138,17 +147,13 @@ class StepRoute:
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         rt = self.runtime
-        if rt.tokens is not None:
-            header = _headers(scope).get(b"authorization", b"")
-            ok, client = rt.client_of(bearer(header) if header else b"")
-            if not ok:
-                rt.metrics.errors.labels("unauthorized").inc()
-                await send_error(send, ProtocolError(401, "unauthorized",
-                                                     "a valid bearer token is required"))
-                return
-            scope.setdefault("state", {})[CLIENT_KEY] = client
+        rt.metrics.http_asgi.inc()
         try:
-            answer = await self._step(scope, receive)
+            headers = _headers(scope)
+            client = self.authorize(headers)
+            if client is not None:
+                scope.setdefault("state", {})[CLIENT_KEY] = client
+            answer = await self._step(headers, receive, client)
         except ProtocolError as e:
             rt.metrics.errors.labels(e.code).inc()
             await send_error(send, e)
@@ -161,16 +166,22 @@ class StepRoute:
             return
         await _send(send, 200, answer.body, answer.content_type)
 
-    async def _step(self, scope: Scope, receive: Receive) -> Answer:
-        arrival = time.perf_counter()
+    def authorize(self, headers: dict[bytes, bytes]) -> str | None:
+        """The token's client (None without tokens), or the 401."""
         rt = self.runtime
-        headers = _headers(scope)
-        limit = rt.max_body_bytes
-        declared = headers.get(b"content-length")
-        if declared is not None and declared.isdigit() and int(declared) > limit:
-            raise ProtocolError(413, "too_large",
-                                f"body of {int(declared)} bytes exceeds {limit}")
-        body = await self._read(receive, limit)
+        if rt.tokens is None:
+            return None
+        header = headers.get(b"authorization", b"")
+        ok, client = rt.client_of(bearer(header) if header else b"")
+        if not ok:
+            raise ProtocolError(401, "unauthorized", "a valid bearer token is required")
+        return client
+
+    def start(self, headers: dict[bytes, bytes], body: bytes, arrival: float,
+              client: str | None) -> Future[Answer]:
+        """A read body to the engine: the refusal before parsing, parse, validate, submit
+        (inline: the caller decides where a large body is parsed)."""
+        rt = self.runtime
         if b"deadline_ms" not in body:  # the default deadline: refuse before parsing
             refusal = rt.engine.precheck()
             if refusal is not None:
@@ -178,14 +189,53 @@ class StepRoute:
         ctype = headers.get(b"content-type", b"").decode("latin-1") or None
         accept = headers.get(b"accept", b"").decode("latin-1")
         reply = MSGPACK_TYPE if MSGPACK_TYPE in accept else JSON_TYPE
-        client = scope.get("state", {}).get(CLIENT_KEY)
+        return rt.submit(body, ctype, arrival=arrival, reply_type=reply, client=client)
+
+    async def _step(self, headers: dict[bytes, bytes], receive: Receive,
+                    client: str | None) -> Answer:
+        arrival = time.perf_counter()
+        limit = self.runtime.max_body_bytes
+        declared = headers.get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > limit:
+            raise ProtocolError(413, "too_large",
+                                f"body of {int(declared)} bytes exceeds {limit}")
+        body = await self._read(receive, limit)
         if len(body) <= INLINE_PARSE_BYTES:
-            fut = rt.submit(body, ctype, arrival=arrival, reply_type=reply, client=client)
+            fut = self.start(headers, body, arrival, client)
         else:
             loop = asyncio.get_running_loop()
-            fut = await loop.run_in_executor(None, lambda: rt.submit(
-                body, ctype, arrival=arrival, reply_type=reply, client=client))
+            fut = await loop.run_in_executor(
+                None, lambda: self.start(headers, body, arrival, client))
         return await asyncio.wrap_future(fut)
+
+    # -- the fast path (service.http_server) ---------------------------------------------------
+
+    def fast_route(self) -> FastRoute:
+        """Small steps answered from the HTTP parser's callbacks, with the checks above."""
+        limit = min(INLINE_PARSE_BYTES, self.runtime.max_body_bytes)
+        return FastRoute(ROUTE_STEP.encode(), limit, self._fast, self._finish)
+
+    def _fast(self, headers: dict[bytes, bytes], body: bytes,
+              arrival: float) -> Reply | Future[Answer]:
+        self.runtime.metrics.http_fast.inc()
+        try:
+            return self.start(headers, body, arrival, self.authorize(headers))
+        except Exception as e:
+            return self._failed(e)
+
+    def _finish(self, fut: Future[Answer]) -> Reply:
+        try:
+            answer = fut.result()
+        except Exception as e:
+            return self._failed(e)
+        return Reply(200, answer.content_type, answer.body)
+
+    def _failed(self, e: Exception) -> Reply:
+        if not isinstance(e, ProtocolError):
+            self.log("internal", "unhandled error on POST /step", exc_info=e)
+            e = ProtocolError(500, "internal", "internal error; the episode was not changed")
+        self.runtime.metrics.errors.labels(e.code).inc()
+        return error_reply(e)
 
     async def _read(self, receive: Receive, limit: int) -> bytes:
         timeout = self.runtime.config.body_timeout

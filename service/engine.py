@@ -22,6 +22,7 @@ machine slowed by other work does not make a lone robot's steps refusals.
 from __future__ import annotations
 
 import collections
+import itertools
 import logging
 import math
 import threading
@@ -57,6 +58,14 @@ class EngineConfig:
     """Steps admitted and unanswered at most, whatever the prediction says."""
     saturation_seconds: float = 2.0
     """Refusing for this long without a break turns /health/ready false."""
+    linger_ms: float = 12.0
+    """Under load, how long the first step of a batch may wait for others to join it. A batch
+    has a fixed cost (the network calls, the Python around them: 2 to 5 ms on the shipped
+    bundles) whatever its size, so batches taken as soon as anything is pending (two steps at a
+    time, at 24 Dubins robots) spent most of a core on that cost. The wait is taken only while
+    the arrival rate says another step will come within it, never past a step's deadline, and
+    never by a lone robot (15 Hz x 12 ms = 0.18 expected arrivals): an idle engine starts at
+    once."""
 
     def __post_init__(self) -> None:
         if self.max_batch < 1:
@@ -65,6 +74,8 @@ class EngineConfig:
             raise ValueError(f"deadline_ms must be > 0, got {self.deadline_ms}")
         if self.slack_ms < 0:
             raise ValueError(f"slack_ms must be >= 0, got {self.slack_ms}")
+        if self.linger_ms < 0:
+            raise ValueError(f"linger_ms must be >= 0, got {self.linger_ms}")
         if self.max_queue < 1:
             raise ValueError(f"max_queue must be >= 1, got {self.max_queue}")
 
@@ -116,11 +127,14 @@ class CostModel:
 
 
 class _Job:
-    __slots__ = ("arrival", "checked", "client", "future", "reply_type", "req", "started")
+    __slots__ = ("arrival", "checked", "client", "deadline", "future", "reply_type", "req",
+                 "started")
 
     def __init__(self, req: StepRequest, checked: CheckedStep, arrival: float,
-                 reply_type: str, client: str | None) -> None:
+                 reply_type: str, client: str | None, deadline: float = math.inf) -> None:
         self.client = client
+        self.deadline = deadline
+        """When the answer is due (the clock's time; admission's deadline)."""
         self.req = req
         self.checked = checked
         self.arrival = arrival
@@ -168,6 +182,8 @@ class StepEngine:
         self._stopping = False
         self._idle = False
         """The worker waits for work (only then does a submit need to wake it)."""
+        self._linger_until = 0.0
+        """While the worker lets a batch gather (linger_ms), when it will start at the latest."""
         self._rate = 0.0
         self._rate_at = clock()
         """Steps arriving per second (exponentially forgotten over RATE_MEMORY seconds)."""
@@ -222,7 +238,8 @@ class StepEngine:
         arrival = now if arrival is None else arrival
         cfg = self.config
         deadline_ms = cfg.deadline_ms if req.deadline_ms is None else req.deadline_ms
-        job = _Job(req, checked, arrival, reply_type, client)
+        job = _Job(req, checked, arrival, reply_type, client,
+                   deadline=now + deadline_ms / 1e3)
         eid = req.episode_id
         with self._cv:
             if self._stopping or self._worker is None:
@@ -250,10 +267,11 @@ class StepEngine:
             if waiting is None:
                 self._busy[eid] = collections.deque()
                 self._ready.append(job)
-                if self._idle:
-                    self._cv.notify()
             else:
                 waiting.append(job)
+            if waiting is None and self._idle and (
+                    not self._linger_until or len(self._ready) >= cfg.max_batch):
+                self._cv.notify()
             self._queued += 1
             self.metrics.queue_depth.set(self._queued)
         return job.future
@@ -273,7 +291,7 @@ class StepEngine:
         batching takes everything pending): without them, a busy service predicted the wait of
         a batch it would not run and admitted steps it then answered late."""
         mb = self.config.max_batch
-        start = max(now, self._batch_end)
+        start = max(now, self._batch_end, self._linger_until)
         full, rest = divmod(len(self._ready), mb)
         joining = self._rate * (start - now)
         own = min(rest + 1 + joining, mb)
@@ -305,18 +323,45 @@ class StepEngine:
 
     # -- the worker ----------------------------------------------------------------------------
 
-    def _run(self) -> None:
+    def _linger(self, now: float) -> float:
+        """Seconds the next batch should wait for more steps (under the lock; 0: start now).
+        Only while another step is expected within the wait (the admitted rate), and never
+        past what the batch's earliest deadline leaves after its own predicted cost."""
         cfg = self.config
+        ready = self._ready
+        if cfg.linger_ms <= 0 or not ready or len(ready) >= cfg.max_batch or self._stopping:
+            return 0.0
+        rate = self._rate * math.exp(-max(now - self._rate_at, 0.0) / RATE_MEMORY)
+        until = ready[0].arrival + cfg.linger_ms / 1e3
+        if rate * (until - now) < 1.0:
+            return 0.0
+        n = min(len(ready) + rate * (until - now), cfg.max_batch)
+        due = min(job.deadline for job in itertools.islice(ready, cfg.max_batch))
+        until = min(until, due - self.cost.predict(n) - cfg.slack_ms / 1e3)
+        return max(until - now, 0.0)
+
+    def _run(self) -> None:
         while True:
             with self._cv:
-                while not self._ready and not self._stopping:
+                while True:
+                    wait = self._linger(self.clock())
+                    if wait > 0:
+                        self._linger_until = self.clock() + wait
+                        self._idle = True
+                        self._cv.wait(wait)
+                        self._idle = False
+                        self._linger_until = 0.0
+                        continue
+                    n = min(len(self._ready), self.config.max_batch)
+                    batch = [self._ready.popleft() for _ in range(n)]
+                    if batch or (self._stopping and not self._ready):
+                        break
                     self._idle = True
                     self._cv.wait()
                     self._idle = False
-                if not self._ready:
+                if not batch:
                     return
-                n = min(len(self._ready), cfg.max_batch)
-                batch = [self._ready.popleft() for _ in range(n)]
+                n = len(batch)
                 now = self.clock()
                 self._batch_end = now + self.cost.predict(n)
                 if not self._ready:

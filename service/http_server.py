@@ -8,15 +8,29 @@
   its hard limit where allowed): past the cap uvicorn answers 503 instead of failing accept().
 - Errors the event loop reports (accept() out of file descriptors, a transport failing) are
   logged at most once per 10 s per kind, with a count of the rest.
+- The fast path (`FastRoute`): a fleet's 15 Hz steps are small POSTs of one path on keep-alive
+  connections, and uvicorn's ASGI machinery per request (a task, the scope, the receive and send
+  coroutines and their message dicts) cost about as much event-loop time as our own parsing.
+  A request to the fast route with a Content-Length within its limit, on a connection with
+  nothing else in flight, is answered from the parser's callbacks: the body is gathered in
+  `on_body`, handed to the route's handler in `on_message_complete`, and its reply written to
+  the transport when ready (a future resolved on another thread comes back with
+  `call_soon_threadsafe`). Everything else (other paths, larger or chunked bodies, pipelined
+  requests) takes uvicorn's path unchanged, so the fast path only ever answers what the ASGI
+  route would have answered the same way.
 """
 
 from __future__ import annotations
 
 import asyncio
+import http
 import logging
 import resource
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
@@ -43,6 +57,7 @@ class HttpSettings:
     host: str = "127.0.0.1"
     port: int = 8000
     header_timeout: float = 10.0
+    body_timeout: float = 10.0
     keep_alive: float = 5.0
     max_connections: int = 1024
     backlog: int = 2048
@@ -74,8 +89,9 @@ class _HeaderDeadlines:
     keep-alive robot at 15 Hz starts a request every 67 ms, and two timer heap operations per
     request were a measurable share of the event loop."""
 
-    def __init__(self, timeout: float) -> None:
+    def __init__(self, timeout: float, expire: str = "_expire") -> None:
         self.timeout = timeout
+        self.expire = expire
         self.period = min(max(timeout / 4, 0.05), 1.0)
         self.pending: dict[Any, float] = {}
         self._armed = False
@@ -94,15 +110,65 @@ class _HeaderDeadlines:
         late = [c for c, t in self.pending.items() if now - t > self.timeout]
         for c in late:
             del self.pending[c]
-            c._expire()
+            getattr(c, self.expire)()
         if self.pending:
             loop.call_later(self.period, self._sweep, loop)
         else:
             self._armed = False
 
 
-def _make_protocol(header_timeout: float) -> type:
+class Reply(NamedTuple):
+    """A fast-path answer: status, content type, body and extra headers."""
+
+    status: int
+    content_type: str
+    body: bytes
+    headers: tuple[tuple[bytes, bytes], ...] = ()
+
+
+@dataclass(frozen=True)
+class FastRoute:
+    """One POST path answered from the parser's callbacks. `handle(headers, body, arrival)`
+    returns a Reply, or a Future (resolved on any thread) that `finish` turns into one on the
+    event loop; neither may raise."""
+
+    path: bytes
+    max_body: int
+    handle: Callable[[dict[bytes, bytes], bytes, float], Reply | Future[Any]]
+    finish: Callable[[Future[Any]], Reply]
+
+
+class _FastCycle:
+    """Stands in for uvicorn's RequestResponseCycle while a fast-path request is in flight, so
+    uvicorn queues a pipelined request behind it and a shutdown waits for its answer."""
+
+    __slots__ = ("body", "disconnected", "keep_alive", "message_event", "more_body",
+                 "response_complete", "response_started", "size")
+
+    def __init__(self, keep_alive: bool) -> None:
+        self.body: list[bytes] = []
+        self.size = 0
+        self.keep_alive = keep_alive
+        self.more_body = True
+        self.response_started = False
+        self.response_complete = False
+        self.disconnected = False
+        self.message_event = asyncio.Event()
+
+
+def _status_line(status: int) -> bytes:
+    try:
+        phrase = http.HTTPStatus(status).phrase
+    except ValueError:
+        phrase = ""
+    return f"HTTP/1.1 {status} {phrase}\r\n".encode("latin-1")
+
+
+def _make_protocol(header_timeout: float, fast: FastRoute | None = None,
+                   body_timeout: float = 10.0) -> type:
     deadlines = _HeaderDeadlines(header_timeout)
+    bodies = _HeaderDeadlines(body_timeout, "_expire_body")
+    """Fast-path requests whose body is still arriving (the ASGI route times its own)."""
 
     class HeaderTimeoutProtocol(_Base):  # type: ignore[valid-type,misc]
         """uvicorn's HTTP protocol with a deadline on every request's headers."""
@@ -117,6 +183,7 @@ def _make_protocol(header_timeout: float) -> type:
 
         def connection_lost(self, exc: Exception | None) -> None:
             deadlines.done(self)
+            bodies.done(self)
             super().connection_lost(exc)
 
         def on_message_begin(self) -> None:
@@ -125,7 +192,104 @@ def _make_protocol(header_timeout: float) -> type:
 
         def on_headers_complete(self) -> None:
             deadlines.done(self)
+            if fast is not None and self._take_fast():
+                return
             super().on_headers_complete()
+
+        # -- the fast path -----------------------------------------------------------------
+
+        def _take_fast(self) -> bool:
+            """Whether this request is the fast route's (then this protocol answers it)."""
+            assert fast is not None
+            if self.url != fast.path or self.parser.get_method() != b"POST":
+                return False
+            if self.cycle is not None and not self.cycle.response_complete:
+                return False  # pipelined behind a request in flight: uvicorn queues it
+            if self.parser.should_upgrade() or self.expect_100_continue:
+                return False
+            if self.limit_concurrency is not None and (
+                    len(self.connections) >= self.limit_concurrency
+                    or len(self.tasks) >= self.limit_concurrency):
+                return False  # uvicorn answers its own 503
+            length = None
+            for name, value in self.headers:
+                if name == b"content-length":
+                    if length is not None or not value.isdigit():
+                        return False
+                    length = int(value)
+                elif name == b"transfer-encoding":
+                    return False
+            if length is None or length > fast.max_body:
+                return False
+            keep = (self.parser.get_http_version() == "1.1" and self.parser.should_keep_alive()
+                    and time.monotonic() < self.deadline)
+            self.cycle = _FastCycle(keep)  # type: ignore[assignment]
+            self._fast_headers = dict(self.headers)
+            self._fast_arrival = time.perf_counter()
+            if length:
+                bodies.start(self, self.loop.time())
+            return True
+
+        def _expire_body(self) -> None:
+            cycle = self.cycle
+            if isinstance(cycle, _FastCycle) and cycle.more_body:
+                cycle.keep_alive = False
+                msg = (b'{"error":{"code":"body_timeout",'
+                       b'"message":"the body did not arrive in time","field":null}}')
+                self._fast_write(cycle, Reply(408, "application/json", msg))
+
+        def on_body(self, body: bytes) -> None:
+            cycle = self.cycle
+            if isinstance(cycle, _FastCycle):
+                if cycle.more_body:
+                    cycle.body.append(body)
+                    cycle.size += len(body)
+                return
+            super().on_body(body)
+
+        def on_message_complete(self) -> None:
+            cycle = self.cycle
+            if not isinstance(cycle, _FastCycle):
+                super().on_message_complete()
+                return
+            assert fast is not None
+            bodies.done(self)
+            cycle.more_body = False
+            self.flow.pause_reading()  # the next request waits for this answer
+            out = fast.handle(self._fast_headers, b"".join(cycle.body), self._fast_arrival)
+            cycle.body = []
+            if isinstance(out, Reply):
+                self._fast_write(cycle, out)
+            else:
+                loop = self.loop
+                out.add_done_callback(
+                    lambda f: loop.call_soon_threadsafe(self._fast_done, cycle, f))
+
+        def _fast_done(self, cycle: _FastCycle, fut: Future[Any]) -> None:
+            assert fast is not None
+            self._fast_write(cycle, fast.finish(fut))
+
+        def _fast_write(self, cycle: _FastCycle, reply: Reply) -> None:
+            cycle.response_started = True
+            if cycle.disconnected or self.transport.is_closing():
+                cycle.response_complete = True
+                return
+            head = [_status_line(reply.status)]
+            for name, value in self.server_state.default_headers:
+                head += [name, b": ", value, b"\r\n"]
+            head += [b"content-type: ", reply.content_type.encode("latin-1"),
+                     b"\r\ncontent-length: ", str(len(reply.body)).encode(), b"\r\n"]
+            for name, value in reply.headers:
+                head += [name, b": ", value, b"\r\n"]
+            if not cycle.keep_alive:
+                head.append(b"connection: close\r\n")
+            head.append(b"\r\n")
+            self.transport.write(b"".join(head) + reply.body)
+            cycle.response_complete = True
+            if not cycle.keep_alive:
+                self.transport.close()
+                return
+            self.on_response_complete()  # uvicorn's: resume reading, pipeline, keep-alive timer
 
     if _Base is H11Protocol:  # h11 has no parser callbacks: time the whole connection's start
         class H11HeaderTimeout(H11Protocol):
@@ -143,14 +307,15 @@ def _make_protocol(header_timeout: float) -> type:
     return HeaderTimeoutProtocol
 
 
-def serve(app: Any, settings: HttpSettings) -> None:
-    """Run uvicorn on `app` until it is told to stop (SIGINT / SIGTERM)."""
+def serve(app: Any, settings: HttpSettings, fast: FastRoute | None = None) -> None:
+    """Run uvicorn on `app` until it is told to stop (SIGINT / SIGTERM); `fast`: a route
+    answered from the parser's callbacks (the module's docstring)."""
     cap, warning = connection_cap(settings.max_connections)
     if warning:
         log.warning(warning)
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
-        http=_make_protocol(settings.header_timeout), loop="auto",
+        http=_make_protocol(settings.header_timeout, fast, settings.body_timeout), loop="auto",
         timeout_keep_alive=int(max(settings.keep_alive, 1)), limit_concurrency=cap,
         backlog=settings.backlog,
     )

@@ -55,6 +55,12 @@ class Metrics:
         self.errors = Counter(
             "skeptic_request_errors_total", "Refused requests", ["code"], registry=r
         )
+        self.http_steps = Counter(
+            "skeptic_http_steps_total", "POST /step requests by the way HTTP answered them "
+            "(fast: from the parser's callbacks; asgi: uvicorn's ASGI path)", ["path"],
+            registry=r)
+        self.http_fast = self.http_steps.labels("fast")
+        self.http_asgi = self.http_steps.labels("asgi")
         self.episodes_live = Gauge("skeptic_episodes_live", "Episodes held in memory", registry=r)
         self.evictions = Counter(
             "skeptic_episodes_evicted_total", "Episodes evicted after their TTL", registry=r

@@ -73,6 +73,8 @@ class ServiceConfig:
     encoder_threads: int = 2
     """The encoder is most of a batched step and gains from a second core; the small networks
     do not."""
+    linger_ms: float = EngineConfig.linger_ms
+    """Under load, how long a batch may wait for more steps (service.engine.EngineConfig)."""
     fsync: bool = False
     audit_segment_bytes: int = DEFAULT_SEGMENT_BYTES
     max_batch: int = 64
@@ -84,6 +86,8 @@ class ServiceConfig:
     max_connections: int = 320
     http: bool = True
     """Serve HTTP (uvicorn); off with --no-http for a zenoh-only service."""
+    fast_path: bool = True
+    """Small POST /step requests answered from the HTTP parser's callbacks (service.http_server)."""
     zenoh_listen: tuple[str, ...] = ()
     zenoh_connect: tuple[str, ...] = ()
     zenoh_mode: str = "peer"
@@ -165,7 +169,8 @@ class Runtime:
         self.engine = StepEngine(
             self.filter, self.store, bundle_name=m.name, bundle_version=m.version,
             bundle_digest=self.bundle.digest,
-            config=EngineConfig(max_batch=config.max_batch, deadline_ms=config.deadline_ms),
+            config=EngineConfig(max_batch=config.max_batch, deadline_ms=config.deadline_ms,
+                                linger_ms=config.linger_ms),
             audit=self.audit, metrics=self.metrics,
         )
         self.ready = False

@@ -16,7 +16,7 @@ from benchmarks.step_latency import random_action, random_observation
 from service.aci import ACIConfig
 from service.audit import AuditLog, read_episode, segments
 from service.bundle import Bundle
-from service.engine import CostModel, EngineConfig, OverloadedError, StepEngine
+from service.engine import CostModel, EngineConfig, OverloadedError, StepEngine, _Job
 from service.episodes import EpisodeStore, StoreConfig
 from service.filters import FilterSettings, NonFiniteOutputError, SafetyFilter, StepInput
 from service.latent import LatentModel
@@ -165,7 +165,7 @@ def test_many_episodes_share_batches_but_one_step_per_episode_per_batch() -> Non
             f.result(5)
         sizes = [len(b) for b in seen]
         assert sum(sizes) == 1 + 24
-        assert max(sizes) == 8  # the eight episodes' t = 0 went together, then t = 1, t = 2
+        assert sizes == [1, 8, 8, 8], sizes  # the eight episodes' t = 0 went together, ...
         for batch in seen:  # never two steps of one episode (one state object) in a batch
             states = [s for s in batch if s is not None]
             assert len(states) == len(set(states))
@@ -345,3 +345,46 @@ def test_a_flood_of_errors_is_logged_once_a_period_with_a_count(
     with caplog.at_level(logging.ERROR, logger="skeptic.test"):
         rl("internal", "boom again")
     assert caplog.records[-1].getMessage() == "boom again (999 more like it in the last 0 s)"
+
+
+def test_a_lone_robot_never_waits_for_a_batch_to_gather() -> None:
+    eng = _engine(linger_ms=50.0)
+    try:
+        now = eng.clock()
+        req, checked = _req("lone", 0)
+        job = _Job(req, checked, now, "application/json", None, deadline=now + 0.0667)
+        eng._ready.append(job)
+        eng._rate, eng._rate_at = 15.0, now  # one robot at 15 Hz: 0.75 arrivals in 50 ms
+        assert eng._linger(now) == 0.0
+        eng._rate = 200.0  # a fleet: 10 expected in 50 ms, so the batch waits for them
+        assert eng._linger(now) == pytest.approx(0.050, abs=1e-6)
+        eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.030, 0.0, 1.0
+        # never past the deadline: 66.7 ms - a 30 ms batch - 3 ms of slack leaves 33.7 ms
+        assert eng._linger(now) == pytest.approx(0.0667 - 0.030 - 0.003, abs=1e-6)
+        eng._ready.clear()
+    finally:
+        eng.stop()
+
+
+def test_under_load_a_batch_waits_for_the_steps_about_to_arrive() -> None:
+    eng = _engine(linger_ms=60_000.0, max_batch=6)
+    sizes: list[int] = []
+    original = eng.safety.step_batch
+
+    def spy(inputs: list[StepInput]):  # type: ignore[no-untyped-def]
+        sizes.append(len(inputs))
+        return original(inputs)
+
+    eng.safety.step_batch = spy  # type: ignore[method-assign]
+    try:
+        eng._rate, eng._rate_at = 1000.0, eng.clock()  # a busy fleet
+        futs = []
+        for i in range(6):
+            futs.append(eng.submit(*_req(f"fleet{i}", 0, deadline_ms=60_000.0)))
+            time.sleep(0.02)
+        for f in futs:  # started when full: a minute's linger would time these out
+            assert f.result(10).response["t"] == 0
+        # six steps 20 ms apart made one batch
+        assert sizes == [6]
+    finally:
+        eng.stop()
