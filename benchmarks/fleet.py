@@ -710,6 +710,27 @@ def cpu_pressure() -> float | None:
         return None
 
 
+def cpu_steal() -> tuple[int, int] | None:
+    """(steal, total) jiffies of all CPUs from /proc/stat: on a virtual machine, the time the
+    host gave to others while ours had work (None where there is no such line)."""
+    try:
+        fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+        return (fields[7] if len(fields) > 7 else 0), sum(fields)
+    except (OSError, ValueError):
+        return None
+
+
+def speed_probe(reps: int = 3) -> float:
+    """Milliseconds of a fixed pure-Python workload, the fastest of `reps`: how fast this
+    machine runs the interpreter right now (a shared host can halve it), taken before a level."""
+    best = math.inf
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        sum(i * i for i in range(200_000))
+        best = min(best, time.perf_counter() - t0)
+    return best * 1e3
+
+
 def find_listening_pid(port: int) -> int | None:
     """The pid listening on a TCP port here (for `--url` without `--service-pid`), if visible."""
     import psutil
@@ -837,6 +858,7 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
                   else Keys.for_robot(config.zenoh_robot).action)
         driver = ZenohDriver(session, config.zenoh_path, robot_keys(config, n), ids, bodies,
                              ledger, config.timeout, action)
+    probe_ms = speed_probe()
     t0 = _CLOCK() + 0.3
     w0, w1 = t0 + config.warmup, t0 + config.warmup + config.seconds
     ledger.window = (w0, w1)
@@ -845,7 +867,7 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
     def mark(name: str) -> Callable[[], None]:
         def take() -> None:
             samples[name] = (_CLOCK(), time.process_time(), probe.sample(), os.getloadavg(),
-                             cpu_pressure())
+                             cpu_pressure(), cpu_steal())
         return take
 
     try:
@@ -856,7 +878,7 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
     finally:
         driver.close()
     ledger.finish()
-    (c0, g0, s0, l0, p0), (c1, g1, s1, l1, p1) = samples["start"], samples["end"]
+    (c0, g0, s0, l0, p0, st0), (c1, g1, s1, l1, p1, st1) = samples["start"], samples["end"]
     wall = c1 - c0
     row = ledger.summary(config.seconds)
     row.update({
@@ -867,6 +889,9 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
         "generator_cpu_cores": (g1 - g0) / wall,
         "loadavg": {"start": list(l0), "end": list(l1)},
         "cpu_pressure_some_avg10": {"start": p0, "end": p1},
+        "steal_pct": (100.0 * (st1[0] - st0[0]) / max(st1[1] - st0[1], 1)
+                      if st0 and st1 else None),
+        "probe_ms": probe_ms,
         "unmatched_answers": getattr(driver, "unmatched", 0),
     })
     counted = 0
@@ -902,7 +927,9 @@ def format_row(r: dict[str, Any]) -> str:
             f"service {'-' if cores is None else f'{cores:.2f}'} cores "
             f"RSS {ms(rss['start'])}->{ms(rss['end'])} MB  "
             f"generator {r['generator_cpu_cores']:.2f} cores  "
-            f"load {r['loadavg']['end'][0]:.2f}")
+            f"load {r['loadavg']['end'][0]:.2f}"
+            + (f"  steal {r['steal_pct']:.1f}%" if r.get("steal_pct") is not None else "")
+            + (f"  probe {r['probe_ms']:.1f} ms" if r.get("probe_ms") is not None else ""))
 
 
 def start_fleet(config: FleetConfig) -> tuple[Service, Any]:
@@ -1179,8 +1206,8 @@ def held(level: dict[str, Any], period_ms: float) -> bool:
 def table(runs: Sequence[dict[str, Any]]) -> str:
     """Markdown: per run the most robots held, then one row per level."""
     out = ["| run | robots | steps/s | p50 ms | p99 ms | max ms | missed % | refused "
-           "(p99 ms to the 503) | service cores | RSS MB | held |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+           "(p99 ms to the 503) | service cores | RSS MB | steal % | probe ms | held |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     summary = []
     for res in runs:
         period = float(res.get("deadline_ms") or 1000.0 / 15)
@@ -1197,7 +1224,8 @@ def table(runs: Sequence[dict[str, Any]]) -> str:
                 f"| {name} | {lv['robots']} | {f(lv['steps_per_s'])} | {f(lat['p50'])} | "
                 f"{f(lat['p99'])} | {f(lat['max'])} | {f(miss['pct'])} | "
                 f"{ref}{'' if not ref else f' ({f(rms)})'} | {f(lv['service_cpu_cores'])} | "
-                f"{f(lv['service_rss_mb']['end'])} | {'yes' if held(lv, period) else 'no'} |")
+                f"{f(lv['service_rss_mb']['end'])} | {f(lv.get('steal_pct'))} | "
+                f"{f(lv.get('probe_ms'))} | {'yes' if held(lv, period) else 'no'} |")
     return "\n".join([*summary, "", *out])
 
 

@@ -193,6 +193,8 @@ def test_live_http_run_started_by_the_generator(tmp_path: Path) -> None:
     _check_levels(res)
     r = res["levels"][0]
     assert r["service_cpu_cores"] is not None and r["service_rss_mb"]["end"] > 0
+    assert r["probe_ms"] > 0  # the machine's speed before the level, and its steal during it
+    assert r["steal_pct"] is None or 0.0 <= r["steal_pct"] <= 100.0
     assert res["command"].startswith("python -m benchmarks.fleet --bundle")
     fig = tmp_path / "fig.png"
     assert fleet.main(["plot", str(out), str(out), "--labels", "a", "b", "--out", str(fig)]) == 0
