@@ -699,6 +699,21 @@ class ProcessProbe:
         except ps.NoSuchProcess:
             return None
 
+    def main_threads(self) -> float | None:
+        """CPU seconds of the measured processes' main threads (the service's event loop; the
+        rest of `sample` is its engine, zenoh and onnxruntime threads, and the front)."""
+        if not self.procs:
+            return None
+        total = 0.0
+        try:
+            for root in self.procs:
+                for t in root.threads():
+                    if t.id == root.pid:
+                        total += t.user_time + t.system_time
+            return total
+        except self._psutil.Error:
+            return None
+
 
 def cpu_pressure() -> float | None:
     """Linux PSI `some avg10` of the CPU: the share of the last 10 s in which some runnable task
@@ -867,7 +882,7 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
     def mark(name: str) -> Callable[[], None]:
         def take() -> None:
             samples[name] = (_CLOCK(), time.process_time(), probe.sample(), os.getloadavg(),
-                             cpu_pressure(), cpu_steal())
+                             cpu_pressure(), cpu_steal(), probe.main_threads())
         return take
 
     try:
@@ -878,13 +893,16 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
     finally:
         driver.close()
     ledger.finish()
-    (c0, g0, s0, l0, p0, st0), (c1, g1, s1, l1, p1, st1) = samples["start"], samples["end"]
+    (c0, g0, s0, l0, p0, st0, m0), (c1, g1, s1, l1, p1, st1, m1) = (samples["start"],
+                                                                  samples["end"])
     wall = c1 - c0
     row = ledger.summary(config.seconds)
     row.update({
         "level": level,
         "window_s": wall,
         "service_cpu_cores": (s1[0] - s0[0]) / wall if s0 and s1 else None,
+        "service_main_thread_cores": (m1 - m0) / wall if m0 is not None and m1 is not None
+        else None,
         "service_rss_mb": {"start": s0[1] if s0 else None, "end": s1[1] if s1 else None},
         "generator_cpu_cores": (g1 - g0) / wall,
         "loadavg": {"start": list(l0), "end": list(l1)},
@@ -924,7 +942,9 @@ def format_row(r: dict[str, Any]) -> str:
             f"refused {cnt(r['refusals'])}"
             + (f" (in p99 {ms(r['refusal_ms']['p99'])} ms)" if r["refusals"] else "")
             + f"  errors {cnt(r['errors'])}  "
-            f"service {'-' if cores is None else f'{cores:.2f}'} cores "
+            f"service {'-' if cores is None else f'{cores:.2f}'} cores"
+            + (f" (main {r['service_main_thread_cores']:.2f})"
+               if r.get("service_main_thread_cores") is not None else "") + " "
             f"RSS {ms(rss['start'])}->{ms(rss['end'])} MB  "
             f"generator {r['generator_cpu_cores']:.2f} cores  "
             f"load {r['loadavg']['end'][0]:.2f}"

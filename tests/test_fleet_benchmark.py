@@ -193,6 +193,7 @@ def test_live_http_run_started_by_the_generator(tmp_path: Path) -> None:
     _check_levels(res)
     r = res["levels"][0]
     assert r["service_cpu_cores"] is not None and r["service_rss_mb"]["end"] > 0
+    assert 0 < r["service_main_thread_cores"] < r["service_cpu_cores"]  # the event loop's share
     assert r["probe_ms"] > 0  # the machine's speed before the level, and its steal during it
     assert r["steal_pct"] is None or 0.0 <= r["steal_pct"] <= 100.0
     assert res["command"].startswith("python -m benchmarks.fleet --bundle")
