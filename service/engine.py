@@ -478,14 +478,19 @@ class StepEngine:
                 assert isinstance(p, Plan)
                 store.commit(p, batch[i].req.t, state, response, decision.intervened)
             m.episodes_live.set(len(store))
-        for i, (_, response, decision) in kept:
+        counts: collections.Counter[tuple[str, str]] = collections.Counter()
+        interventions: collections.Counter[str] = collections.Counter()
+        for i, (_, response, decision) in kept:  # counters once per batch, not per step
             p = plans[i]
             assert isinstance(p, Plan)
             f = p.episode.filter
-            kind = "restart" if p.restarted else "gap" if p.gap else "step"
-            m.steps.labels(f, kind).inc()
-            m.interventions.labels(f).inc(int(decision.intervened))
-            m.radius.labels(f).observe(response["diagnostics"]["radius"])
+            counts[f, "restart" if p.restarted else "gap" if p.gap else "step"] += 1
+            interventions[f] += int(decision.intervened)
+            m.filter_children(f).radius.observe(response["diagnostics"]["radius"])
+        for (f, kind), c in counts.items():
+            m.steps.labels(f, kind).inc(c)
+        for f, c in interventions.items():
+            m.interventions.labels(f).inc(c)
         done = self.clock()
         for i, job in enumerate(batch):
             p = plans[i]
@@ -496,7 +501,7 @@ class StepEngine:
             elif p.retry is not None:
                 job.future.set_result(self._encode(p.retry, job.reply_type))
             else:
-                m.step_latency.labels(p.episode.filter).observe(done - job.arrival)
+                m.filter_children(p.episode.filter).latency.observe(done - job.arrival)
                 job.future.set_result(answers[i])
 
     @staticmethod

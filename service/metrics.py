@@ -6,6 +6,9 @@ included, because that is what a robot waits for; the batch's compute time is a 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
 _LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.004, 0.006, 0.008, 0.01, 0.015, 0.02, 0.03, 0.05,
@@ -14,9 +17,16 @@ _RADIUS_BUCKETS = (0.0, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
 _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 
 
+@dataclass(frozen=True)
+class _FilterChildren:
+    latency: Any
+    radius: Any
+
+
 class Metrics:
     def __init__(self, registry: CollectorRegistry | None = None) -> None:
         self.registry = registry or CollectorRegistry()
+        self._children: dict[str, _FilterChildren] = {}
         r = self.registry
         self.step_latency = Histogram(
             "skeptic_step_latency_seconds",
@@ -73,6 +83,15 @@ class Metrics:
         self.fleet_moves = Counter(
             "skeptic_fleet_shard_moves_total", "Shards this worker started (in) or stopped "
             "(out) serving", ["direction"], registry=r)
+
+    def filter_children(self, name: str) -> _FilterChildren:
+        """A filter's labelled histograms, looked up once (a `labels()` call per step was a
+        measurable share of a batch's Python)."""
+        c = self._children.get(name)
+        if c is None:
+            c = self._children[name] = _FilterChildren(self.step_latency.labels(name),
+                                                       self.radius.labels(name))
+        return c
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -160,10 +160,15 @@ def test_many_episodes_share_batches_but_one_step_per_episode_per_batch() -> Non
         first = eng.submit(*_req("e0", 0))  # occupies the worker until the gate opens
         futs = [eng.submit(*_req(f"e{i}", t)) for t in range(3) for i in range(1, 9)]
         gate.set()
-        first.result(5)
-        for f in futs:
-            f.result(5)
+        answers = [first.result(5)] + [f.result(5) for f in futs]
         sizes = [len(b) for b in seen]
+        # the counters are added once a batch, and still count every step
+        text = eng.metrics.render().decode()
+        assert 'skeptic_steps_total{filter="pessimistic",kind="step"} 25.0' in text
+        assert 'skeptic_step_latency_seconds_count{filter="pessimistic"} 25.0' in text
+        assert 'skeptic_radius_count{filter="pessimistic"} 25.0' in text
+        stepped = sum(a.response["intervened"] for a in answers)
+        assert f'skeptic_interventions_total{{filter="pessimistic"}} {float(stepped)}' in text
         assert sum(sizes) == 1 + 24
         assert sizes == [1, 8, 8, 8], sizes  # the eight episodes' t = 0 went together, ...
         for batch in seen:  # never two steps of one episode (one state object) in a batch
