@@ -452,15 +452,16 @@ class StepEngine:
                 failures[i] = ProtocolError(422, "non_finite_model_output", str(e), None)
                 continue
             c = job.checked
-            records.append((job.req.episode_id, {
-                "t": job.req.t,
-                "nominal_action": [float(x) for x in c.nominal.reshape(-1)],
-                "executed_action": None if c.executed is None
-                else [float(x) for x in c.executed.reshape(-1)],
-                "obs_age": job.req.obs_age,
-                "err": decision.err,
-                "response": response,
-            }))
+            if self.audit is not None:  # the audit line, only when there is a log to write
+                records.append((job.req.episode_id, {
+                    "t": job.req.t,
+                    "nominal_action": [float(x) for x in c.nominal.reshape(-1)],
+                    "executed_action": None if c.executed is None
+                    else [float(x) for x in c.executed.reshape(-1)],
+                    "obs_age": job.req.obs_age,
+                    "err": decision.err,
+                    "response": response,
+                }))
             kept.append((i, (state, response, decision)))
         if self.audit is not None and records:
             try:
