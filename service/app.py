@@ -213,7 +213,7 @@ class StepRoute:
     def fast_route(self) -> FastRoute:
         """Small steps answered from the HTTP parser's callbacks, with the checks above."""
         limit = min(INLINE_PARSE_BYTES, self.runtime.max_body_bytes)
-        return FastRoute(ROUTE_STEP.encode(), limit, self._fast, self._finish)
+        return FastRoute(ROUTE_STEP.encode(), limit, self._fast, self._finish, self._timed_out)
 
     def _fast(self, headers: dict[bytes, bytes], body: bytes,
               arrival: float) -> Reply | Future[Answer]:
@@ -229,6 +229,11 @@ class StepRoute:
         except Exception as e:
             return self._failed(e)
         return Reply(200, answer.content_type, answer.body)
+
+    def _timed_out(self) -> Reply:
+        return self._failed(ProtocolError(
+            408, "body_timeout",
+            f"the body did not arrive within {self.runtime.config.body_timeout:g} s"))
 
     def _failed(self, e: Exception) -> Reply:
         if not isinstance(e, ProtocolError):

@@ -344,9 +344,10 @@ class StepEngine:
         while True:
             with self._cv:
                 while True:
-                    wait = self._linger(self.clock())
+                    now = self.clock()
+                    wait = self._linger(now)
                     if wait > 0:
-                        self._linger_until = self.clock() + wait
+                        self._linger_until = now + wait
                         self._idle = True
                         self._cv.wait(wait)
                         self._idle = False

@@ -82,8 +82,9 @@ def connection_cap(wanted: int) -> tuple[int, str | None]:
     return wanted, None
 
 
-class _HeaderDeadlines:
-    """Connections whose request headers are still arriving, swept a few times per timeout.
+class _Deadlines:
+    """Connections whose request headers (or fast-path body) are still arriving, swept a few
+    times per timeout.
 
     One sweep timer for the whole server instead of a timer armed and cancelled per request: a
     keep-alive robot at 15 Hz starts a request every 67 ms, and two timer heap operations per
@@ -130,12 +131,13 @@ class Reply(NamedTuple):
 class FastRoute:
     """One POST path answered from the parser's callbacks. `handle(headers, body, arrival)`
     returns a Reply, or a Future (resolved on any thread) that `finish` turns into one on the
-    event loop; neither may raise."""
+    event loop; neither may raise. `timed_out()`: the answer to a body that stops arriving."""
 
     path: bytes
     max_body: int
     handle: Callable[[dict[bytes, bytes], bytes, float], Reply | Future[Any]]
     finish: Callable[[Future[Any]], Reply]
+    timed_out: Callable[[], Reply]
 
 
 class _FastCycle:
@@ -143,11 +145,10 @@ class _FastCycle:
     uvicorn queues a pipelined request behind it and a shutdown waits for its answer."""
 
     __slots__ = ("body", "disconnected", "keep_alive", "message_event", "more_body",
-                 "response_complete", "response_started", "size")
+                 "response_complete", "response_started")
 
     def __init__(self, keep_alive: bool) -> None:
         self.body: list[bytes] = []
-        self.size = 0
         self.keep_alive = keep_alive
         self.more_body = True
         self.response_started = False
@@ -166,8 +167,8 @@ def _status_line(status: int) -> bytes:
 
 def _make_protocol(header_timeout: float, fast: FastRoute | None = None,
                    body_timeout: float = 10.0) -> type:
-    deadlines = _HeaderDeadlines(header_timeout)
-    bodies = _HeaderDeadlines(body_timeout, "_expire_body")
+    deadlines = _Deadlines(header_timeout)
+    bodies = _Deadlines(body_timeout, "_expire_body")
     """Fast-path requests whose body is still arriving (the ASGI route times its own)."""
 
     class HeaderTimeoutProtocol(_Base):  # type: ignore[valid-type,misc]
@@ -233,17 +234,15 @@ def _make_protocol(header_timeout: float, fast: FastRoute | None = None,
         def _expire_body(self) -> None:
             cycle = self.cycle
             if isinstance(cycle, _FastCycle) and cycle.more_body:
+                assert fast is not None
                 cycle.keep_alive = False
-                msg = (b'{"error":{"code":"body_timeout",'
-                       b'"message":"the body did not arrive in time","field":null}}')
-                self._fast_write(cycle, Reply(408, "application/json", msg))
+                self._fast_write(cycle, fast.timed_out())
 
         def on_body(self, body: bytes) -> None:
             cycle = self.cycle
             if isinstance(cycle, _FastCycle):
-                if cycle.more_body:
+                if cycle.more_body:  # the parser stops at the Content-Length (at most max_body)
                     cycle.body.append(body)
-                    cycle.size += len(body)
                 return
             super().on_body(body)
 

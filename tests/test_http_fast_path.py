@@ -172,3 +172,5 @@ def test_what_the_fast_path_does_not_take_is_still_answered(
         status, _, answer = _read_answers(s, 1)[0]
         assert status == 408 and json.loads(answer)["error"]["code"] == "body_timeout"
         assert s.recv(1) == b""
+    text = httpx.get(svc.url + "/metrics", headers={"Authorization": f"Bearer {TOKEN}"}).text
+    assert 'skeptic_request_errors_total{code="body_timeout"} 1.0' in text  # counted as ASGI's
