@@ -23,6 +23,7 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 import http
 import logging
 import resource
@@ -157,7 +158,9 @@ class _FastCycle:
         self.message_event = asyncio.Event()
 
 
+@functools.cache
 def _status_line(status: int) -> bytes:
+    """Built once per status, not once per answer."""
     try:
         phrase = http.HTTPStatus(status).phrase
     except ValueError:
