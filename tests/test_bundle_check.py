@@ -28,7 +28,8 @@ def _failures(bundle: Path, key: Path | None = None) -> dict[str, str]:
     return {c.name: c.detail for c in check(bundle, key).checks if c.status == "FAIL"}
 
 
-@pytest.mark.parametrize("name", ["toy", "dubins", "franka", "stack_cube"])
+@pytest.mark.parametrize("name", ["toy", "dubins", "franka", "stack_cube", "dubins_int8",
+                                  "franka_int8"])
 def test_the_committed_bundles_pass_every_check(name: str) -> None:
     r = subprocess.run(
         [sys.executable, "-c",

@@ -195,7 +195,8 @@ def test_the_digest_changes_with_any_manifest_byte(tmp_path: Path) -> None:
     assert bundle_digest(b) == base == Bundle.load(b).digest
 
 
-@pytest.mark.parametrize("name", ["toy", "dubins", "franka", "stack_cube"])
+@pytest.mark.parametrize("name", ["toy", "dubins", "franka", "stack_cube", "dubins_int8",
+                                  "franka_int8"])
 def test_the_committed_bundles_verify_against_the_committed_key(name: str) -> None:
     b = Bundle.load(ROOT / "exported_models" / name, trusted_key=COMMITTED_KEY)
     assert b.verified and b.signer == key_id(load_public_key(COMMITTED_KEY))

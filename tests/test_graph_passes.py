@@ -135,7 +135,7 @@ def _unfused_copy(tmp_path: Path) -> Path:
 
 
 def test_the_shipped_bundles_are_already_rewritten(tmp_path: Path) -> None:
-    for name in ("dubins", "franka", "toy"):
+    for name in ("dubins", "franka", "toy", "dubins_int8", "franka_int8"):
         dst = tmp_path / name
         shutil.copytree(REPO / "exported_models" / name, dst)
         manifest = (dst / "manifest.json").read_bytes()

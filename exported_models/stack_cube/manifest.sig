@@ -2,6 +2,6 @@
   "format": "skeptic-bundle-signature/1",
   "algorithm": "ed25519",
   "digest": "51a0768a9193171a180af614a27ca1e197a870326b8f7ea0adfd942de40808c1",
-  "key_id": "ff91e6ed2f0be265",
-  "signature": "y3MLkJTy9+sz3kzE7fvJp2Kp9vpdpFdlKvXAFug5xZC+MxOp/OLsstifu19p8IRoj94SQ9RT3BimagiRQBV4Cg=="
+  "key_id": "8ab435ed14df16e0",
+  "signature": "FpTwqEY+5EwhRTmEDJ4X4FHzxHf/m6ZQv63IKLfqDiCF/GASX6AkLwT1u9qo4RIjmsxD3iUpRBK3TNs/+2/qDg=="
 }
