@@ -26,6 +26,7 @@ from types import FrameType
 
 from service.app import create_app
 from service.bundle import BundleError
+from service.collector import freeze_startup, watch_pauses
 from service.filters import MAX_ERROR_STEPS
 from service.protocol import FILTERS, MAX_OBS_AGE
 from service.runtime import DEFAULT_ACI_WINDOW, Runtime, ServiceConfig
@@ -86,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fast-path", action=argparse.BooleanOptionalAction, default=d.fast_path,
                    help="answer small POST /step requests from the HTTP parser's callbacks, "
                         "without ASGI (default: on)")
+    p.add_argument("--gc-freeze", action=argparse.BooleanOptionalAction, default=d.gc_freeze,
+                   help="once started, freeze the objects start-up built out of the garbage "
+                        "collector's full scans, which else pause every step (default: on)")
     p.add_argument("--linger-ms", type=float, default=d.linger_ms,
                    help="under load, how long a batch may wait for more steps to join it; never "
                         "past a step's deadline, never for a lone robot (default: %(default)s)")
@@ -193,7 +197,8 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         max_episodes_per_client=a.max_episodes_per_client, delta=a.delta,
         pgd_steps=a.pgd_steps, pgd_restarts=a.pgd_restarts, warm_start=a.warm_start,
         seed=a.seed, start_radius=a.start_radius, intra_op_threads=a.threads, fsync=a.fsync,
-        encoder_threads=a.encoder_threads, fast_path=a.fast_path, linger_ms=a.linger_ms,
+        encoder_threads=a.encoder_threads, fast_path=a.fast_path, gc_freeze=a.gc_freeze,
+        linger_ms=a.linger_ms,
         aci_window=a.aci_window, max_batch=a.max_batch,
         max_obs_age=a.max_obs_age, error_steps=a.error_steps,
         deadline_ms=a.deadline_ms, max_body_bytes=a.max_body_bytes,
@@ -229,6 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     runtime.warm_up()
+    watch_pauses(runtime.metrics.gc_pause)
     endpoint = None
     if config.zenoh:
         from service.zenoh_endpoint import ZenohEndpoint, ZenohSettings
@@ -255,6 +261,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"(filter {runtime.store.config.default_filter})", flush=True)
             app = create_app(runtime)
             route = app.step_route
+            if config.gc_freeze:
+                freeze_startup()
             serve(app, HttpSettings(
                 host=config.host, port=config.port, header_timeout=config.header_timeout,
                 body_timeout=config.body_timeout, max_connections=config.max_connections),
@@ -262,6 +270,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(f"skeptic: serving bundle {runtime.bundle.name} {runtime.bundle.version} over "
                   f"zenoh only (filter {runtime.store.config.default_filter})", flush=True)
+            if config.gc_freeze:
+                freeze_startup()
             forever = threading.Event()
             while not forever.wait(1.0):
                 pass

@@ -15,6 +15,7 @@ _LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.004, 0.006, 0.008, 0.01, 0.015, 0.02
                     0.0667, 0.1, 0.25, 1.0)
 _RADIUS_BUCKETS = (0.0, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
 _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+_GC_BUCKETS = (0.0001, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25)
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,9 @@ class Metrics:
             registry=r)
         self.http_fast = self.http_steps.labels("fast")
         self.http_asgi = self.http_steps.labels("asgi")
+        self.gc_pause = Histogram(
+            "skeptic_gc_pause_seconds", "Cyclic garbage collections (every thread waits for "
+            "one), by generation", ["generation"], buckets=_GC_BUCKETS, registry=r)
         self.episodes_live = Gauge("skeptic_episodes_live", "Episodes held in memory", registry=r)
         self.evictions = Counter(
             "skeptic_episodes_evicted_total", "Episodes evicted after their TTL", registry=r

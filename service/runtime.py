@@ -88,6 +88,8 @@ class ServiceConfig:
     """Serve HTTP (uvicorn); off with --no-http for a zenoh-only service."""
     fast_path: bool = True
     """Small POST /step requests answered from the HTTP parser's callbacks (service.http_server)."""
+    gc_freeze: bool = True
+    """Freeze what start-up built out of the garbage collector's scans (service.collector)."""
     zenoh_listen: tuple[str, ...] = ()
     zenoh_connect: tuple[str, ...] = ()
     zenoh_mode: str = "peer"
