@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections import deque
+from array import array
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeGuard
@@ -167,9 +167,12 @@ class AdaptiveConformal:
         self._quantile = math.inf
         self._steps = 0
         self._errors = 0
-        # Arrival order (for window eviction and snapshots) and a sorted copy (for the quantile).
-        self._arrivals: deque[float] = deque()
-        self._sorted: list[float] = []
+        # Arrival order (for window eviction and snapshots) and a sorted copy (for the quantile),
+        # as float64 arrays: the garbage collector does not track them, where a deque and a list
+        # of 1,024 floats per episode (copied every step) were most of what each young-generation
+        # collection walked, about 1 ms a collection in a service of 32 robots.
+        self._arrivals = array("d")
+        self._sorted = array("d")
 
     @property
     def config(self) -> ACIConfig:
@@ -211,7 +214,7 @@ class AdaptiveConformal:
     @property
     def scores(self) -> tuple[float, ...]:
         """The kept scores in arrival order (the last `window` of them if a window is set)."""
-        return tuple(self._arrivals)
+        return tuple(self._arrivals.tolist())
 
     def update(self, score: float) -> ACIUpdate:
         """Score e_t against q_t, step alpha, then recompute q_{t+1} from the kept scores."""
@@ -222,7 +225,7 @@ class AdaptiveConformal:
         self._arrivals.append(value)
         bisect.insort(self._sorted, value)
         if cfg.window is not None and len(self._arrivals) > cfg.window:
-            old = self._arrivals.popleft()
+            old = self._arrivals.pop(0)
             # Equal floats are interchangeable in the sorted list, so any matching index will do.
             del self._sorted[bisect.bisect_left(self._sorted, old)]
         self._quantile = _order_statistic(self._sorted, self._alpha)
@@ -233,13 +236,13 @@ class AdaptiveConformal:
     def copy(self) -> AdaptiveConformal:
         """An independent copy (the filter updates a copy and commits it only on success).
 
-        Copies the two score containers directly: ``copy.deepcopy`` walks every float and cost
-        2.7 ms at 9,000 scores, ten minutes of an episode at 15 Hz.
+        Copies the two score arrays directly (a memcpy each): ``copy.deepcopy`` walked every
+        float and cost 2.7 ms at 9,000 scores, ten minutes of an episode at 15 Hz.
         """
         new = AdaptiveConformal.__new__(AdaptiveConformal)
         new.__dict__.update(self.__dict__)
-        new._arrivals = deque(self._arrivals)
-        new._sorted = self._sorted.copy()
+        new._arrivals = self._arrivals[:]
+        new._sorted = self._sorted[:]
         return new
 
     def to_dict(self) -> dict[str, Any]:
@@ -257,7 +260,7 @@ class AdaptiveConformal:
             "quantile": _encode(self._quantile),
             "steps": self._steps,
             "errors": self._errors,
-            "scores": list(self._arrivals),
+            "scores": self._arrivals.tolist(),
         }
 
     @classmethod
@@ -305,6 +308,6 @@ class AdaptiveConformal:
         obj._quantile = quantile
         obj._steps = steps
         obj._errors = errors
-        obj._arrivals = deque(scores)
-        obj._sorted = sorted(scores)
+        obj._arrivals = array("d", scores)
+        obj._sorted = array("d", sorted(scores))
         return obj

@@ -464,3 +464,22 @@ def test_episode_radii_replays_the_service_from_the_anchor() -> None:
     assert episode_radii([99.0, *scores[1:]], cfg) == episode_radii([0.0, *scores[1:]], cfg)
     assert max(radii) <= cfg.q_max and min(radii[1:]) < cfg.q_max
 
+
+
+def test_a_long_episode_state_gives_the_collector_nothing_to_walk() -> None:
+    # the kept scores live in float arrays, which hold no Python objects for the cyclic
+    # collector to walk: a deque and a list of 1,024 floats per live episode (copied every step)
+    # were what every young collection walked
+    import gc
+    from array import array
+
+    a = AdaptiveConformal(ACIConfig(window=1024))
+    for t in range(3000):
+        a.update(float(t % 97))
+    b = a.copy()
+    held = [v for v in vars(b).values() if isinstance(v, array)]
+    assert len(held) == 2 and all(len(v) == 1024 for v in held)
+    walked = {k: len(gc.get_referents(v)) for k, v in vars(b).items() if gc.is_tracked(v)}
+    assert max(walked.values()) <= 8, walked  # nothing the collector walks grows with t
+    b.update(1.0)  # the copy moves on without touching the original's arrays
+    assert a.scores[-1] == float(2999 % 97) and b.scores[-1] == 1.0 and a.steps == 3000
