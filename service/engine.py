@@ -45,6 +45,10 @@ log = logging.getLogger("skeptic.engine")
 RATE_MEMORY = 0.5
 """Seconds over which the arrival rate is averaged (a few 15 Hz periods)."""
 
+ACTIVE_MEMORY = 1.0
+"""An episode that stepped within this many seconds may send another step into a lingering
+batch; only such episodes, and none with a step already queued or in flight, are waited for."""
+
 
 @dataclass(frozen=True)
 class EngineConfig:
@@ -187,6 +191,8 @@ class StepEngine:
         self._rate = 0.0
         self._rate_at = clock()
         """Steps arriving per second (exponentially forgotten over RATE_MEMORY seconds)."""
+        self._seen: dict[str, float] = {}
+        """Episode id -> its last admitted arrival, oldest first (ACTIVE_MEMORY)."""
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -263,7 +269,7 @@ class StepEngine:
                     f"{wait_ms:.0f} ms, past its deadline of {deadline_ms:.0f} ms",
                     retry_after=max(expected - now, 0.001))
             self._mark_unsaturated(now)
-            self._arrived(now)  # admitted steps only: refused ones join no batch
+            self._arrived(now, eid)  # admitted steps only: refused ones join no batch
             if waiting is None:
                 self._busy[eid] = collections.deque()
                 self._ready.append(job)
@@ -276,12 +282,27 @@ class StepEngine:
             self.metrics.queue_depth.set(self._queued)
         return job.future
 
-    def _arrived(self, now: float) -> None:
+    def _arrived(self, now: float, episode_id: str) -> None:
         """One more step admitted: the rate decays by exp(-dt / RATE_MEMORY) and gains one.
         Counting refused steps too would predict batches they never join, and refuse more."""
         dt = max(now - self._rate_at, 0.0)
         self._rate = self._rate * math.exp(-dt / RATE_MEMORY) + 1.0 / RATE_MEMORY
         self._rate_at = now
+        self._seen.pop(episode_id, None)
+        self._seen[episode_id] = now
+
+    def _joinable(self, now: float) -> int:
+        """Episodes that could still send a step into the next batch: those active within
+        ACTIVE_MEMORY without a step queued or in flight (one step per episode at a time, so a
+        lone client stepping as fast as it is answered is never waited for: its next step
+        cannot come before this one's answer)."""
+        seen, cutoff = self._seen, now - ACTIVE_MEMORY
+        while seen:
+            oldest = next(iter(seen))
+            if seen[oldest] >= cutoff:
+                break
+            del seen[oldest]
+        return max(len(seen) - len(self._busy), 0)
 
     def _expected_finish(self, now: float, behind: bool) -> float:
         """When a step admitted now would be answered: after the batch in flight, the full
@@ -293,7 +314,7 @@ class StepEngine:
         mb = self.config.max_batch
         start = max(now, self._batch_end, self._linger_until)
         full, rest = divmod(len(self._ready), mb)
-        joining = self._rate * (start - now)
+        joining = min(self._rate * (start - now), self._joinable(now))
         own = min(rest + 1 + joining, mb)
         t = start + full * self.cost.predict(mb) + self.cost.predict(own)
         if behind:
@@ -325,17 +346,19 @@ class StepEngine:
 
     def _linger(self, now: float) -> float:
         """Seconds the next batch should wait for more steps (under the lock; 0: start now).
-        Only while another step is expected within the wait (the admitted rate), and never
-        past what the batch's earliest deadline leaves after its own predicted cost."""
+        Only while another step is expected within the wait (the admitted rate, and no more
+        than the episodes that could send one), and never past what the batch's earliest
+        deadline leaves after its own predicted cost."""
         cfg = self.config
         ready = self._ready
         if cfg.linger_ms <= 0 or not ready or len(ready) >= cfg.max_batch or self._stopping:
             return 0.0
         rate = self._rate * math.exp(-max(now - self._rate_at, 0.0) / RATE_MEMORY)
         until = ready[0].arrival + cfg.linger_ms / 1e3
-        if rate * (until - now) < 1.0:
+        expected = min(rate * (until - now), self._joinable(now))
+        if expected < 1.0:
             return 0.0
-        n = min(len(ready) + rate * (until - now), cfg.max_batch)
+        n = min(len(ready) + expected, cfg.max_batch)
         due = min(job.deadline for job in itertools.islice(ready, cfg.max_batch))
         until = min(until, due - self.cost.predict(n) - cfg.slack_ms / 1e3)
         return max(until - now, 0.0)

@@ -3,6 +3,7 @@ admission by expected wait, retries, failures that stay in their row, and bounde
 
 from __future__ import annotations
 
+import collections
 import math
 import threading
 import time
@@ -247,6 +248,7 @@ def test_admission_counts_the_steps_that_will_join_its_batch() -> None:
         eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.0, 0.002, 1.0
         eng._batch_end = now[0] + 0.040  # the batch in flight ends in 40 ms
         eng._rate, eng._rate_at = 0.0, now[0]
+        eng._seen.update({f"robot{i}": now[0] for i in range(60)})  # a fleet that could join
         assert eng._expected_finish(now[0], behind=False) == pytest.approx(100.042)
         eng._rate = 500.0  # 20 more steps arrive before the next batch starts
         assert eng._expected_finish(now[0], behind=False) == pytest.approx(100.040 + 0.002 * 21)
@@ -361,12 +363,38 @@ def test_a_lone_robot_never_waits_for_a_batch_to_gather() -> None:
         eng._ready.append(job)
         eng._rate, eng._rate_at = 15.0, now  # one robot at 15 Hz: 0.75 arrivals in 50 ms
         assert eng._linger(now) == 0.0
-        eng._rate = 200.0  # a fleet: 10 expected in 50 ms, so the batch waits for them
+        eng._rate = 200.0  # at a fleet's rate, but no other episode has stepped: nobody to wait for
+        assert eng._linger(now) == 0.0
+        eng._seen.update({f"robot{i}": now for i in range(20)})
+        # a fleet of 20: 10 expected in 50 ms, so the batch waits for them
         assert eng._linger(now) == pytest.approx(0.050, abs=1e-6)
         eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.030, 0.0, 1.0
         # never past the deadline: 66.7 ms - a 30 ms batch - 3 ms of slack leaves 33.7 ms
         assert eng._linger(now) == pytest.approx(0.0667 - 0.030 - 0.003, abs=1e-6)
         eng._ready.clear()
+    finally:
+        eng.stop()
+
+
+def test_a_lone_client_stepping_as_fast_as_it_is_answered_is_never_waited_for() -> None:
+    # its next step cannot arrive before this one's answer, whatever its rate says: a replay
+    # or a 100 Hz robot made every step wait out the whole linger
+    eng = _engine(linger_ms=60_000.0)
+    try:
+        t0 = time.monotonic()
+        for t in range(40):
+            assert eng.submit(*_req("fast", t)).result(10).response["t"] == t
+        assert eng._rate > 30  # a rate that alone would have asked for the linger...
+        assert time.monotonic() - t0 < 30  # ...and 40 minute-long waits did not happen
+        eng._seen.update({"other": eng.clock()})  # another robot that could join: wait again
+        req, checked = _req("fast", 40)
+        now = eng.clock()
+        eng._ready.append(_Job(req, checked, now, "application/json", None,
+                               deadline=now + 120.0))
+        eng._busy["fast"] = collections.deque()
+        assert eng._linger(now) > 1.0
+        eng._ready.clear()
+        eng._busy.clear()
     finally:
         eng.stop()
 
@@ -383,6 +411,7 @@ def test_under_load_a_batch_waits_for_the_steps_about_to_arrive() -> None:
     eng.safety.step_batch = spy  # type: ignore[method-assign]
     try:
         eng._rate, eng._rate_at = 1000.0, eng.clock()  # a busy fleet
+        eng._seen.update({f"fleet{i}": eng.clock() for i in range(6)})
         futs = []
         for i in range(6):
             futs.append(eng.submit(*_req(f"fleet{i}", 0, deadline_ms=60_000.0)))
