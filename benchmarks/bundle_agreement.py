@@ -20,7 +20,6 @@ far the values and the radius moved.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.staleness_scores import DEFAULT_SET, load_frames, render, save_frames
+from clients.records import write_json
 from service.bundle import Bundle
 from service.filters import FilterSettings, SafetyFilter, StepInput
 from service.latent import LatentModel
@@ -236,8 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in res["filters"]:
         print(render_line(r))
     if cfg.json is not None:
-        cfg.json.parent.mkdir(parents=True, exist_ok=True)
-        cfg.json.write_text(json.dumps(res, indent=2) + "\n")
+        write_json(cfg.json, res)
     return 0
 
 

@@ -18,6 +18,8 @@ from service.bundle import Bundle
 from training.quantize import QuantizeConfig, quantize_bundle, wide_convs
 from training.quantize import main as quantize_main
 
+pytestmark = [pytest.mark.train, pytest.mark.sim]  # onnx's quantizer; the Dubins simulator
+
 REPO = Path(__file__).resolve().parents[1]
 DUBINS = REPO / "exported_models" / "dubins"
 
