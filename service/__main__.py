@@ -92,7 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "collector's full scans, which else pause every step (default: on)")
     p.add_argument("--linger-ms", type=float, default=d.linger_ms,
                    help="under load, how long a batch may wait for more steps to join it; never "
-                        "past a step's deadline, never for a lone robot (default: %(default)s)")
+                        "past a step's deadline, only for robots that could send one (default: "
+                        "%(default)s)")
     p.add_argument("--aci-window", type=int, default=d.aci_window,
                    help="scores ACI keeps per episode at most, whatever the bundle says "
                         f"(default: {DEFAULT_ACI_WINDOW}; bounds memory and step time)")

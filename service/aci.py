@@ -168,9 +168,9 @@ class AdaptiveConformal:
         self._steps = 0
         self._errors = 0
         # Arrival order (for window eviction and snapshots) and a sorted copy (for the quantile),
-        # as float64 arrays: the garbage collector does not track them, where a deque and a list
-        # of 1,024 floats per episode (copied every step) were most of what each young-generation
-        # collection walked, about 1 ms a collection in a service of 32 robots.
+        # as float64 arrays, which hold no Python objects for the garbage collector to walk: a
+        # deque and a list of 1,024 floats per episode (copied every step) were most of what each
+        # young-generation collection walked, about 1 ms a collection in a service of 32 robots.
         self._arrivals = array("d")
         self._sorted = array("d")
 

@@ -6,7 +6,7 @@ as the process, and a full collection over them paused every thread of the Frank
 52 to 64 ms, a few times a minute: every robot's step in flight, and every refusal, waited for
 it (refusal p99 about 60 ms at 48 robots). `gc.freeze()` moves them to a permanent generation
 the collector no longer scans; full collections then cover only what the service made since
-(episode state, caches) and took 2.5 ms. Cycles made later are still collected as before.
+(episode state, caches) and took 2 to 4 ms. Cycles made later are still collected as before.
 
 `watch_pauses` times every collection into `skeptic_gc_pause_seconds{generation}`, so an operator
 sees the pauses a robot's step can be stuck behind.
@@ -29,8 +29,8 @@ def freeze_startup() -> int:
 
 def watch_pauses(histogram: Any) -> Callable[[str, dict[str, Any]], None]:
     """Time every collection into `histogram` (labelled by generation); returns the callback,
-    which `gc.callbacks.remove` takes out again. The clock is per thread of the collection: a
-    collection runs to its end in the thread that started it."""
+    which `gc.callbacks.remove` takes out again. One clock is enough: a collection holds the GIL
+    from its start to its stop, so two never overlap."""
     started: dict[str, float] = {}
     children = [histogram.labels(str(g)) for g in range(3)]
 
