@@ -26,7 +26,7 @@ from types import FrameType
 
 from service.app import create_app
 from service.bundle import BundleError
-from service.collector import freeze_startup, watch_pauses
+from service.collector import settle
 from service.filters import MAX_ERROR_STEPS
 from service.protocol import FILTERS, MAX_OBS_AGE
 from service.runtime import DEFAULT_ACI_WINDOW, Runtime, ServiceConfig
@@ -90,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gc-freeze", action=argparse.BooleanOptionalAction, default=d.gc_freeze,
                    help="once started, freeze the objects start-up built out of the garbage "
                         "collector's full scans, which else pause every step (default: on)")
+    p.add_argument("--gc-young-threshold", type=int, default=d.gc_young_threshold, metavar="N",
+                   help="net new containers between the collector's young collections; 0 keeps "
+                        "CPython's 700 (default: %(default)s)")
     p.add_argument("--linger-ms", type=float, default=d.linger_ms,
                    help="under load, how long a batch may wait for more steps to join it; never "
                         "past a step's deadline, only for robots that could send one (default: "
@@ -150,6 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
 def parse_args(argv: list[str] | None = None) -> ServiceConfig:
     p = build_parser()
     a = p.parse_args(argv)
+    if a.gc_young_threshold < 0:
+        p.error(f"--gc-young-threshold must be >= 0 (got {a.gc_young_threshold})")
     if not 0 < a.port < 65536:
         p.error(f"--port {a.port} is not a TCP port")
     if a.max_episodes < 1:
@@ -199,6 +204,7 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         pgd_steps=a.pgd_steps, pgd_restarts=a.pgd_restarts, warm_start=a.warm_start,
         seed=a.seed, start_radius=a.start_radius, intra_op_threads=a.threads, fsync=a.fsync,
         encoder_threads=a.encoder_threads, fast_path=a.fast_path, gc_freeze=a.gc_freeze,
+        gc_young_threshold=a.gc_young_threshold,
         linger_ms=a.linger_ms,
         aci_window=a.aci_window, max_batch=a.max_batch,
         max_obs_age=a.max_obs_age, error_steps=a.error_steps,
@@ -235,7 +241,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     runtime.warm_up()
-    watch_pauses(runtime.metrics.gc_pause)
     endpoint = None
     if config.zenoh:
         from service.zenoh_endpoint import ZenohEndpoint, ZenohSettings
@@ -262,8 +267,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"(filter {runtime.store.config.default_filter})", flush=True)
             app = create_app(runtime)
             route = app.step_route
-            if config.gc_freeze:
-                freeze_startup()
+            settle(runtime.metrics.gc_pause, freeze=config.gc_freeze,
+                   young_threshold=config.gc_young_threshold)
             serve(app, HttpSettings(
                 host=config.host, port=config.port, header_timeout=config.header_timeout,
                 body_timeout=config.body_timeout, max_connections=config.max_connections),
@@ -271,8 +276,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(f"skeptic: serving bundle {runtime.bundle.name} {runtime.bundle.version} over "
                   f"zenoh only (filter {runtime.store.config.default_filter})", flush=True)
-            if config.gc_freeze:
-                freeze_startup()
+            settle(runtime.metrics.gc_pause, freeze=config.gc_freeze,
+                   young_threshold=config.gc_young_threshold)
             forever = threading.Event()
             while not forever.wait(1.0):
                 pass

@@ -8,8 +8,14 @@ it (refusal p99 about 60 ms at 48 robots). `gc.freeze()` moves them to a permane
 the collector no longer scans; full collections then cover only what the service made since
 (episode state, caches) and took 2 to 4 ms. Cycles made later are still collected as before.
 
-`watch_pauses` times every collection into `skeptic_gc_pause_seconds{generation}`, so an operator
-sees the pauses a robot's step can be stuck behind.
+Young collections ran about 90 times in 15 s of a Dubins service at 48 robots, 1 ms each (85 ms
+in all, each one pausing every thread): a step allocates far more than the default threshold of
+700 containers, and nearly all of it is freed by reference counting anyway. At a threshold of
+7,000 there were 2 in the same time (2.2 to 2.7 ms each).
+
+`settle` does both once the service has started, then times every later collection into
+`skeptic_gc_pause_seconds{generation}`, so an operator sees the pauses a robot's step can be stuck
+behind (the freeze's own collection is not counted).
 """
 
 from __future__ import annotations
@@ -18,6 +24,21 @@ import gc
 import time
 from collections.abc import Callable
 from typing import Any
+
+YOUNG_THRESHOLD = 7000
+"""Net new containers between young collections (CPython's default is 700)."""
+
+
+def settle(histogram: Any, *, freeze: bool = True, young_threshold: int = YOUNG_THRESHOLD) -> None:
+    """The service's collector policy, applied once start-up is done: freeze what start-up built
+    (`freeze`), collect the young generation every `young_threshold` net new containers (0:
+    CPython's default), and time every collection from then on."""
+    if freeze:
+        freeze_startup()
+    if young_threshold > 0:
+        _, older, oldest = gc.get_threshold()
+        gc.set_threshold(young_threshold, older, oldest)
+    watch_pauses(histogram)
 
 
 def freeze_startup() -> int:

@@ -19,6 +19,7 @@ import numpy as np
 from service.audit import DEFAULT_SEGMENT_BYTES, AuditLog
 from service.auth import Tokens
 from service.bundle import Bundle, BundleError, Manifest, SessionOptions
+from service.collector import YOUNG_THRESHOLD
 from service.engine import Answer, EngineConfig, StepEngine
 from service.episodes import EpisodeStore, StoreConfig
 from service.filters import FilterSettings, SafetyFilter, StepInput
@@ -90,6 +91,8 @@ class ServiceConfig:
     """Small POST /step requests answered from the HTTP parser's callbacks (service.http_server)."""
     gc_freeze: bool = True
     """Freeze what start-up built out of the garbage collector's scans (service.collector)."""
+    gc_young_threshold: int = YOUNG_THRESHOLD
+    """Net new containers between young collections (service.collector; 0: CPython's 700)."""
     zenoh_listen: tuple[str, ...] = ()
     zenoh_connect: tuple[str, ...] = ()
     zenoh_mode: str = "peer"

@@ -9,7 +9,7 @@ from collections.abc import Iterator
 import pytest
 
 from service.__main__ import parse_args
-from service.collector import freeze_startup
+from service.collector import YOUNG_THRESHOLD, freeze_startup, settle
 
 TOY = "exported_models/toy"
 
@@ -43,8 +43,34 @@ def test_freezing_moves_what_is_alive_out_of_the_scans(unfrozen: None) -> None:
 
 
 def test_the_service_freezes_by_default_and_can_be_told_not_to() -> None:
-    assert parse_args(["--bundle", TOY]).gc_freeze is True
-    assert parse_args(["--bundle", TOY, "--no-gc-freeze"]).gc_freeze is False
+    d = parse_args(["--bundle", TOY])
+    assert d.gc_freeze is True and d.gc_young_threshold == YOUNG_THRESHOLD > 700
+    c = parse_args(["--bundle", TOY, "--no-gc-freeze", "--gc-young-threshold", "0"])
+    assert c.gc_freeze is False and c.gc_young_threshold == 0
+    with pytest.raises(SystemExit):
+        parse_args(["--bundle", TOY, "--gc-young-threshold", "-1"])
+
+
+def test_settling_freezes_raises_the_young_threshold_and_times_only_what_follows(
+        unfrozen: None) -> None:
+    from service.metrics import Metrics
+
+    before = gc.get_threshold()
+    callbacks = list(gc.callbacks)
+    m = Metrics()
+    try:
+        settle(m.gc_pause, young_threshold=5000)
+        assert gc.get_freeze_count() > 0
+        assert gc.get_threshold() == (5000, *before[1:])
+        # the freeze's own full collection is not counted as a pause of the running service
+        assert 'skeptic_gc_pause_seconds_count{generation="2"} 0.0' in m.render().decode()
+        gc.collect(2)
+        assert 'skeptic_gc_pause_seconds_count{generation="2"} 1.0' in m.render().decode()
+        settle(Metrics().gc_pause, freeze=False, young_threshold=0)  # 0 leaves it as it is
+        assert gc.get_threshold()[0] == 5000
+    finally:
+        gc.set_threshold(*before)
+        gc.callbacks[:] = callbacks
 
 
 def test_every_collection_is_timed_by_generation() -> None:
