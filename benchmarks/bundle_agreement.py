@@ -29,6 +29,7 @@ import numpy as np
 
 from benchmarks.staleness_scores import DEFAULT_SET, load_frames, render, save_frames
 from clients.records import write_json
+from clients.replay import ReplayEpisode
 from service.bundle import Bundle
 from service.filters import FilterSettings, SafetyFilter, StepInput
 from service.latent import LatentModel
@@ -84,17 +85,21 @@ def run_filter(bundle: Path, episodes: list[dict[str, Any]], mode: str,
 
 def _counts(episodes: list[dict[str, Any]], runs: list[dict[str, np.ndarray]],
             lead: int) -> dict[str, int]:
-    rescued = preserved = failures = successes = 0
+    """The replay study's counts, by its own rules (`clients.replay.ReplayEpisode`): the frames
+    stop at the recorded failure, so a failure's step is the episode's length."""
+    eps = []
     for ep, r in zip(episodes, runs, strict=True):
         hits = np.flatnonzero(r["intervened"])
-        if ep["outcome"] == "failure":
-            failures += 1
-            rescued += int(len(hits) > 0 and hits[0] <= len(ep["actions"]) - lead)
-        else:
-            successes += 1
-            preserved += int(len(hits) == 0)
-    return {"failures": failures, "rescued": rescued, "successes": successes,
-            "preserved": preserved}
+        n = len(ep["actions"])
+        failed = ep["outcome"] == "failure"
+        eps.append(ReplayEpisode(seed=int(ep["seed"]), recorded=ep["outcome"],
+                                 outcome="failure" if failed else "success", steps=n,
+                                 failure_step=n if failed else None,
+                                 first_intervention=int(hits[0]) if len(hits) else None,
+                                 interventions=len(hits)))
+    fails = [e for e in eps if e.outcome == "failure"]
+    return {"failures": len(fails), "rescued": sum(e.rescued(lead) for e in fails),
+            "successes": len(eps) - len(fails), "preserved": sum(e.preserved() for e in eps)}
 
 
 def _q(x: np.ndarray) -> dict[str, float]:
