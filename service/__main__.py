@@ -258,17 +258,18 @@ def main(argv: list[str] | None = None) -> int:
     # uvicorn restores the handlers it found and re-raises the signal after its shutdown, so
     # SIGTERM reaches this handler either way and the finally below closes zenoh
     signal.signal(signal.SIGTERM, _on_signal)
+    app = create_app(runtime) if config.http else None
+    # what start-up built (the app included) is frozen before the first request
+    settle(runtime.metrics.gc_pause, freeze=config.gc_freeze,
+           young_threshold=config.gc_young_threshold)
     try:
-        if config.http:
+        if app is not None:
             from service.http_server import HttpSettings, serve
 
             print(f"skeptic: serving bundle {runtime.bundle.name} {runtime.bundle.version} on "
                   f"http://{config.host}:{config.port} "
                   f"(filter {runtime.store.config.default_filter})", flush=True)
-            app = create_app(runtime)
             route = app.step_route
-            settle(runtime.metrics.gc_pause, freeze=config.gc_freeze,
-                   young_threshold=config.gc_young_threshold)
             serve(app, HttpSettings(
                 host=config.host, port=config.port, header_timeout=config.header_timeout,
                 body_timeout=config.body_timeout, max_connections=config.max_connections),
@@ -276,8 +277,6 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(f"skeptic: serving bundle {runtime.bundle.name} {runtime.bundle.version} over "
                   f"zenoh only (filter {runtime.store.config.default_filter})", flush=True)
-            settle(runtime.metrics.gc_pause, freeze=config.gc_freeze,
-                   young_threshold=config.gc_young_threshold)
             forever = threading.Event()
             while not forever.wait(1.0):
                 pass

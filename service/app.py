@@ -231,9 +231,12 @@ class StepRoute:
         return Reply(200, answer.content_type, answer.body)
 
     def _timed_out(self) -> Reply:
-        return self._failed(ProtocolError(
-            408, "body_timeout",
-            f"the body did not arrive within {self.runtime.config.body_timeout:g} s"))
+        return self._failed(self._body_timeout())
+
+    def _body_timeout(self) -> ProtocolError:
+        """The one 408 of both routes, fast and ASGI."""
+        return ProtocolError(408, "body_timeout", "the body did not arrive within "
+                             f"{self.runtime.config.body_timeout:g} s")
 
     def _failed(self, e: Exception) -> Reply:
         if not isinstance(e, ProtocolError):
@@ -259,8 +262,7 @@ class StepRoute:
                     if not msg.get("more_body", False):
                         return b"".join(chunks)
         except TimeoutError as e:
-            raise ProtocolError(408, "body_timeout",
-                                f"the body did not arrive within {timeout:g} s") from e
+            raise self._body_timeout() from e
 
 
 LAG_PERIOD = 0.005

@@ -268,7 +268,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    print(f"{r.out}: {', '.join(r.quantized)} in int8, calibrated on {r.calibration_rows} "
+    print(f"{r.out}: {', '.join(r.quantized)} in int8 (encoder {r.float_bytes:,} -> "
+          f"{r.int8_bytes:,} bytes), calibrated on {r.calibration_rows} "
           f"frames; embedding relative error on {r.held_out_rows} held-out frames: p50 "
           f"{r.rel_error_p50:.3g}, p99 {r.rel_error_p99:.3g}, max {r.rel_error_max:.3g}")
     print("check its decisions (python -m benchmarks.bundle_agreement) and sign it "
