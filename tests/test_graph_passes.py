@@ -13,7 +13,13 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from service.bundle import Bundle
-from training.graph_passes import fuse_matvecs, main, rewrite_bundle
+from training.graph_passes import (
+    _affine_chain,
+    centroids_channels_last,
+    fuse_matvecs,
+    main,
+    rewrite_bundle,
+)
 
 pytestmark = pytest.mark.train
 
@@ -118,13 +124,55 @@ def _unfuse(model: onnx.ModelProto) -> onnx.ModelProto:
     return model
 
 
+def _channels_first(model: onnx.ModelProto) -> onnx.ModelProto:
+    """The inverse of `centroids_channels_last`: the detector as a 1x1 Conv on the normalised
+    NCHW image (the one the strided convolutions read), the products as `MatMul(maps, W)`."""
+    g = model.graph
+    inits = {t.name: t for t in g.initializer}
+    gemm = next(n for n in g.node if n.name.endswith("/DetectGemm"))
+    p = gemm.name[: -len("/DetectGemm")]
+    conv1 = next(n for n in g.node if n.op_type == "Conv")
+    _, a, c, _ = _affine_chain(g, conv1.input[0])
+    wd = numpy_helper.to_array(inits[gemm.input[1]]).astype(np.float64) / a  # [C, K]
+    b = numpy_helper.to_array(inits[gemm.input[2]]).astype(np.float64) - c * wd.sum(0)
+    k = wd.shape[1]
+    mats = sorted((n for n in g.node if n.name.startswith(f"{p}/ProductsMatMul_")),
+                  key=lambda n: n.name)
+    g.initializer.extend([
+        numpy_helper.from_array(wd.T.reshape(k, -1, 1, 1).astype(np.float32), f"{p}/w"),
+        numpy_helper.from_array(b.astype(np.float32), f"{p}/b"),
+        numpy_helper.from_array(np.array([0, k, -1], np.int64), f"{p}/flat")])
+    new = [helper.make_node("Conv", [conv1.input[0], f"{p}/w", f"{p}/b"], [f"{p}/conv"],
+                            kernel_shape=[1, 1]),
+           helper.make_node("Relu", [f"{p}/conv"], [f"{p}/relu"]),
+           helper.make_node("Reshape", [f"{p}/relu", f"{p}/flat"], [f"{p}/flat_maps"])]
+    for j, mm in enumerate(mats):
+        tr = next(n for n in g.node if n.input and n.input[0] == mm.output[0])
+        w = numpy_helper.to_array(inits[mm.input[0]]).T
+        g.initializer.append(numpy_helper.from_array(np.ascontiguousarray(w), f"{p}/cols_{j}"))
+        new.append(helper.make_node("MatMul", [f"{p}/flat_maps", f"{p}/cols_{j}"],
+                                    [tr.output[0]], name=f"{p}/flat_maps/FusedMatMul"))
+    ours = [n.name.startswith(f"{p}/") for n in g.node]
+    at = ours.index(True)  # after the normalisation
+    rest = [n for n, o in zip(g.node[at:], ours[at:], strict=True) if not o]
+    nodes = [onnx.NodeProto.FromString(n.SerializeToString())
+             for n in [*g.node[:at], *new, *rest]]
+    del g.node[:]
+    g.node.extend(nodes)
+    used = {i for n in g.node for i in n.input}
+    for t in [t for t in g.initializer if t.name not in used]:
+        g.initializer.remove(t)
+    onnx.checker.check_model(model)
+    return model
+
+
 def _unfused_copy(tmp_path: Path) -> Path:
-    """The shipped Dubins bundle with its encoder as the exporter writes it (unfused)."""
+    """The shipped Dubins bundle with its encoder as the exporter writes it (no pass applied)."""
     import hashlib
 
     dst = tmp_path / "dubins"
     shutil.copytree(REPO / "exported_models" / "dubins", dst)
-    model = _unfuse(onnx.load(str(dst / "encoder.onnx")))
+    model = _unfuse(_channels_first(onnx.load(str(dst / "encoder.onnx"))))
     raw = model.SerializeToString()
     (dst / "encoder.onnx").write_bytes(raw)
     m = json.loads((dst / "manifest.json").read_text())
@@ -135,7 +183,7 @@ def _unfused_copy(tmp_path: Path) -> Path:
 
 
 def test_the_shipped_bundles_are_already_rewritten(tmp_path: Path) -> None:
-    for name in ("dubins", "franka", "toy", "dubins_int8", "franka_int8"):
+    for name in ("dubins", "franka", "toy", "dubins_int8", "franka_int8", "stack_cube"):
         dst = tmp_path / name
         shutil.copytree(REPO / "exported_models" / name, dst)
         manifest = (dst / "manifest.json").read_bytes()
@@ -147,9 +195,11 @@ def test_rewriting_a_bundle_keeps_its_outputs_and_updates_its_hashes(tmp_path: P
     src = REPO / "exported_models" / "dubins"
     dst = _unfused_copy(tmp_path)
     before = json.loads((dst / "manifest.json").read_text())
-    assert [n.op_type for n in onnx.load(str(dst / "encoder.onnx")).graph.node].count(
-        "MatMul") == 2
+    ops = [n.op_type for n in onnx.load(str(dst / "encoder.onnx")).graph.node]
+    assert ops.count("MatMul") == 2 and "Gemm" in ops and ops.count("Conv") == 4
     results = rewrite_bundle(dst, "9.9.9")
+    ops = [n.op_type for n in onnx.load(str(dst / "encoder.onnx")).graph.node]
+    assert ops.count("Conv") == 3 and ops.count("MatMul") == 1
     assert [r.role for r in results] == ["encoder"] and results[0].max_abs < 1e-5
     after = json.loads((dst / "manifest.json").read_text())
     assert after["version"] == "9.9.9"
@@ -175,3 +225,84 @@ def test_a_rewrite_outside_the_tolerance_leaves_the_bundle_unchanged(tmp_path: P
     assert "bundle left unchanged" in capsys.readouterr().err
     assert (dst / "manifest.json").read_bytes() == manifest
     assert (dst / "encoder.onnx").read_bytes() == encoder
+
+
+H = W = 6
+C, KD = 4, 5
+
+
+def _image_encoder(stride: int = 1, extra_reader: bool = False) -> onnx.ModelProto:
+    """The exporter's image prologue and `SpatialCentroid`: uint8 NHWC, cast, NCHW, x / 255 - 0.5,
+    a 1x1 detector, relu, [B, K, H*W] by a shape computed from the maps, the fused products;
+    beside it a strided convolution that reads the same normalised image."""
+    rng = np.random.default_rng(2)
+    f = np.float32
+    inits = [
+        numpy_helper.from_array(np.array(255.0, f), "scale"),
+        numpy_helper.from_array(np.array(0.5, f), "shift"),
+        numpy_helper.from_array(rng.standard_normal((KD, C, 1, 1)).astype(f), "dw"),
+        numpy_helper.from_array(rng.standard_normal(KD).astype(f), "db"),
+        numpy_helper.from_array(rng.standard_normal((H * W, 3)).astype(f), "coords"),
+        numpy_helper.from_array(rng.standard_normal((3, C, 2, 2)).astype(f), "cw"),
+        numpy_helper.from_array(np.array([0], np.int64), "zero"),
+        numpy_helper.from_array(np.array([2], np.int64), "two"),
+        numpy_helper.from_array(np.array([-1], np.int64), "minus_one"),
+    ]
+    nodes = [
+        helper.make_node("Cast", ["image"], ["f"], to=TensorProto.FLOAT),
+        helper.make_node("Transpose", ["f"], ["nchw"], perm=[0, 3, 1, 2]),
+        helper.make_node("Div", ["nchw", "scale"], ["d"]),
+        helper.make_node("Sub", ["d", "shift"], ["x"]),
+        helper.make_node("Conv", ["x", "dw", "db"], ["det"], kernel_shape=[1, 1],
+                         strides=[stride, stride]),
+        helper.make_node("Relu", ["det"], ["maps"]),
+        helper.make_node("Shape", ["maps"], ["shape"]),
+        helper.make_node("Slice", ["shape", "zero", "two"], ["bk"]),
+        helper.make_node("Concat", ["bk", "minus_one"], ["flat_shape"], axis=0),
+        helper.make_node("Reshape", ["maps", "flat_shape"], ["flat"]),
+        helper.make_node("MatMul", ["flat", "coords"], ["products"]),
+        helper.make_node("Conv", ["x", "cw"], ["conv"], kernel_shape=[2, 2], strides=[2, 2]),
+    ]
+    outputs = [helper.make_tensor_value_info("products", TensorProto.FLOAT, ["batch", KD, 3]),
+               helper.make_tensor_value_info("conv", TensorProto.FLOAT,
+                                             ["batch", 3, H // 2, W // 2])]
+    if extra_reader:
+        nodes.append(helper.make_node("ReduceMax", ["maps"], ["peak"], keepdims=0))
+        outputs.append(helper.make_tensor_value_info("peak", TensorProto.FLOAT,
+                                                     ["batch", KD, H]))
+    if stride != 1:
+        inits[4] = numpy_helper.from_array(
+            rng.standard_normal(((H // stride) * (W // stride), 3)).astype(f), "coords")
+    graph = helper.make_graph(
+        nodes, "image_encoder",
+        [helper.make_tensor_value_info("image", TensorProto.UINT8, ["batch", H, W, C])],
+        outputs, inits)
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def _run_image(model: onnx.ModelProto, x: np.ndarray) -> list[np.ndarray]:
+    s = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    return s.run(None, {"image": x})
+
+
+def test_the_centroid_detector_becomes_a_gemm_on_the_channels_last_image() -> None:
+    model = _image_encoder()
+    out, n = centroids_channels_last(model)
+    assert n == 1
+    ops = [node.op_type for node in out.graph.node]
+    assert ops.count("Conv") == 1 and "Gemm" in ops and "Shape" not in ops
+    gemm = next(node for node in out.graph.node if node.op_type == "Gemm")
+    pixels = next(node for node in out.graph.node if node.output[0] == gemm.input[0])
+    assert pixels.op_type == "Reshape" and pixels.input[0] == "f"  # reads before the transpose
+    x = np.random.default_rng(4).integers(0, 256, (9, H, W, C), dtype=np.uint8)
+    for a, b in zip(_run_image(model, x), _run_image(out, x), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("variant", ["strided", "maps_read_elsewhere"])
+def test_a_detector_the_rewrite_cannot_express_is_left_alone(variant: str) -> None:
+    model = (_image_encoder(stride=2) if variant == "strided"
+             else _image_encoder(extra_reader=True))
+    out, n = centroids_channels_last(model)
+    assert n == 0
+    assert [x.op_type for x in out.graph.node] == [x.op_type for x in model.graph.node]

@@ -41,14 +41,15 @@ def int8(frames: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_only_the_wide_convolutions_are_chosen() -> None:
     model = onnx.load(str(DUBINS / "encoder.onnx"))
     assert wide_convs(model, 16) == ["/encoder/conv2/Conv", "/encoder/conv3/Conv"]
-    assert len(wide_convs(model, 1)) == 4  # conv1 and the centroid detector have 3 inputs
+    assert len(wide_convs(model, 1)) == 3  # conv1 has 3 inputs (the centroid detector is a Gemm)
     assert wide_convs(model, 65) == []
 
 
 def test_the_int8_bundle_loads_and_differs_only_in_its_encoder(int8: Path) -> None:
     b = Bundle.load(int8)  # every network's hash checked against the new manifest
     assert b.manifest.name == "dubins_int8"
-    assert "dubins 1.1.1" in b.manifest.description
+    assert f"dubins {json.loads((DUBINS / 'manifest.json').read_text())['version']}" in (
+        b.manifest.description)
     assert not (int8 / "manifest.sig").exists()  # signed afterwards, by its owner
     for f in DUBINS.iterdir():
         if f.suffix == ".onnx" and f.name != "encoder.onnx":

@@ -9,6 +9,15 @@ The service runs the encoder once per robot per step, so its graph is worth tuni
   and a Squeeze give the three results back. Only the summation order changes (outputs agree to
   float32 rounding; `check` measures it).
 
+- `centroids_channels_last`: the centroids' 1x1 detector ran as a Conv on the NCHW image, which
+  onnxruntime computes in its blocked layout and then reorders back (the reorder alone cost as much
+  as the convolution) before the products read the maps again. A 1x1 convolution is a matrix
+  product over the pixels, so it becomes one `Gemm` on the channels-last image (the exporter's
+  input, before its transpose), with the scalar normalisation before it (x / 255 - 0.5) folded
+  into the detector's weights and bias, then `Relu`, and the coordinate products as one `MatMul`
+  from the left over the pixels. The Franka int8 encoder ran 10 to 15 % faster a row. Outputs
+  agree to float32 rounding.
+
 `python -m training.graph_passes --bundle DIR --version V` applies the passes to a bundle's
 networks, rewrites the manifest's hashes and version, and checks every rewritten network against
 its original on random and, with `--data`, recorded inputs; sign the bundle again afterwards.
@@ -142,7 +151,187 @@ def _drop_dead_constants(g: onnx.GraphProto) -> None:
         g.node.remove(node)
 
 
-PASSES = (fuse_matvecs,)
+def _drop_dead_nodes(g: onnx.GraphProto) -> None:
+    """Nodes none of whose outputs anything reads, until none is left, then dead initializers."""
+    while True:
+        used = {i for node in g.node for i in node.input} | {o.name for o in g.output}
+        dead = [n for n in g.node if not any(o in used for o in n.output)]
+        if not dead:
+            break
+        for n in dead:
+            g.node.remove(n)
+    _drop_dead_constants(g)
+
+
+def _scalar(g: onnx.GraphProto, name: str) -> float | None:
+    """The value of a one-element float initializer or Constant, else None."""
+    inits = _initializers(g)
+    arr = None
+    if name in inits:
+        arr = numpy_helper.to_array(inits[name])
+    else:
+        for c in g.node:
+            if c.op_type == "Constant" and c.output[0] == name:
+                arr = next((numpy_helper.to_array(a.t) for a in c.attribute if a.name == "value"),
+                           None)
+    if arr is None or arr.size != 1 or arr.dtype.kind != "f":
+        return None
+    return float(arr.reshape(-1)[0])
+
+
+def _attr(node: onnx.NodeProto, name: str, default: object = None) -> object:
+    for a in node.attribute:
+        if a.name == name:
+            return helper.get_attribute_value(a)
+    return default
+
+
+def _affine_chain(g: onnx.GraphProto, name: str
+                  ) -> tuple[str, float, float, list[onnx.NodeProto]] | None:
+    """Walk back from `name` through float Casts and Div/Sub/Mul/Add by scalar constants to an
+    NCHW `Transpose(perm=[0, 3, 1, 2])`: (its channels-last input, a, c, the nodes) with
+    name = a * transpose(input) + c, or None where the chain is anything else."""
+    producer = {o: n for n in g.node for o in n.output}
+    steps: list[onnx.NodeProto] = []
+    while True:
+        node = producer.get(name)
+        if node is None:
+            return None
+        if node.op_type == "Transpose":
+            if list(_attr(node, "perm", [])) != [0, 3, 1, 2]:  # type: ignore[call-overload]
+                return None
+            source = node.input[0]
+            break
+        if node.op_type == "Cast" and _attr(node, "to") == onnx.TensorProto.FLOAT:
+            pass
+        elif node.op_type in ("Div", "Sub", "Mul", "Add"):
+            if _scalar(g, node.input[1]) is None:
+                return None
+        else:
+            return None
+        steps.append(node)
+        name = node.input[0]
+    a, c = 1.0, 0.0
+    for step in reversed(steps):  # forward order
+        v = _scalar(g, step.input[1]) if step.op_type != "Cast" else None
+        if step.op_type == "Div":
+            a, c = a / v, c / v  # type: ignore[operator]
+        elif step.op_type == "Sub":
+            c -= v  # type: ignore[operator]
+        elif step.op_type == "Mul":
+            a, c = a * v, c * v  # type: ignore[operator]
+        elif step.op_type == "Add":
+            c += v  # type: ignore[operator]
+    return source, a, c, steps
+
+
+def centroids_channels_last(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
+    """Each `MatMul(Reshape(Relu(Conv1x1(affine(Transpose(x))))), W)` with the reshape to
+    [B, K, H*W] (the fused centroid products) becomes `Transpose(MatMul(W^T, Reshape(Relu(Gemm(
+    Reshape(x, [-1, C]), a * Wd^T, bd + c * sum(Wd))), [-1, H*W, K])))` on the channels-last x.
+    Returns the new model and how many detectors were rewritten."""
+    original = model.SerializeToString()
+    model = onnx.ModelProto.FromString(original)
+    g = model.graph
+    inits = _initializers(g)
+    try:
+        shapes = {vi.name: [d.dim_value if d.HasField("dim_value") else None
+                            for d in vi.type.tensor_type.shape.dim]
+                  for vi in (*onnx.shape_inference.infer_shapes(model).graph.value_info,
+                             *g.input)}
+    except Exception:  # a graph shape inference cannot read is left alone
+        return model, 0
+    consumers: dict[str, list[onnx.NodeProto]] = defaultdict(list)
+    for node in g.node:
+        for i in node.input:
+            consumers[i].append(node)
+    outputs = {o.name for o in g.output}
+    done = 0
+    gone: set[str] = set()
+    for det in [n for n in g.node if n.op_type == "Conv"]:
+        if det.input[1] not in inits or (len(det.input) > 2 and det.input[2] not in inits):
+            continue
+        w = numpy_helper.to_array(inits[det.input[1]])
+        if (w.ndim != 4 or w.shape[2:] != (1, 1) or _attr(det, "group", 1) != 1
+                or any(int(x) != 1 for x in _attr(det, "strides", [1, 1]))  # type: ignore[attr-defined]
+                or any(int(x) != 0 for x in _attr(det, "pads", [0, 0, 0, 0]))  # type: ignore[attr-defined]
+                or any(int(x) != 1 for x in _attr(det, "dilations", [1, 1]))):  # type: ignore[attr-defined]
+            continue
+        k, ch = w.shape[:2]
+        bias = (numpy_helper.to_array(inits[det.input[2]]) if len(det.input) > 2
+                else np.zeros(k, np.float32))
+        relus = consumers[det.output[0]]
+        if len(relus) != 1 or relus[0].op_type != "Relu" or det.output[0] in outputs:
+            continue
+        relu = relus[0]
+        reshapes = [n for n in consumers[relu.output[0]] if n.op_type == "Reshape"]
+        others = [n for n in consumers[relu.output[0]] if n.op_type not in ("Reshape", "Shape")]
+        if len(reshapes) != 1 or others or relu.output[0] in outputs:
+            continue
+        resh = reshapes[0]
+        chain = _affine_chain(g, det.input[0])
+        if chain is None:
+            continue
+        x, a, c, _ = chain
+        hwc = shapes.get(x)
+        if hwc is None or len(hwc) != 4 or None in hwc[1:] or hwc[3] != ch:
+            continue
+        hw = int(hwc[1] * hwc[2])  # type: ignore[operator]
+        if shapes.get(resh.output[0], [None, None, None])[1:] not in ([k, hw], [None, None]):
+            continue
+        mms = consumers[resh.output[0]]
+        if (not mms or resh.output[0] in outputs
+                or any(m.op_type != "MatMul" or m.input[0] != resh.output[0]
+                       or m.input[1] not in inits for m in mms)):
+            continue
+        cols = [numpy_helper.to_array(inits[m.input[1]]) for m in mms]
+        if any(v.ndim != 2 or v.shape[0] != hw or v.dtype != np.float32 for v in cols):
+            continue
+        wd = w.reshape(k, ch).T.astype(np.float64)  # [C, K]
+        p = det.output[0]
+        new_inits = [
+            numpy_helper.from_array(np.array([-1, ch], np.int64), f"{p}/pixels_shape"),
+            numpy_helper.from_array(np.array([-1, hw, k], np.int64), f"{p}/maps_shape"),
+            numpy_helper.from_array((a * wd).astype(np.float32), f"{p}/detect_weight"),
+            numpy_helper.from_array((bias.astype(np.float64) + c * wd.sum(0)).astype(np.float32),
+                                    f"{p}/detect_bias"),
+        ]
+        new = [
+            helper.make_node("Reshape", [x, f"{p}/pixels_shape"], [f"{p}/pixels"],
+                             name=f"{p}/PixelsReshape"),
+            helper.make_node("Gemm", [f"{p}/pixels", f"{p}/detect_weight", f"{p}/detect_bias"],
+                             [f"{p}/detect_linear"], name=f"{p}/DetectGemm"),
+            helper.make_node("Relu", [f"{p}/detect_linear"], [f"{p}/detect_pixels"],
+                             name=f"{p}/DetectRelu"),
+            helper.make_node("Reshape", [f"{p}/detect_pixels", f"{p}/maps_shape"],
+                             [f"{p}/maps"], name=f"{p}/MapsReshape"),
+        ]
+        for j, (m, v) in enumerate(zip(mms, cols, strict=True)):
+            wt = f"{p}/products_{j}_weight"
+            new_inits.append(numpy_helper.from_array(np.ascontiguousarray(v.T), wt))
+            new += [helper.make_node("MatMul", [wt, f"{p}/maps"], [f"{p}/products_{j}"],
+                                     name=f"{p}/ProductsMatMul_{j}"),
+                    helper.make_node("Transpose", [f"{p}/products_{j}"], [m.output[0]],
+                                     perm=[0, 2, 1], name=f"{p}/ProductsTranspose_{j}")]
+        g.initializer.extend(new_inits)
+        gone |= {det.output[0], relu.output[0], resh.output[0]}
+        drop = {id(det), id(relu), id(resh), *(id(m) for m in mms)}
+        first = min(i for i, n in enumerate(g.node) if id(n) in {id(m) for m in mms})
+        kept = [n for n in g.node[:first] if id(n) not in drop]
+        order = [onnx.NodeProto.FromString(n.SerializeToString())  # copies: clearing the
+                 for n in kept + new + [n for n in g.node[first:] if id(n) not in drop]]
+        del g.node[:]  # field below may reuse the messages a list of references points at
+        g.node.extend(order)
+        done += 1
+    if done:
+        _drop_dead_nodes(g)
+        if gone & {i for n in g.node for i in n.input}:  # the maps had another reader
+            return onnx.ModelProto.FromString(original), 0
+        onnx.checker.check_model(model)
+    return model, done
+
+
+PASSES = (fuse_matvecs, centroids_channels_last)
 
 
 def optimize(model: onnx.ModelProto) -> tuple[onnx.ModelProto, dict[str, int]]:

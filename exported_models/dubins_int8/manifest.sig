@@ -1,7 +1,7 @@
 {
   "format": "skeptic-bundle-signature/1",
   "algorithm": "ed25519",
-  "digest": "9a878e449d862e4ec2cbbf20799cd2251cf6f2abd6b16265d4a24584b3ad107a",
+  "digest": "37f0002be74a5eb987f69213040dd1d4c54284c57f4f55e488d883663e407081",
   "key_id": "8ab435ed14df16e0",
-  "signature": "9WYCrNRaxM1t7mnGM1rLw/u0svv58ziD+3pDCnDZQJDSLNgi8B007mddvorUiCeCe1Gae8i/AgKzzjD2KZKPDw=="
+  "signature": "6HtOJf9KcKOvOJKJIT/fXBjgkvslvSMHCYxPx/5UjfIIyZI9y0ObkQlU0dERb68W2MRiElUWykP0j6VQD6WqAg=="
 }

@@ -1,7 +1,7 @@
 {
   "format": "skeptic-bundle-signature/1",
   "algorithm": "ed25519",
-  "digest": "6aaa781636ed6e9d40661f6e79815b17d81b5e22623b55a95df04850219a68db",
+  "digest": "0ad22397b5978739e48c625bbf22f0ae87b95828b6167415a09dfc1b13ef0438",
   "key_id": "8ab435ed14df16e0",
-  "signature": "IQj/y5dOxKJkPRYZ87K7UQ5gZvkAfBJIWFTPW93udGNCwkS/yZBiRxXXtxxuB7kREFOCu/yCoGkJuf7xAC2TAg=="
+  "signature": "97Txzu/HRV2at1ZO4cRtTQozeOgUeIwk+dkPyeQQnb/UqWWrlR1lonZywoxmxErYTtVRhOsI326Dqo5WMyE/AA=="
 }

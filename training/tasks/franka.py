@@ -120,14 +120,18 @@ DEFAULTS = FrankaPreset(
     margin_scale=0.1,  # metres of clearance
     robust_actor=RobustActorConfig(),
     policy="actor",
-    # The bundle's PGD default: 2 steps x 4 restarts with the warm start. Chosen on the
+    # The bundle's PGD default: 2 steps with the warm start. 4 restarts were chosen on the
     # 3,000-update bundle of 2026-12-14T00:59: on 1,200 calibration states, whole episodes at
     # their recorded ACI radii (`benchmarks.pgd_gap --centres --whole-episodes`), it changed the
     # decision of a 100-step x 16-restart cold solve in 2.0 % of states against 2.3 % for 5 x 4
     # cold, for 3 value calls instead of 6; on the 9,000-update bundle no setting changes it at
     # the recorded radii (docs/results/franka.md), and pessimistic / latentsafe stays under 1.5x.
+    # Two restarts since bundle 1.2.0: over the 1,060 steps of the recorded replay set
+    # (`benchmarks.bundle_agreement` against the 100 x 16 cold solve) neither 2 x 4 nor 2 x 2
+    # changes a decision, and on 600 random observations both change 0.2 % (`benchmarks.pgd_gap`),
+    # for half the rows in every value call.
     pgd_steps=2,
-    pgd_restarts=4,
+    pgd_restarts=2,
     pgd_warm_start=True,
     export_before_baselines=True,
 )
