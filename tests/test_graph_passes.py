@@ -115,6 +115,14 @@ def _unfuse(model: onnx.ModelProto) -> onnx.ModelProto:
     at = next(i for i, n in enumerate(g.node) if id(n) == id(mm))
     nodes = [n for n in g.node if id(n) not in gone]
     nodes[at:at] = new
+    return _with_nodes(model, nodes)
+
+
+def _with_nodes(model: onnx.ModelProto, nodes: list[onnx.NodeProto]) -> onnx.ModelProto:
+    """The model's graph set to these nodes (copied first: clearing the field may reuse the
+    messages a list points at), without the initializers nothing reads any more; checked."""
+    g = model.graph
+    nodes = [onnx.NodeProto.FromString(n.SerializeToString()) for n in nodes]
     del g.node[:]
     g.node.extend(nodes)
     used = {i for n in g.node for i in n.input}
@@ -155,15 +163,7 @@ def _channels_first(model: onnx.ModelProto) -> onnx.ModelProto:
     ours = [n.name.startswith(f"{p}/") for n in g.node]
     at = ours.index(True)  # after the normalisation
     rest = [n for n, o in zip(g.node[at:], ours[at:], strict=True) if not o]
-    nodes = [onnx.NodeProto.FromString(n.SerializeToString())
-             for n in [*g.node[:at], *new, *rest]]
-    del g.node[:]
-    g.node.extend(nodes)
-    used = {i for n in g.node for i in n.input}
-    for t in [t for t in g.initializer if t.name not in used]:
-        g.initializer.remove(t)
-    onnx.checker.check_model(model)
-    return model
+    return _with_nodes(model, [*g.node[:at], *new, *rest])
 
 
 def _unfused_copy(tmp_path: Path) -> Path:
