@@ -274,9 +274,9 @@ def export_onnx(
     """Export with the legacy exporter (fast), batch axis dynamic, bytes deterministic.
 
     Traced graphs then go through ``training.graph_passes`` (the encoder's centroid products
-    fused into one). A ``ValueAndGrad`` of a supported MLP is written by
-    ``training.value_graph`` instead: the same function in fewer nodes (the service calls it
-    K + 1 times per pessimistic step).
+    fused into one, its 1x1 detector as a Gemm on the channels-last image). A ``ValueAndGrad``
+    of a supported MLP is written by ``training.value_graph`` instead: the same function in
+    fewer nodes (the service calls it K + 1 times per pessimistic step).
 
     The tracer drops inputs the graph never reads (e.g. the posterior's h in a bundle without a
     deterministic state); the service feeds every role's full signature, so they are put back.
