@@ -231,7 +231,8 @@ H = W = 6
 C, KD = 4, 5
 
 
-def _image_encoder(stride: int = 1, extra_reader: bool = False) -> onnx.ModelProto:
+def _image_encoder(stride: int = 1, extra_reader: bool = False,
+                   cast_late: bool = False) -> onnx.ModelProto:
     """The exporter's image prologue and `SpatialCentroid`: uint8 NHWC, cast, NCHW, x / 255 - 0.5,
     a 1x1 detector, relu, [B, K, H*W] by a shape computed from the maps, the fused products;
     beside it a strided convolution that reads the same normalised image."""
@@ -248,9 +249,13 @@ def _image_encoder(stride: int = 1, extra_reader: bool = False) -> onnx.ModelPro
         numpy_helper.from_array(np.array([2], np.int64), "two"),
         numpy_helper.from_array(np.array([-1], np.int64), "minus_one"),
     ]
+    head = [helper.make_node("Cast", ["image"], ["f"], to=TensorProto.FLOAT),
+            helper.make_node("Transpose", ["f"], ["nchw"], perm=[0, 3, 1, 2])]
+    if cast_late:  # the transpose on the uint8 image, the cast after it
+        head = [helper.make_node("Transpose", ["image"], ["u8"], perm=[0, 3, 1, 2]),
+                helper.make_node("Cast", ["u8"], ["nchw"], to=TensorProto.FLOAT)]
     nodes = [
-        helper.make_node("Cast", ["image"], ["f"], to=TensorProto.FLOAT),
-        helper.make_node("Transpose", ["f"], ["nchw"], perm=[0, 3, 1, 2]),
+        *head,
         helper.make_node("Div", ["nchw", "scale"], ["d"]),
         helper.make_node("Sub", ["d", "shift"], ["x"]),
         helper.make_node("Conv", ["x", "dw", "db"], ["det"], kernel_shape=[1, 1],
@@ -299,10 +304,13 @@ def test_the_centroid_detector_becomes_a_gemm_on_the_channels_last_image() -> No
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("variant", ["strided", "maps_read_elsewhere"])
+@pytest.mark.parametrize("variant", ["strided", "maps_read_elsewhere", "uint8_transpose"])
 def test_a_detector_the_rewrite_cannot_express_is_left_alone(variant: str) -> None:
-    model = (_image_encoder(stride=2) if variant == "strided"
-             else _image_encoder(extra_reader=True))
+    model = {"strided": lambda: _image_encoder(stride=2),
+             "maps_read_elsewhere": lambda: _image_encoder(extra_reader=True),
+             "uint8_transpose": lambda: _image_encoder(cast_late=True)}[variant]()
+    x = np.random.default_rng(5).integers(0, 256, (3, H, W, C), dtype=np.uint8)
+    assert len(_run_image(model, x)) >= 2  # a valid model to begin with
     out, n = centroids_channels_last(model)
     assert n == 0
     assert [x.op_type for x in out.graph.node] == [x.op_type for x in model.graph.node]

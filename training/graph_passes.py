@@ -235,12 +235,12 @@ def centroids_channels_last(model: onnx.ModelProto) -> tuple[onnx.ModelProto, in
     g = model.graph
     inits = _initializers(g)
     try:
-        shapes = {vi.name: [d.dim_value if d.HasField("dim_value") else None
-                            for d in vi.type.tensor_type.shape.dim]
-                  for vi in (*onnx.shape_inference.infer_shapes(model).graph.value_info,
-                             *g.input)}
+        infos = (*onnx.shape_inference.infer_shapes(model).graph.value_info, *g.input)
     except Exception:  # a graph shape inference cannot read is left alone
         return model, 0
+    shapes = {vi.name: [d.dim_value if d.HasField("dim_value") else None
+                        for d in vi.type.tensor_type.shape.dim] for vi in infos}
+    floats = {vi.name for vi in infos if vi.type.tensor_type.elem_type == onnx.TensorProto.FLOAT}
     consumers: dict[str, list[onnx.NodeProto]] = defaultdict(list)
     for node in g.node:
         for i in node.input:
@@ -274,6 +274,8 @@ def centroids_channels_last(model: onnx.ModelProto) -> tuple[onnx.ModelProto, in
             continue
         x, a, c, _ = chain
         hwc = shapes.get(x)
+        if x not in floats:  # a Gemm reads float: the cast must come before the transpose
+            continue
         if hwc is None or len(hwc) != 4 or None in hwc[1:] or hwc[3] != ch:
             continue
         hw = int(hwc[1] * hwc[2])  # type: ignore[operator]
