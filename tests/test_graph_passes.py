@@ -232,7 +232,7 @@ C, KD = 4, 5
 
 
 def _image_encoder(stride: int = 1, extra_reader: bool = False,
-                   cast_late: bool = False) -> onnx.ModelProto:
+                   cast_late: bool = False, detectors: int = 1) -> onnx.ModelProto:
     """The exporter's image prologue and `SpatialCentroid`: uint8 NHWC, cast, NCHW, x / 255 - 0.5,
     a 1x1 detector, relu, [B, K, H*W] by a shape computed from the maps, the fused products;
     beside it a strided convolution that reads the same normalised image."""
@@ -271,6 +271,18 @@ def _image_encoder(stride: int = 1, extra_reader: bool = False,
     outputs = [helper.make_tensor_value_info("products", TensorProto.FLOAT, ["batch", KD, 3]),
                helper.make_tensor_value_info("conv", TensorProto.FLOAT,
                                              ["batch", 3, H // 2, W // 2])]
+    for d in range(1, detectors):  # more detectors on the same image, each its own products
+        inits += [numpy_helper.from_array(rng.standard_normal((KD, C, 1, 1)).astype(f), f"dw{d}"),
+                  numpy_helper.from_array(rng.standard_normal(KD).astype(f), f"db{d}"),
+                  numpy_helper.from_array(rng.standard_normal((H * W, 2)).astype(f), f"co{d}"),
+                  numpy_helper.from_array(np.array([0, KD, -1], np.int64), f"flat{d}")]
+        nodes += [helper.make_node("Conv", ["x", f"dw{d}", f"db{d}"], [f"det{d}"],
+                                   kernel_shape=[1, 1]),
+                  helper.make_node("Relu", [f"det{d}"], [f"maps{d}"]),
+                  helper.make_node("Reshape", [f"maps{d}", f"flat{d}"], [f"flat_maps{d}"]),
+                  helper.make_node("MatMul", [f"flat_maps{d}", f"co{d}"], [f"products{d}"])]
+        outputs.append(helper.make_tensor_value_info(f"products{d}", TensorProto.FLOAT,
+                                                     ["batch", KD, 2]))
     if extra_reader:
         nodes.append(helper.make_node("ReduceMax", ["maps"], ["peak"], keepdims=0))
         outputs.append(helper.make_tensor_value_info("peak", TensorProto.FLOAT,
@@ -290,12 +302,13 @@ def _run_image(model: onnx.ModelProto, x: np.ndarray) -> list[np.ndarray]:
     return s.run(None, {"image": x})
 
 
-def test_the_centroid_detector_becomes_a_gemm_on_the_channels_last_image() -> None:
-    model = _image_encoder()
+@pytest.mark.parametrize("detectors", [1, 2])
+def test_the_centroid_detector_becomes_a_gemm_on_the_channels_last_image(detectors: int) -> None:
+    model = _image_encoder(detectors=detectors)
     out, n = centroids_channels_last(model)
-    assert n == 1
+    assert n == detectors
     ops = [node.op_type for node in out.graph.node]
-    assert ops.count("Conv") == 1 and "Gemm" in ops and "Shape" not in ops
+    assert ops.count("Conv") == 1 and ops.count("Gemm") == detectors and "Shape" not in ops
     gemm = next(node for node in out.graph.node if node.op_type == "Gemm")
     pixels = next(node for node in out.graph.node if node.output[0] == gemm.input[0])
     assert pixels.op_type == "Reshape" and pixels.input[0] == "f"  # reads before the transpose

@@ -233,7 +233,6 @@ def centroids_channels_last(model: onnx.ModelProto) -> tuple[onnx.ModelProto, in
     original = model.SerializeToString()
     model = onnx.ModelProto.FromString(original)
     g = model.graph
-    inits = _initializers(g)
     try:
         infos = (*onnx.shape_inference.infer_shapes(model).graph.value_info, *g.input)
     except Exception:  # a graph shape inference cannot read is left alone
@@ -241,13 +240,29 @@ def centroids_channels_last(model: onnx.ModelProto) -> tuple[onnx.ModelProto, in
     shapes = {vi.name: [d.dim_value if d.HasField("dim_value") else None
                         for d in vi.type.tensor_type.shape.dim] for vi in infos}
     floats = {vi.name for vi in infos if vi.type.tensor_type.elem_type == onnx.TensorProto.FLOAT}
+    done = 0
+    gone: set[str] = set()
+    while (rewritten := _rewrite_detector(g, shapes, floats)) is not None:
+        gone |= rewritten  # one at a time: a rewrite replaces the graph's node messages
+        done += 1
+    if done:
+        _drop_dead_nodes(g)
+        if gone & {i for n in g.node for i in n.input}:  # the maps had another reader
+            return onnx.ModelProto.FromString(original), 0
+        onnx.checker.check_model(model)
+    return model, done
+
+
+def _rewrite_detector(g: onnx.GraphProto, shapes: dict[str, list[int | None]],
+                      floats: set[str]) -> set[str] | None:
+    """`centroids_channels_last` on the first detector it can express: the tensors it no longer
+    computes, or None when there is none."""
+    inits = _initializers(g)
     consumers: dict[str, list[onnx.NodeProto]] = defaultdict(list)
     for node in g.node:
         for i in node.input:
             consumers[i].append(node)
     outputs = {o.name for o in g.output}
-    done = 0
-    gone: set[str] = set()
     for det in [n for n in g.node if n.op_type == "Conv"]:
         if det.input[1] not in inits or (len(det.input) > 2 and det.input[2] not in inits):
             continue
@@ -316,7 +331,7 @@ def centroids_channels_last(model: onnx.ModelProto) -> tuple[onnx.ModelProto, in
                     helper.make_node("Transpose", [f"{p}/products_{j}"], [m.output[0]],
                                      perm=[0, 2, 1], name=f"{p}/ProductsTranspose_{j}")]
         g.initializer.extend(new_inits)
-        gone |= {det.output[0], relu.output[0], resh.output[0]}
+        removed = {det.output[0], relu.output[0], resh.output[0]}
         drop = {id(det), id(relu), id(resh), *(id(m) for m in mms)}
         first = min(i for i, n in enumerate(g.node) if id(n) in {id(m) for m in mms})
         kept = [n for n in g.node[:first] if id(n) not in drop]
@@ -324,13 +339,8 @@ def centroids_channels_last(model: onnx.ModelProto) -> tuple[onnx.ModelProto, in
                  for n in kept + new + [n for n in g.node[first:] if id(n) not in drop]]
         del g.node[:]  # field below may reuse the messages a list of references points at
         g.node.extend(order)
-        done += 1
-    if done:
-        _drop_dead_nodes(g)
-        if gone & {i for n in g.node for i in n.input}:  # the maps had another reader
-            return onnx.ModelProto.FromString(original), 0
-        onnx.checker.check_model(model)
-    return model, done
+        return removed
+    return None
 
 
 PASSES = (fuse_matvecs, centroids_channels_last)
