@@ -192,7 +192,7 @@ def _affine_chain(g: onnx.GraphProto, name: str
     NCHW `Transpose(perm=[0, 3, 1, 2])`: (its channels-last input, a, c, the nodes) with
     name = a * transpose(input) + c, or None where the chain is anything else."""
     producer = {o: n for n in g.node for o in n.output}
-    steps: list[onnx.NodeProto] = []
+    steps: list[tuple[onnx.NodeProto, float]] = []  # each op and its scalar, last op first
     while True:
         node = producer.get(name)
         if node is None:
@@ -203,26 +203,26 @@ def _affine_chain(g: onnx.GraphProto, name: str
             source = node.input[0]
             break
         if node.op_type == "Cast" and _attr(node, "to") == onnx.TensorProto.FLOAT:
-            pass
+            steps.append((node, 0.0))
         elif node.op_type in ("Div", "Sub", "Mul", "Add"):
-            if _scalar(g, node.input[1]) is None:
+            v = _scalar(g, node.input[1])
+            if v is None:
                 return None
+            steps.append((node, v))
         else:
             return None
-        steps.append(node)
         name = node.input[0]
     a, c = 1.0, 0.0
-    for step in reversed(steps):  # forward order
-        v = _scalar(g, step.input[1]) if step.op_type != "Cast" else None
+    for step, v in reversed(steps):  # forward order
         if step.op_type == "Div":
-            a, c = a / v, c / v  # type: ignore[operator]
+            a, c = a / v, c / v
         elif step.op_type == "Sub":
-            c -= v  # type: ignore[operator]
+            c -= v
         elif step.op_type == "Mul":
-            a, c = a * v, c * v  # type: ignore[operator]
+            a, c = a * v, c * v
         elif step.op_type == "Add":
-            c += v  # type: ignore[operator]
-    return source, a, c, steps
+            c += v
+    return source, a, c, [step for step, _ in steps]
 
 
 def centroids_channels_last(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
@@ -333,7 +333,8 @@ def _rewrite_detector(g: onnx.GraphProto, shapes: dict[str, list[int | None]],
         g.initializer.extend(new_inits)
         removed = {det.output[0], relu.output[0], resh.output[0]}
         drop = {id(det), id(relu), id(resh), *(id(m) for m in mms)}
-        first = min(i for i, n in enumerate(g.node) if id(n) in {id(m) for m in mms})
+        products = {id(m) for m in mms}
+        first = min(i for i, n in enumerate(g.node) if id(n) in products)
         kept = [n for n in g.node[:first] if id(n) not in drop]
         order = [onnx.NodeProto.FromString(n.SerializeToString())  # copies: clearing the
                  for n in kept + new + [n for n in g.node[first:] if id(n) not in drop]]
