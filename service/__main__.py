@@ -97,6 +97,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="under load, how long a batch may wait for more steps to join it; never "
                         "past a step's deadline, only for robots that could send one (default: "
                         "%(default)s)")
+    p.add_argument("--slack-ms", type=float, default=d.slack_ms,
+                   help="of each step's deadline, what admission keeps free for what its "
+                        "prediction of the wait misses (default: %(default)s)")
+    p.add_argument("--cost-quantile", type=float, default=d.cost_quantile, metavar="Q",
+                   help="admission predicts each batch's time at this quantile of the recent "
+                        "batches' measured / predicted times; 0: at their mean "
+                        "(default: %(default)s)")
     p.add_argument("--aci-window", type=int, default=d.aci_window,
                    help="scores ACI keeps per episode at most, whatever the bundle says "
                         f"(default: {DEFAULT_ACI_WINDOW}; bounds memory and step time)")
@@ -177,6 +184,10 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         p.error(f"--max-obs-age must be in [0, {MAX_OBS_AGE}] (got {a.max_obs_age})")
     if not a.linger_ms >= 0:
         p.error(f"--linger-ms must be >= 0 (got {a.linger_ms})")
+    if not 0 <= a.cost_quantile < 1:
+        p.error(f"--cost-quantile must be in [0, 1) (got {a.cost_quantile})")
+    if not a.slack_ms >= 0:
+        p.error(f"--slack-ms must be >= 0 (got {a.slack_ms})")
     for name in ("deadline_ms", "header_timeout", "body_timeout", "audit_segment_mb"):
         if not getattr(a, name) > 0:
             p.error(f"--{name.replace('_', '-')} must be > 0")
@@ -205,7 +216,7 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         seed=a.seed, start_radius=a.start_radius, intra_op_threads=a.threads, fsync=a.fsync,
         encoder_threads=a.encoder_threads, fast_path=a.fast_path, gc_freeze=a.gc_freeze,
         gc_young_threshold=a.gc_young_threshold,
-        linger_ms=a.linger_ms,
+        linger_ms=a.linger_ms, slack_ms=a.slack_ms, cost_quantile=a.cost_quantile,
         aci_window=a.aci_window, max_batch=a.max_batch,
         max_obs_age=a.max_obs_age, error_steps=a.error_steps,
         deadline_ms=a.deadline_ms, max_body_bytes=a.max_body_bytes,

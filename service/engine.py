@@ -11,12 +11,13 @@ arrives during a batch forms the next one. onnxruntime releases the GIL, so pars
 on the event loop overlap the compute.
 
 Overload is explicit: `submit` predicts how long the step would wait and take (the queue ahead of
-it, at the batch cost the engine measures as it runs, `CostModel`) and refuses a step that would
-miss its deadline at once, with 503 `overloaded` and no state touched, so the steps it admits keep
-theirs. The deadline is the request's `deadline_ms`, else the service's default (the 15 Hz
-period), counted from the step's admission: the queue is what admission controls. Time spent
-before it (reading and parsing the body) is in the latency a robot sees and in the metrics, but a
-machine slowed by other work does not make a lone robot's steps refusals.
+it, at the batch cost the engine measures as it runs, bounded at a quantile of the recent batches'
+times rather than their mean: `CostModel`) and refuses a step that would miss its deadline at once,
+with 503 `overloaded` and no state touched, so the steps it admits keep theirs. The deadline is the
+request's `deadline_ms`, else the service's default (the 15 Hz period), counted from the step's
+admission: the queue is what admission controls. Time spent before it (reading and parsing the body)
+is in the latency a robot sees and in the metrics, but a machine slowed by other work does not make
+a lone robot's steps refusals.
 """
 
 from __future__ import annotations
@@ -60,6 +61,9 @@ class EngineConfig:
     """Kept free of a deadline for what follows the batch: sending the answer, the network."""
     max_queue: int = 4096
     """Steps admitted and unanswered at most, whatever the prediction says."""
+    cost_quantile: float = 0.9
+    """Admission predicts batch times at this quantile of the recent ones (`CostModel.high`);
+    0 predicts their mean."""
     saturation_seconds: float = 2.0
     """Refusing for this long without a break turns /health/ready false."""
     linger_ms: float = 12.0
@@ -80,6 +84,8 @@ class EngineConfig:
             raise ValueError(f"slack_ms must be >= 0, got {self.slack_ms}")
         if self.linger_ms < 0:
             raise ValueError(f"linger_ms must be >= 0, got {self.linger_ms}")
+        if not 0 <= self.cost_quantile < 1:
+            raise ValueError(f"cost_quantile must be in [0, 1), got {self.cost_quantile}")
         if self.max_queue < 1:
             raise ValueError(f"max_queue must be >= 1, got {self.max_queue}")
 
@@ -103,15 +109,37 @@ class OverloadedError(ProtocolError):
 
 class CostModel:
     """A batch of n steps takes fixed + per_row * n seconds: a least-squares fit over the recent
-    batches (exponentially forgotten), so the prediction follows the machine's load."""
+    batches (exponentially forgotten), so the prediction follows the machine's load.
 
-    def __init__(self, fixed: float = 0.002, per_row: float = 0.001, memory: float = 0.98):
+    The fit is a mean; admission needs a bound. On a saturated 2-core host the engine gets whatever
+    CPU the event loops, the proxy and the other worker leave: batches of about 25 steps took 25 to
+    38 ms at the median and 50 to 68 ms at the 99th percentile, and steps admitted on the mean were
+    answered up to 49 ms after their prediction. `high(n)` scales the fit by the `quantile` of the
+    recent batches' ratios of measured to predicted time (never below 1), so the bound widens as the
+    host gets noisier and narrows again as it calms: every batch updates it, refusals or not, so it
+    cannot stay high after the load that raised it."""
+
+    def __init__(self, fixed: float = 0.002, per_row: float = 0.001, memory: float = 0.98,
+                 quantile: float = 0.9, window: int = 200):
         self.fixed = fixed
         self.per_row = per_row
         self.memory = memory
+        self.quantile = quantile
+        self.spread = 1.0
+        """The quantile of measured / predicted batch time (at least 1)."""
+        self._ratios: collections.deque[float] = collections.deque(maxlen=window)
+        self._since = 0
         self._s = [0.0] * 5  # weights, n, n^2, T, nT
 
     def observe(self, n: int, seconds: float) -> None:
+        if self.quantile > 0:
+            self._ratios.append(seconds / max(self.predict(n), 1e-9))
+            self._since += 1
+            if self._since >= 8 or len(self._ratios) < 8:  # a sort of 200 floats every 8 batches
+                self._since = 0
+                ranked = sorted(self._ratios)
+                k = min(int(self.quantile * len(ranked)), len(ranked) - 1)
+                self.spread = max(ranked[k], 1.0)
         m = self.memory
         for i, x in enumerate((1.0, n, n * n, seconds, n * seconds)):
             self._s[i] = m * self._s[i] + x
@@ -127,7 +155,12 @@ class CostModel:
             self.per_row *= scale
 
     def predict(self, n: float) -> float:
+        """The mean time of a batch of n."""
         return self.fixed + self.per_row * n
+
+    def high(self, n: float) -> float:
+        """What a batch of n takes at the `quantile` of recent batches: admission's bound."""
+        return (self.fixed + self.per_row * n) * self.spread
 
 
 class _Job:
@@ -170,7 +203,7 @@ class StepEngine:
         self.audit = audit
         self.metrics = metrics or Metrics()
         self.clock = clock
-        self.cost = CostModel()
+        self.cost = CostModel(quantile=self.config.cost_quantile)
         self._log = RateLimitedLog(log)
         self._cv = threading.Condition()
         self._ready: collections.deque[_Job] = collections.deque()
@@ -316,9 +349,9 @@ class StepEngine:
         full, rest = divmod(len(self._ready), mb)
         joining = min(self._rate * (start - now), self._joinable(now))
         own = min(rest + 1 + joining, mb)
-        t = start + full * self.cost.predict(mb) + self.cost.predict(own)
+        t = start + full * self.cost.high(mb) + self.cost.high(own)
         if behind:
-            t += self.cost.predict(1)
+            t += self.cost.high(1)
         return t
 
     def _lag(self) -> float:
@@ -387,7 +420,7 @@ class StepEngine:
                     return
                 n = len(batch)
                 now = self.clock()
-                self._batch_end = now + self.cost.predict(n)
+                self._batch_end = now + self.cost.high(n)
                 if not self._ready:
                     self._mark_unsaturated(now)
             started = self.clock()
@@ -402,6 +435,7 @@ class StepEngine:
             finally:
                 elapsed = self.clock() - started
                 self.cost.observe(len(batch), elapsed)
+                self.metrics.batch_spread.set(self.cost.spread)
                 self.metrics.batch_seconds.observe(elapsed)
                 self.metrics.batch_size.observe(len(batch))
                 with self._cv:

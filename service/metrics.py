@@ -48,6 +48,12 @@ class Metrics:
         self.queue_depth = Gauge(
             "skeptic_queue_depth", "Steps admitted and not yet answered", registry=r,
         )
+        self.batch_spread = Gauge(
+            "skeptic_batch_time_spread",
+            "Admission's bound on batch times over their mean fit (a quantile of the recent "
+            "measured / predicted ratios, at least 1): how noisy the host is",
+            registry=r,
+        )
         self.refusals = Counter(
             "skeptic_refusals_total", "Steps refused before any work, by cause", ["cause"],
             registry=r,

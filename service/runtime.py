@@ -76,6 +76,10 @@ class ServiceConfig:
     do not."""
     linger_ms: float = EngineConfig.linger_ms
     """Under load, how long a batch may wait for more steps (service.engine.EngineConfig)."""
+    slack_ms: float = EngineConfig.slack_ms
+    cost_quantile: float = EngineConfig.cost_quantile
+    """Admission bounds batch times at this quantile of the recent ones (EngineConfig)."""
+    """Of each deadline, what admission keeps for what its prediction misses (EngineConfig)."""
     fsync: bool = False
     audit_segment_bytes: int = DEFAULT_SEGMENT_BYTES
     max_batch: int = 64
@@ -175,7 +179,8 @@ class Runtime:
             self.filter, self.store, bundle_name=m.name, bundle_version=m.version,
             bundle_digest=self.bundle.digest,
             config=EngineConfig(max_batch=config.max_batch, deadline_ms=config.deadline_ms,
-                                linger_ms=config.linger_ms),
+                                linger_ms=config.linger_ms, slack_ms=config.slack_ms,
+                                cost_quantile=config.cost_quantile),
             audit=self.audit, metrics=self.metrics,
         )
         self.ready = False

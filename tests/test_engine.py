@@ -292,6 +292,48 @@ def test_cost_model_learns_a_line() -> None:
     assert one.predict(4) == pytest.approx(0.010, rel=1e-3)
 
 
+def test_cost_model_bounds_batches_at_a_quantile_of_their_recent_times() -> None:
+    """One batch in ten taking three times as long must widen the bound to cover it, and calm
+    batches must bring it back: every batch updates it, so it cannot stick high."""
+    noisy = CostModel(fixed=0.001, per_row=0.001, quantile=0.9, window=100)
+    for i in range(200):
+        noisy.observe(10, 0.030 if i % 10 == 9 else 0.010)  # its 90th percentile: 30 ms
+    assert noisy.predict(10) < 0.016  # the fit stays a mean
+    assert noisy.high(10) >= 0.9 * 0.030
+    for _ in range(100):
+        noisy.observe(10, 0.010)
+    assert noisy.spread == pytest.approx(1.0, abs=0.05)
+    assert noisy.high(10) == pytest.approx(0.010, rel=0.05)
+    mean_only = CostModel(fixed=0.001, per_row=0.001, quantile=0.0)
+    for i in range(200):
+        mean_only.observe(10, 0.030 if i % 10 == 9 else 0.010)
+    assert mean_only.spread == 1.0 and mean_only.high(10) == mean_only.predict(10)
+
+
+def test_admission_refuses_on_the_bound_not_the_mean() -> None:
+    """A step whose wait fits the deadline at the mean batch time but not at the recent batches'
+    90th percentile is refused; with the spread back to 1 the same step is admitted."""
+    eng = _engine()
+    now = [100.0]
+    eng.clock = lambda: now[0]
+    noisy = _req("noisy", 0)
+    gate, first = _hold_the_worker(eng)
+    try:
+        eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.020, 0.0, 1.0
+        eng._batch_end = now[0] + 0.030  # in flight: 30 ms to go, then 20 ms its own
+        eng.cost.spread = 2.0  # its own batch at the bound: 30 + 40 ms, past 63.7
+        with pytest.raises(OverloadedError):
+            eng.submit(*noisy)
+        assert eng.queue_depth() == 1
+        eng.cost.spread = 1.0  # 30 + 20 ms
+        ok = eng.submit(*noisy)
+        gate.set()
+        assert ok.result(5).response["t"] == 0 and first.result(5).response["t"] == 0
+    finally:
+        gate.set()
+        eng.stop()
+
+
 # -- bounded state -------------------------------------------------------------------------------
 
 
