@@ -119,6 +119,11 @@ class CostModel:
     host gets noisier and narrows again as it calms: every batch updates it, refusals or not, so it
     cannot stay high after the load that raised it."""
 
+    MIN_SAMPLES = 32
+    """Batches measured before the bound departs from the mean: a quantile of a handful of
+    ratios is their maximum, and the first batches after start-up, timed against a fit made on
+    the warm-up's bare network calls, ran several times their prediction."""
+
     def __init__(self, fixed: float = 0.002, per_row: float = 0.001, memory: float = 0.98,
                  quantile: float = 0.9, window: int = 200):
         self.fixed = fixed
@@ -135,8 +140,8 @@ class CostModel:
         if self.quantile > 0:
             self._ratios.append(seconds / max(self.predict(n), 1e-9))
             self._since += 1
-            if self._since >= 8 or len(self._ratios) < 8:  # a sort of 200 floats every 8 batches
-                self._since = 0
+            if self._since >= 8 and len(self._ratios) >= self.MIN_SAMPLES:
+                self._since = 0  # a sort of 200 floats every 8 batches
                 ranked = sorted(self._ratios)
                 k = min(int(self.quantile * len(ranked)), len(ranked) - 1)
                 self.spread = max(ranked[k], 1.0)
@@ -153,6 +158,12 @@ class CostModel:
             scale = mean_t / max(self.fixed + self.per_row * mean_n, 1e-12)
             self.fixed *= scale
             self.per_row *= scale
+
+    def forget_spread(self) -> None:
+        """Start the bound afresh (after a warm-up whose batches fitted the mean)."""
+        self._ratios.clear()
+        self._since = 0
+        self.spread = 1.0
 
     def predict(self, n: float) -> float:
         """The mean time of a batch of n."""

@@ -209,6 +209,7 @@ class Runtime:
             t0 = time.perf_counter()
             self.filter.step_batch(batch)
             self.engine.cost.observe(n, time.perf_counter() - t0)
+        self.engine.cost.forget_spread()  # the warm-up fitted the mean; the bound starts now
         self.engine.start()
         self.ready = True
 

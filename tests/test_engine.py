@@ -304,6 +304,12 @@ def test_cost_model_bounds_batches_at_a_quantile_of_their_recent_times() -> None
         noisy.observe(10, 0.010)
     assert noisy.spread == pytest.approx(1.0, abs=0.05)
     assert noisy.high(10) == pytest.approx(0.010, rel=0.05)
+    noisy.forget_spread()
+    assert noisy.spread == 1.0
+    few = CostModel(fixed=0.001, per_row=0.001, quantile=0.9)
+    for _ in range(CostModel.MIN_SAMPLES - 1):  # a handful of slow batches is no evidence yet
+        few.observe(10, 0.100)
+    assert few.spread == 1.0
     mean_only = CostModel(fixed=0.001, per_row=0.001, quantile=0.0)
     for i in range(200):
         mean_only.observe(10, 0.030 if i % 10 == 9 else 0.010)

@@ -303,7 +303,7 @@ def test_rate_loop_end_to_end(served: Served, path: str) -> None:
 def test_late_answers_keep_the_service_consistent(served: Served) -> None:
     """A deadline too short to meet: whatever misses, every request still reaches the service in
     order, each one after the first says what was executed, and the episode ends with all of
-    them (the end query queues behind the late steps)."""
+    them that the service did not refuse (the end query queues behind the late steps)."""
     eid = "late-1"
     with ZenohTransport(served.endpoint, path="pubsub", timeout=10.0) as z:
         loop = RateLoop(z, rate_hz=2000.0, fallback="zero")
@@ -311,7 +311,10 @@ def test_late_answers_keep_the_service_consistent(served: Served) -> None:
         summary = loop.end_episode(eid)
     s = loop.stats
     assert s.steps == 10 and s.deadline_misses == sum(t.missed for t in ticks)
-    assert summary["steps"] == 10 and summary["last_t"] == 9 and summary["ended"]
+    # ten steps queued behind each other on a slow host may be refused as overloaded: those are
+    # misses too, and the episode holds every other one
+    assert summary["steps"] + s.refusals == 10 and summary["ended"]
+    assert summary["last_t"] >= 9 - s.refusals
     for t in ticks:
         if t.missed:
             np.testing.assert_allclose(t.action, [0.0, 0.0])
