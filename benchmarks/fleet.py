@@ -949,7 +949,19 @@ def format_row(r: dict[str, Any]) -> str:
             f"generator {r['generator_cpu_cores']:.2f} cores  "
             f"load {r['loadavg']['end'][0]:.2f}"
             + (f"  steal {r['steal_pct']:.1f}%" if r.get("steal_pct") is not None else "")
-            + (f"  probe {r['probe_ms']:.1f} ms" if r.get("probe_ms") is not None else ""))
+            + (f"  probe {r['probe_ms']:.1f} ms" if r.get("probe_ms") is not None else "")
+            + (f"  [host-limited: the hypervisor took {r['steal_pct']:.0f} % of the CPU]"
+               if host_limited(r) else ""))
+
+
+STEAL_LIMIT_PCT = 5.0
+"""Steal above this in a level: the virtual machine's host took that share of the CPU away, and
+the level measures the host, not the code (seen here: 30 to 48 % for minutes at a time)."""
+
+
+def host_limited(level: dict[str, Any]) -> bool:
+    steal = level.get("steal_pct")
+    return steal is not None and steal > STEAL_LIMIT_PCT
 
 
 def start_fleet(config: FleetConfig) -> tuple[Service, Any]:
@@ -1245,7 +1257,8 @@ def table(runs: Sequence[dict[str, Any]]) -> str:
                 f"{f(lat['p99'])} | {f(lat['max'])} | {f(miss['pct'])} | "
                 f"{ref}{'' if not ref else f' ({f(rms)})'} | {f(lv['service_cpu_cores'])} | "
                 f"{f(lv['service_rss_mb']['end'])} | {f(lv.get('steal_pct'))} | "
-                f"{f(lv.get('probe_ms'))} | {'yes' if held(lv, period) else 'no'} |")
+                f"{f(lv.get('probe_ms'))} | {'yes' if held(lv, period) else 'no'}"
+                f"{' (host-limited)' if host_limited(lv) else ''} |")
     return "\n".join([*summary, "", *out])
 
 

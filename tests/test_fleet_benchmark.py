@@ -257,3 +257,19 @@ def test_the_table_names_the_most_robots_held() -> None:
     out = table([run])
     assert "x: holds **16** robots" in out  # 32 is too slow, 64 misses too many
     assert out.count("| x |") == 4 and "3 (1.5)" in out
+    assert "host-limited" not in out
+    run["levels"][3]["steal_pct"] = 40.0  # the hypervisor took 40 % of the CPU in that level
+    out = table([run])
+    assert out.count("host-limited") == 1 and "| no (host-limited) |" in out
+
+
+def test_a_level_the_host_starved_says_so() -> None:
+    from benchmarks.fleet import format_row
+
+    r = {"robots": 64, "steps_per_s": 900.0, "latency_ms": {"p50": 5.0, "p99": 90.0, "max": 99.0},
+         "missed": {"count": 10, "pct": 1.0}, "refusals": {}, "errors": {},
+         "service_cpu_cores": 1.0, "service_rss_mb": {"start": 1.0, "end": 2.0},
+         "generator_cpu_cores": 0.1, "loadavg": {"end": [1.0]}, "steal_pct": 0.4}
+    assert "host-limited" not in format_row(r)
+    r["steal_pct"] = 44.9
+    assert "host-limited: the hypervisor took 45 % of the CPU" in format_row(r)
