@@ -121,8 +121,8 @@ class CostModel:
 
     MIN_SAMPLES = 32
     """Batches measured before the bound departs from the mean: a quantile of a handful of
-    ratios is their maximum, and the first batches after start-up, timed against a fit made on
-    the warm-up's bare network calls, ran several times their prediction."""
+    ratios is their maximum, so one slow batch after start-up (the warm-up fits the mean on the
+    bare network calls, without the audit log and the answers) would set it."""
 
     def __init__(self, fixed: float = 0.002, per_row: float = 0.001, memory: float = 0.98,
                  quantile: float = 0.9, window: int = 200):
