@@ -171,7 +171,7 @@ class CostModel:
 
     def high(self, n: float) -> float:
         """What a batch of n takes at the `quantile` of recent batches: admission's bound."""
-        return (self.fixed + self.per_row * n) * self.spread
+        return self.predict(n) * self.spread
 
 
 class _Job:

@@ -77,9 +77,9 @@ class ServiceConfig:
     linger_ms: float = EngineConfig.linger_ms
     """Under load, how long a batch may wait for more steps (service.engine.EngineConfig)."""
     slack_ms: float = EngineConfig.slack_ms
+    """Of each deadline, what admission keeps for what its prediction misses (EngineConfig)."""
     cost_quantile: float = EngineConfig.cost_quantile
     """Admission bounds batch times at this quantile of the recent ones (EngineConfig)."""
-    """Of each deadline, what admission keeps for what its prediction misses (EngineConfig)."""
     fsync: bool = False
     audit_segment_bytes: int = DEFAULT_SEGMENT_BYTES
     max_batch: int = 64
