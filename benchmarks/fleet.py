@@ -28,6 +28,12 @@ it must cost little, and it must not let a slow service slow it down into flatte
   of a refusal, to count its code): an HTTP client library costs more CPU per request than the
   service's own parsing. zenoh is one session; its callbacks only time-stamp and enqueue, and
   the main thread does all the accounting.
+- Answers timed when they reach the generator's socket. On Linux each HTTP answer's arrival is
+  the kernel's receive timestamp (SO_TIMESTAMPNS), not the moment the generator's one thread got
+  round to reading it: on a shared machine that thread waits for a core behind the service it
+  measures, and its wait was charged to the service (`read_lag_ms`: how long answers sat in
+  the socket; `--no-kernel-timestamps`: time them at the read, as before). A late send is not
+  excused: latency still runs from the tick, so the generator's lag sending is in the figure.
 
 `--workers W` (W > 1, or 1 for the same layout with one worker) starts W service processes: for
 HTTP behind nginx (clients.proxy, docker/nginx/), routing by the episode header; for zenoh in one
@@ -219,6 +225,33 @@ def _pct(xs: Sequence[float], q: float) -> float | None:
     return float(np.percentile(np.asarray(xs), q)) if len(xs) else None
 
 
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform == "linux" else None)
+"""Ask the kernel to stamp each received packet (Linux: the socket option's number)."""
+_TIMESTAMP_SPACE = socket.CMSG_SPACE(16) if hasattr(socket, "CMSG_SPACE") else 0
+
+
+def enable_kernel_timestamps(sock: socket.socket) -> bool:
+    """Whether the socket now carries the kernel's receive time with what it reads."""
+    if SO_TIMESTAMPNS is None or not _TIMESTAMP_SPACE:
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
+
+
+def kernel_arrival(ancdata: Sequence[tuple[int, int, bytes]], now: float, wall: float) -> float:
+    """When the kernel received what a recvmsg returned, on the benchmark's clock: `now` and
+    `wall` are the benchmark's clock and the wall clock read together just after the read (the
+    kernel stamps with the wall clock). `now` itself if no timestamp came with the data."""
+    for level, kind, data in ancdata:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= 16:
+            sec, nsec = struct.unpack("qq", data[:16])
+            return now - min(max(wall - (sec + nsec * 1e-9), 0.0), 60.0)
+    return now
+
+
 class Ledger:
     """One level's bookkeeping. Every call names its time, so synthetic schedules test it.
 
@@ -241,6 +274,8 @@ class Ledger:
         self.send_lag: list[float] = []
         self.refusal_rtt: list[float] = []
         """Request sent to refusal received, for each 503: how cheap a refusal is."""
+        self.read_lag: list[float] = []
+        """How long each counted answer waited in the generator's socket before it was read."""
         self.refusals: collections.Counter[str] = collections.Counter()
         self.errors: collections.Counter[str] = collections.Counter()
 
@@ -271,14 +306,17 @@ class Ledger:
         return o
 
     def answer(self, robot: int, t: int, arrived: float, status: int = 200,
-               code: str | None = None) -> bool:
-        """An answer to robot's step t: 200, 503 (a refusal, by code) or another error."""
+               code: str | None = None, read: float | None = None) -> bool:
+        """An answer to robot's step t: 200, 503 (a refusal, by code) or another error, which
+        `arrived` (and, when that is the kernel's time, was `read` by the generator later)."""
         o = self._settle(robot, t)
         if o is None:
             self.stray += 1
             return False
         self.answered_total += status == 200
         if o.counted:
+            if read is not None:
+                self.read_lag.append(read - arrived)
             if status == 200:
                 lat = arrived - o.due
                 self.latencies.append(lat)
@@ -325,6 +363,7 @@ class Ledger:
         ms = [x * 1e3 for x in self.latencies]
         lag = [x * 1e3 for x in self.send_lag]
         rtt = [x * 1e3 for x in self.refusal_rtt]
+        read = [x * 1e3 for x in self.read_lag]
         return {
             "robots": self.robots,
             "ticks": self.ticks,
@@ -346,6 +385,8 @@ class Ledger:
             "answered_total": self.answered_total,
             "send_lag_ms": {"p50": _pct(lag, 50), "p99": _pct(lag, 99),
                             "max": max(lag) if lag else None},
+            "read_lag_ms": {"p50": _pct(read, 50), "p99": _pct(read, 99),
+                            "max": max(read) if read else None} if read else None,
         }
 
 
@@ -390,7 +431,9 @@ class HttpDriver(Driver):
     """One keep-alive socket per robot, all multiplexed by one selector in the calling thread."""
 
     def __init__(self, url: str, bodies: Sequence[PatchedBody], ledger: Ledger,
-                 episode_ids: Sequence[str]) -> None:
+                 episode_ids: Sequence[str], kernel_timestamps: bool = True) -> None:
+        self.kernel_timestamps = kernel_timestamps
+        """Time answers by the kernel's receive stamp (turned off if a socket refuses it)."""
         u = urlsplit(url)
         if u.scheme != "http" or u.hostname is None:
             raise ValueError(f"{url!r}: only plain http://HOST:PORT is measured")
@@ -407,6 +450,8 @@ class HttpDriver(Driver):
     def _connect(self, c: _Conn) -> None:
         s = socket.create_connection(self.addr, timeout=10.0)
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if self.kernel_timestamps and not enable_kernel_timestamps(s):
+            self.kernel_timestamps = False
         s.setblocking(False)
         c.sock, c.inbuf, c.out = s, bytearray(), None
         self.sel.register(s, selectors.EVENT_READ, c)
@@ -492,13 +537,20 @@ class HttpDriver(Driver):
 
     def _read(self, c: _Conn) -> None:
         assert c.sock is not None
+        ancdata: list[tuple[int, int, bytes]] = []
         try:
-            chunk = c.sock.recv(1 << 18)
+            if self.kernel_timestamps:
+                chunk, ancdata, _, _ = c.sock.recvmsg(1 << 18, _TIMESTAMP_SPACE)
+            else:
+                chunk = c.sock.recv(1 << 18)
         except BlockingIOError:
             return
         except OSError:
             chunk = b""
         now = _CLOCK()
+        read: float | None = None
+        if ancdata:
+            read, now = now, kernel_arrival(ancdata, now, time.time())
         if not chunk:
             self._reconnect(c, "connection_closed")
             return
@@ -518,7 +570,7 @@ class HttpDriver(Driver):
             if o is None:
                 self.ledger.stray += 1
             else:
-                self.ledger.answer(c.robot, o.t, now, status, code)
+                self.ledger.answer(c.robot, o.t, now, status, code, read=read)
 
     def close(self) -> None:
         for c in self.conns:
@@ -792,6 +844,8 @@ class FleetConfig:
     """Start this many service processes (behind nginx, or in one zenoh fleet); None: one, as
     it always was, with no proxy or router."""
     fleet: str = "bench"
+    kernel_timestamps: bool = True
+    """HTTP answers timed by the kernel's receive stamp, not by when the generator read them."""
 
     @property
     def period(self) -> float:
@@ -866,7 +920,8 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
     driver: Driver
     ledger = Ledger(n, period, (0.0, 0.0))
     if config.transport == "http":
-        driver = HttpDriver(service.url, bodies, ledger, ids)
+        driver = HttpDriver(service.url, bodies, ledger, ids,
+                            kernel_timestamps=config.kernel_timestamps)
     else:
         action = (f"{shard_base(config.fleet, '*')}/*/action" if config.workers is not None
                   else f"{KEY_ROOT}/*/action" if config.zenoh_keys == "per-robot"
@@ -942,7 +997,9 @@ def format_row(r: dict[str, Any]) -> str:
             f"refused {cnt(r['refusals'])}"
             + (f" (in p99 {ms(r['refusal_ms']['p99'])} ms)" if r["refusals"] else "")
             + f"  errors {cnt(r['errors'])}  "
-            f"service {'-' if cores is None else f'{cores:.2f}'} cores"
+            + (f"generator lag p99 send {ms(r['send_lag_ms']['p99'])} read "
+               f"{ms(r['read_lag_ms']['p99'])} ms  " if r.get("read_lag_ms") else "")
+            + f"service {'-' if cores is None else f'{cores:.2f}'} cores"
             + (f" (main {r['service_main_thread_cores']:.2f})"
                if r.get("service_main_thread_cores") is not None else "") + " "
             f"RSS {ms(rss['start'])}->{ms(rss['end'])} MB  "
@@ -1181,6 +1238,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="give a request up this many seconds after its tick")
     p.add_argument("--drain", type=float, default=d.drain,
                    help="seconds to wait for outstanding answers after a level")
+    p.add_argument("--kernel-timestamps", action=argparse.BooleanOptionalAction,
+                   default=d.kernel_timestamps,
+                   help="time HTTP answers when the kernel received them (SO_TIMESTAMPNS), not "
+                        "when the generator read them")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--episode-prefix", default=d.episode_prefix)
     p.add_argument("--label", default=None, help="the run's name in plots")
@@ -1222,7 +1283,7 @@ def config_from_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> Fleet
         zenoh_endpoint=a.zenoh_endpoint, zenoh_path=a.zenoh_path, zenoh_keys=a.zenoh_keys,
         zenoh_robot=a.zenoh_robot, zenoh_mode=a.zenoh_mode, seed=a.seed, timeout=a.timeout,
         drain=a.drain, episode_prefix=a.episode_prefix, label=a.label, quiet=a.quiet,
-        workers=a.workers, fleet=a.fleet)
+        workers=a.workers, fleet=a.fleet, kernel_timestamps=a.kernel_timestamps)
 
 
 HOLD_MISS_PCT = 0.1

@@ -6,6 +6,10 @@ from __future__ import annotations
 
 import json
 import re
+import socket
+import struct
+import sys
+import time
 from pathlib import Path
 
 import httpx
@@ -15,6 +19,7 @@ import pytest
 
 from benchmarks import fleet
 from benchmarks.fleet import (
+    HttpDriver,
     Ledger,
     build_step_body,
     http_step_request,
@@ -133,6 +138,66 @@ def test_latency_runs_from_the_tick_not_from_the_send() -> None:
     assert s["latency_ms"]["p50"] == pytest.approx(130.0)
     assert s["missed"]["late"] == 1
     assert s["send_lag_ms"]["max"] == pytest.approx(70.0)
+
+
+def test_an_answer_read_late_is_timed_by_when_it_arrived() -> None:
+    led = Ledger(robots=1, period=0.1, window=(0.0, 1.0))
+    led.tick(0, 0.2, now=0.2)
+    led.answer(0, 0, 0.23, read=0.29)
+    s = led.summary(1.0)
+    assert s["latency_ms"]["p50"] == pytest.approx(30.0)
+    assert s["read_lag_ms"]["max"] == pytest.approx(60.0)
+    assert s["missed"]["late"] == 0
+
+
+def test_kernel_arrival_reads_the_stamp_and_falls_back_to_now() -> None:
+    stamp = struct.pack("qq", 1000, 250_000_000)  # wall time 1000.25
+    anc = [(socket.SOL_SOCKET, fleet.SO_TIMESTAMPNS or 35, stamp)]
+    assert fleet.kernel_arrival(anc, now=50.0, wall=1000.30) == pytest.approx(49.95)
+    assert fleet.kernel_arrival([], now=50.0, wall=1000.30) == 50.0
+
+
+def _answer_read_late(kernel_timestamps: bool, hold: float) -> dict:
+    """One step over HttpDriver to a bare socket that answers at once; the generator reads the
+    answer `hold` seconds later."""
+    srv = socket.create_server(("127.0.0.1", 0))
+    led = Ledger(robots=1, period=1.0, window=(0.0, 1e12))
+    body = http_step_request("x", build_step_body(_request()), "e")
+    driver = HttpDriver(f"http://127.0.0.1:{srv.getsockname()[1]}", [build_step_body(_request())],
+                        led, ["e"], kernel_timestamps=kernel_timestamps)
+    peer, _ = srv.accept()
+    try:
+        now = fleet._CLOCK()
+        t = led.tick(0, now, now=now)
+        assert t == 0
+        driver.send(0, t)
+        got = b""
+        while len(got) < len(body.data):
+            got += peer.recv(1 << 16)
+        peer.sendall(b"HTTP/1.1 200 OK\r\ncontent-length: 2\r\n\r\n{}")
+        answered = fleet._CLOCK()
+        time.sleep(hold)
+        driver.wait(0.5)
+        s = led.summary(1.0)
+        s["answered_after_ms"] = (answered - now) * 1e3
+        return s
+    finally:
+        driver.close()
+        peer.close()
+        srv.close()
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="SO_TIMESTAMPNS is Linux's")
+def test_the_generators_own_delay_reading_an_answer_is_not_charged_to_the_service() -> None:
+    hold = 0.2
+    stamped = _answer_read_late(True, hold)
+    assert stamped["answered"] == 1
+    # timed when the answer reached the socket (the peer's send), not 200 ms later at the read
+    assert stamped["latency_ms"]["p50"] <= stamped["answered_after_ms"] + 50
+    assert stamped["read_lag_ms"]["p50"] >= hold * 1e3 - 1
+    read = _answer_read_late(False, hold)
+    assert read["latency_ms"]["p50"] >= hold * 1e3
+    assert read["read_lag_ms"] is None
 
 
 def test_warm_up_ticks_are_sent_but_not_counted_and_failures_are_misses_by_code() -> None:
