@@ -185,7 +185,13 @@ class StepRoute:
         if b"deadline_ms" not in body:  # the default deadline: refuse before parsing
             refusal = rt.engine.precheck()
             if refusal is not None:
-                raise refusal
+                # the traceback keeps this frame: with the error still in one of its locals the
+                # two would make a cycle (with the body in it) for every refusal, which only the
+                # cyclic collector frees, in a pause of every thread (docs/results/fleet.md)
+                try:
+                    raise refusal
+                finally:
+                    del refusal
         ctype = headers.get(b"content-type", b"").decode("latin-1") or None
         accept = headers.get(b"accept", b"").decode("latin-1")
         reply = MSGPACK_TYPE if MSGPACK_TYPE in accept else JSON_TYPE

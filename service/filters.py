@@ -442,7 +442,10 @@ class SafetyFilter:
         """One episode's control step: `step_batch` on a batch of one."""
         out = self.step_batch([StepInput(state, obs, nominal, mode, anchor, executed)])[0]
         if isinstance(out, NonFiniteOutputError):
-            raise out
+            try:
+                raise out
+            finally:
+                del out  # else a cycle: the traceback keeps this frame, the frame the error
         return out
 
     def step_batch(

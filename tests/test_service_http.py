@@ -308,3 +308,51 @@ def test_audit_log_has_every_answered_step(client: TestClient) -> None:
     assert [x["t"] for x in log] == [0, 1, 2, 3, 4]
     assert [x["response"] for x in log] == steps
     assert log[0]["nominal_action"] == [1.0, 0.0]
+
+
+def test_refused_and_invalid_steps_leave_no_cycle_for_the_collector() -> None:
+    """Every refused step's error was once kept alive by a cycle (the error's traceback holds the
+    frame that held the error, and the body with it) that only the cyclic collector freed: under
+    overload, hundreds a second, and a young collection pausing every thread every second or
+    two. Refusals, errors and answers must all be freed by reference counting alone."""
+    import gc
+    from concurrent.futures import Future
+
+    from service.app import create_app
+    from service.engine import OverloadedError
+    from service.runtime import Runtime, ServiceConfig
+    from tests.conftest import TOY
+
+    rt = Runtime(ServiceConfig(bundle=TOY))
+    rt.warm_up()
+    route = create_app(rt).step_route
+    assert route is not None
+    headers = {b"content-type": b"application/msgpack", b"accept": b"application/msgpack"}
+    cases = {
+        "answered": lambda t: msgpack.packb(step_body(t=t)),
+        "malformed": lambda t: b"\xc1",
+        "invalid": lambda t: msgpack.packb(step_body(t=t, action=(1.0, 0.0, 0.0))),
+    }
+    try:
+        enabled = gc.isenabled()
+        for overloaded in (False, True):
+            if overloaded:  # the engine refuses every default-deadline step before parsing
+                rt.engine.precheck = lambda: OverloadedError("at capacity", retry_after=0.01)
+            for name, body in cases.items():
+                gc.collect()
+                gc.disable()
+                try:
+                    for t in range(50):
+                        out = route._fast(headers, body(t), 0.0)
+                        if isinstance(out, Future):
+                            out.result(timeout=10)
+                            out = route._finish(out)
+                        del out
+                    assert gc.collect() == 0, (name, overloaded)
+                finally:
+                    if enabled:
+                        gc.enable()
+            if overloaded:
+                assert route._fast(headers, cases["answered"](0), 0.0).status == 503
+    finally:
+        rt.close()
