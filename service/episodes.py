@@ -125,7 +125,16 @@ class EpisodeStore:
         return len(self.episodes)
 
     def retry_answer(self, req: StepRequest, client: str | None = None) -> dict[str, Any] | None:
-        """The stored response if `req` repeats its episode's last answered t (cheap, no queue)."""
+        """The stored response if `req` repeats its episode's last answered t (cheap, no queue).
+
+        Most steps are not retries, and the step engine holds the lock while it plans and
+        commits a whole batch: so a step whose t is not its episode's last is let through
+        without waiting for the lock (a read under the GIL). A retry that this read misses, its
+        answer being committed at that moment, is queued and answered from the store by the
+        engine's plan, as every retry of a step in flight is."""
+        ep = self.episodes.get(req.episode_id)
+        if ep is None or ep.last_t != req.t:
+            return None
         with self.lock:
             ep = self.episodes.get(req.episode_id)
             if ep is not None and ep.last_t == req.t and ep.last_response is not None:

@@ -9,6 +9,7 @@ import threading
 import time
 from concurrent.futures import Future
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -135,6 +136,24 @@ def test_steps_of_one_episode_are_answered_in_order_and_retries_repeat(tmp_path:
         assert e.value.status == 409
         log = read_episode(tmp_path / "audit", "ep")
         assert [x["t"] for x in log] == list(range(6))  # retries are not steps
+    finally:
+        eng.stop()
+
+
+def test_admission_does_not_wait_for_the_store_while_a_batch_holds_it() -> None:
+    """The engine holds the store's lock while it plans and commits a batch; the event loop's
+    submit of a new step must not wait for it (a retry of the last answered t still reads the
+    stored answer under the lock: the test above)."""
+    eng = _engine()
+    try:
+        eng.submit(*_req("ep", 0)).result(5)
+        submitted: list[Future[Any]] = []
+        with eng.store.lock:  # as if the worker were committing a batch
+            th = threading.Thread(target=lambda: submitted.append(eng.submit(*_req("ep", 1))))
+            th.start()
+            th.join(5.0)
+            assert submitted, "submit waited for the store's lock"
+        assert submitted[0].result(5).response["t"] == 1
     finally:
         eng.stop()
 
