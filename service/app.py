@@ -212,7 +212,10 @@ class StepRoute:
             loop = asyncio.get_running_loop()
             fut = await loop.run_in_executor(
                 None, lambda: self.start(headers, body, arrival, client))
-        return await asyncio.wrap_future(fut)
+        try:
+            return await asyncio.wrap_future(fut)
+        finally:
+            del fut  # an error raised here holds this frame: without the future, no cycle
 
     # -- the fast path (service.http_server) ---------------------------------------------------
 
@@ -230,10 +233,10 @@ class StepRoute:
             return self._failed(e)
 
     def _finish(self, fut: Future[Answer]) -> Reply:
-        try:
-            answer = fut.result()
-        except Exception as e:
-            return self._failed(e)
+        error = fut.exception()  # read, not raised: raised here it would hold this frame, and
+        if error is not None:    # the frame the future that holds it (a cycle per error)
+            return self._failed(error)
+        answer = fut.result()
         return Reply(200, answer.content_type, answer.body)
 
     def _timed_out(self) -> Reply:
@@ -244,7 +247,7 @@ class StepRoute:
         return ProtocolError(408, "body_timeout", "the body did not arrive within "
                              f"{self.runtime.config.body_timeout:g} s")
 
-    def _failed(self, e: Exception) -> Reply:
+    def _failed(self, e: BaseException) -> Reply:
         if not isinstance(e, ProtocolError):
             self.log("internal", "unhandled error on POST /step", exc_info=e)
             e = ProtocolError(500, "internal", "internal error; the episode was not changed")

@@ -477,7 +477,9 @@ class StepEngine:
                     new_by_client[job.client] += int(p.is_new)
                     plans.append(p)
                 except ProtocolError as e:
-                    plans.append(e)
+                    # kept without its traceback, whose frames (this one: the batch, its
+                    # bodies) would make a cycle with the error that only the collector frees
+                    plans.append(e.with_traceback(None))
             m.episodes_live.set(len(store))
         rows = [i for i, p in enumerate(plans) if isinstance(p, Plan) and p.retry is None]
         inputs = []

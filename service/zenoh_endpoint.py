@@ -422,13 +422,15 @@ class ZenohEndpoint:
         shard = shard_in(key) if self.fleet is not None else None
         if shard is not None:
             self._shard_pending[shard] -= 1
-        try:
-            answer = fut.result()
-        except ProtocolError as e:
-            self._refuse(origin, e, payload)
+        error = fut.exception()  # read, not raised: a raise here would make a cycle of this
+        if error is not None:    # frame, the future and the error's traceback
+            if not isinstance(error, ProtocolError):
+                error = _internal()
+            self._refuse(origin, error, payload)
             if isinstance(origin, zenoh.Query):
                 origin.drop()
             return
+        answer = fut.result()
         try:
             if shard is not None:
                 self._shard_episodes[shard].add(answer.response["episode_id"])

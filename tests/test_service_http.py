@@ -312,11 +312,12 @@ def test_audit_log_has_every_answered_step(client: TestClient) -> None:
 
 def test_refused_and_invalid_steps_leave_no_cycle_for_the_collector() -> None:
     """Every refused step's error was once kept alive by a cycle (the error's traceback holds the
-    frame that held the error, and the body with it) that only the cyclic collector freed: under
-    overload, hundreds a second, and a young collection pausing every thread every second or
-    two. Refusals, errors and answers must all be freed by reference counting alone."""
+    frame that held the error, and the body with it; an error of the engine's, the whole batch)
+    that only the cyclic collector freed: under overload, hundreds a second, and a young
+    collection pausing every thread every second or two. Refusals, errors and answers must all
+    be freed by reference counting alone."""
     import gc
-    from concurrent.futures import Future
+    from concurrent.futures import Future, wait
 
     from service.app import create_app
     from service.engine import OverloadedError
@@ -332,6 +333,7 @@ def test_refused_and_invalid_steps_leave_no_cycle_for_the_collector() -> None:
         "answered": lambda t: msgpack.packb(step_body(t=t)),
         "malformed": lambda t: b"\xc1",
         "invalid": lambda t: msgpack.packb(step_body(t=t, action=(1.0, 0.0, 0.0))),
+        "stale": lambda t: msgpack.packb(step_body(t=0)),  # refused by the engine: 409
     }
     try:
         enabled = gc.isenabled()
@@ -343,9 +345,9 @@ def test_refused_and_invalid_steps_leave_no_cycle_for_the_collector() -> None:
                 gc.disable()
                 try:
                     for t in range(50):
-                        out = route._fast(headers, body(t), 0.0)
+                        out = route._fast(headers, body(100 + t), 0.0)
                         if isinstance(out, Future):
-                            out.result(timeout=10)
+                            wait([out], timeout=10)
                             out = route._finish(out)
                         del out
                     assert gc.collect() == 0, (name, overloaded)
