@@ -233,8 +233,10 @@ class StepRoute:
             return self._failed(e)
 
     def _finish(self, fut: Future[Answer]) -> Reply:
-        error = fut.exception()  # read, not raised: raised here it would hold this frame, and
-        if error is not None:    # the frame the future that holds it (a cycle per error)
+        # the error read, not raised: raised here, its traceback would hold this frame, which
+        # holds the future, which holds the error (a cycle per error, for the collector)
+        error = fut.exception()
+        if error is not None:
             return self._failed(error)
         answer = fut.result()
         return Reply(200, answer.content_type, answer.body)

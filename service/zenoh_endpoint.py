@@ -422,8 +422,10 @@ class ZenohEndpoint:
         shard = shard_in(key) if self.fleet is not None else None
         if shard is not None:
             self._shard_pending[shard] -= 1
-        error = fut.exception()  # read, not raised: a raise here would make a cycle of this
-        if error is not None:    # frame, the future and the error's traceback
+        # the error read, not raised: raised here, its traceback would hold this frame, which
+        # holds the future, which holds the error (a cycle per error, for the collector)
+        error = fut.exception()
+        if error is not None:
             if not isinstance(error, ProtocolError):
                 error = _internal()
             self._refuse(origin, error, payload)
