@@ -358,3 +358,28 @@ def test_refused_and_invalid_steps_leave_no_cycle_for_the_collector() -> None:
                 assert route._fast(headers, cases["answered"](0), 0.0).status == 503
     finally:
         rt.close()
+
+
+def test_an_error_on_the_asgi_route_leaves_no_more_garbage_than_an_answer(
+        client: TestClient) -> None:
+    """The ASGI route (bodies past the fast path's limit) awaits the engine's future; an error
+    raised there must not keep that future, and its batch, in a cycle. The test client makes
+    cyclic garbage of its own on every request, so an error is compared with an answer."""
+    import gc
+
+    post(client, step_body(t=5))
+    found: dict[str, int] = {}
+    enabled = gc.isenabled()
+    cases = (("answer", lambda t: step_body(t=10 + t)), ("stale", lambda t: step_body(t=0)))
+    for kind, body in cases:
+        gc.collect()
+        gc.disable()
+        try:
+            for t in range(40):
+                r = post(client, body(t))
+            found[kind] = gc.collect()
+        finally:
+            if enabled:
+                gc.enable()
+        assert r.status_code == (200 if kind == "answer" else 409)
+    assert found["stale"] <= found["answer"] + 40  # was about 86 more objects per error
