@@ -367,10 +367,13 @@ def test_an_error_on_the_asgi_route_leaves_no_more_garbage_than_an_answer(
     cyclic garbage of its own on every request, so an error is compared with an answer."""
     import gc
 
-    post(client, step_body(t=5))
+    # a deadline admission cannot miss: this test is about garbage, not about a busy host
+    far = 60_000.0
+    post(client, step_body(t=5, deadline_ms=far))
     found: dict[str, int] = {}
     enabled = gc.isenabled()
-    cases = (("answer", lambda t: step_body(t=10 + t)), ("stale", lambda t: step_body(t=0)))
+    cases = (("answer", lambda t: step_body(t=10 + t, deadline_ms=far)),
+             ("stale", lambda t: step_body(t=0, deadline_ms=far)))
     for kind, body in cases:
         gc.collect()
         gc.disable()
