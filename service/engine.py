@@ -4,8 +4,9 @@ HTTP and zenoh hand parsed, validated steps to `StepEngine.submit`, which answer
 An inference worker thread takes everything pending (at most one step per episode: a later t of
 the same episode waits behind its predecessor) and runs it as one batch: the filter's stages are
 one onnxruntime call each for the whole batch (`SafetyFilter.step_batch`), then the answers are
-encoded, the audit lines written in one write, the states committed, and the futures resolved, in
-that order, so nothing after the commit can fail and no acknowledged step is missing from the log.
+encoded, the audit lines written in one write, the states committed, the batch taken off the
+queue's count, and the futures resolved, in that order, so nothing after the commit can fail, no
+acknowledged step is missing from the log, and no answered step still counts against admission.
 There is no fixed wait when idle: a step that arrives to an idle engine starts at once, and what
 arrives during a batch forms the next one. onnxruntime releases the GIL, so parsing and answering
 on the event loop overlap the compute.
@@ -435,14 +436,13 @@ class StepEngine:
                 if not self._ready:
                     self._mark_unsaturated(now)
             started = self.clock()
+            outcomes: list[tuple[Future[Answer], Answer | ProtocolError]] = []
             try:
-                self._process(batch, started)
+                outcomes = self._process(batch, started)
             except Exception:  # the worker never dies on a batch
                 self._log("batch", "batch of %d steps failed", len(batch), exc_info=True)
                 err = ProtocolError(500, "internal", "internal error; the episode was not changed")
-                for job in batch:
-                    if not job.future.done():
-                        job.future.set_exception(err)
+                outcomes = [(job.future, err) for job in batch if not job.future.done()]
             finally:
                 elapsed = self.clock() - started
                 self.cost.observe(len(batch), elapsed)
@@ -460,8 +460,18 @@ class StepEngine:
                     self._queued -= len(batch)
                     self._batch_end = 0.0
                     self.metrics.queue_depth.set(self._queued)
+            # answered only once the batch has left the queue: a robot that steps as soon as it
+            # is answered must not find its last step still counted ahead of its next one
+            for fut, outcome in outcomes:
+                if isinstance(outcome, Answer):
+                    fut.set_result(outcome)
+                else:
+                    fut.set_exception(outcome)
 
-    def _process(self, batch: list[_Job], started: float) -> None:
+    def _process(self, batch: list[_Job],
+                 started: float) -> list[tuple[Future[Answer], Answer | ProtocolError]]:
+        """Plan, step, log and commit one batch; returns each step's answer or refusal, which
+        the worker hands out once the batch has left the queue."""
         store, m = self.store, self.metrics
         plans: list[Plan | ProtocolError] = []
         with store.lock:
@@ -564,17 +574,19 @@ class StepEngine:
         for f, c in interventions.items():
             m.interventions.labels(f).inc(c)
         done = self.clock()
+        outcomes: list[tuple[Future[Answer], Answer | ProtocolError]] = []
         for i, job in enumerate(batch):
             p = plans[i]
             if isinstance(p, ProtocolError):
-                job.future.set_exception(p)
+                outcomes.append((job.future, p))
             elif i in failures:
-                job.future.set_exception(failures[i])
+                outcomes.append((job.future, failures[i]))
             elif p.retry is not None:
-                job.future.set_result(self._encode(p.retry, job.reply_type))
+                outcomes.append((job.future, self._encode(p.retry, job.reply_type)))
             else:
                 m.filter_children(p.episode.filter).latency.observe(done - job.arrival)
-                job.future.set_result(answers[i])
+                outcomes.append((job.future, answers[i]))
+        return outcomes
 
     @staticmethod
     def _encode(response: dict[str, Any], reply_type: str) -> Answer:

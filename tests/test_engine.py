@@ -158,6 +158,34 @@ def test_admission_does_not_wait_for_the_store_while_a_batch_holds_it() -> None:
         eng.stop()
 
 
+def test_a_step_sent_the_moment_its_predecessor_is_answered_finds_the_queue_empty() -> None:
+    """A robot stepping as soon as it is answered: its next step, submitted from the answer's
+    own callback (as early as any client could), must not be refused for its predecessor still
+    counting as queued, however long admission thinks a batch takes."""
+    eng = _engine()
+    try:
+        eng.cost.high = lambda n: 10.0  # type: ignore[method-assign]  # far past any deadline
+        nxt: list[Future[Any]] = []
+        errors: list[BaseException] = []
+
+        def step_again(f: Future[Any]) -> None:
+            try:
+                nxt.append(eng.submit(*_req("ep", 1)))
+            except BaseException as e:  # the refusal under test
+                errors.append(e)
+
+        first = eng.submit(*_req("ep", 0))  # an idle engine takes any step
+        first.add_done_callback(step_again)
+        assert first.result(5).response["t"] == 0
+        deadline = time.monotonic() + 5
+        while not (nxt or errors) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not errors, errors
+        assert nxt[0].result(5).response["t"] == 1
+    finally:
+        eng.stop()
+
+
 def test_many_episodes_share_batches_but_one_step_per_episode_per_batch() -> None:
     eng = _engine(max_batch=16)
     seen: list[list[str]] = []
