@@ -162,7 +162,6 @@ def _answer_read_late(kernel_timestamps: bool, hold: float) -> dict:
     answer `hold` seconds later."""
     srv = socket.create_server(("127.0.0.1", 0))
     led = Ledger(robots=1, period=1.0, window=(0.0, 1e12))
-    body = http_step_request("x", build_step_body(_request()), "e")
     driver = HttpDriver(f"http://127.0.0.1:{srv.getsockname()[1]}", [build_step_body(_request())],
                         led, ["e"], kernel_timestamps=kernel_timestamps)
     peer, _ = srv.accept()
@@ -172,7 +171,7 @@ def _answer_read_late(kernel_timestamps: bool, hold: float) -> dict:
         assert t == 0
         driver.send(0, t)
         got = b""
-        while len(got) < len(body.data):
+        while len(got) < len(driver.conns[0].req.data):  # the whole request, then the answer
             got += peer.recv(1 << 16)
         peer.sendall(b"HTTP/1.1 200 OK\r\ncontent-length: 2\r\n\r\n{}")
         answered = fleet._CLOCK()

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, wait
 from pathlib import Path
 
 import msgpack
@@ -11,7 +14,9 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from service.app import create_app
 from service.audit import read_episode
+from service.engine import OverloadedError
 from service.protocol import (
     JSON_TYPE,
     ProtocolError,
@@ -20,7 +25,8 @@ from service.protocol import (
     encode_array,
     encode_body,
 )
-from tests.conftest import step_body
+from service.runtime import Runtime, ServiceConfig
+from tests.conftest import TOY, step_body
 
 
 def post(c: TestClient, body: object, headers: dict[str, str] | None = None):
@@ -310,20 +316,27 @@ def test_audit_log_has_every_answered_step(client: TestClient) -> None:
     assert log[0]["nominal_action"] == [1.0, 0.0]
 
 
+@contextlib.contextmanager
+def _cyclic_garbage() -> Iterator[list[int]]:
+    """What the block left that only the cyclic collector frees: the list gets its count."""
+    enabled = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    found: list[int] = []
+    try:
+        yield found
+        found.append(gc.collect())
+    finally:
+        if enabled:
+            gc.enable()
+
+
 def test_refused_and_invalid_steps_leave_no_cycle_for_the_collector() -> None:
     """Every refused step's error was once kept alive by a cycle (the error's traceback holds the
     frame that held the error, and the body with it; an error of the engine's, the whole batch)
     that only the cyclic collector freed: under overload, hundreds a second, and a young
     collection pausing every thread every second or two. Refusals, errors and answers must all
     be freed by reference counting alone."""
-    import gc
-    from concurrent.futures import Future, wait
-
-    from service.app import create_app
-    from service.engine import OverloadedError
-    from service.runtime import Runtime, ServiceConfig
-    from tests.conftest import TOY
-
     rt = Runtime(ServiceConfig(bundle=TOY))
     rt.warm_up()
     route = create_app(rt).step_route
@@ -336,24 +349,18 @@ def test_refused_and_invalid_steps_leave_no_cycle_for_the_collector() -> None:
         "stale": lambda t: msgpack.packb(step_body(t=0)),  # refused by the engine: 409
     }
     try:
-        enabled = gc.isenabled()
         for overloaded in (False, True):
             if overloaded:  # the engine refuses every default-deadline step before parsing
                 rt.engine.precheck = lambda: OverloadedError("at capacity", retry_after=0.01)
             for name, body in cases.items():
-                gc.collect()
-                gc.disable()
-                try:
+                with _cyclic_garbage() as found:
                     for t in range(50):
                         out = route._fast(headers, body(100 + t), 0.0)
                         if isinstance(out, Future):
                             wait([out], timeout=10)
                             out = route._finish(out)
                         del out
-                    assert gc.collect() == 0, (name, overloaded)
-                finally:
-                    if enabled:
-                        gc.enable()
+                assert found == [0], (name, overloaded)
             if overloaded:
                 assert route._fast(headers, cases["answered"](0), 0.0).status == 503
     finally:
@@ -365,24 +372,15 @@ def test_an_error_on_the_asgi_route_leaves_no_more_garbage_than_an_answer(
     """The ASGI route (bodies past the fast path's limit) awaits the engine's future; an error
     raised there must not keep that future, and its batch, in a cycle. The test client makes
     cyclic garbage of its own on every request, so an error is compared with an answer."""
-    import gc
-
     # a deadline admission cannot miss: this test is about garbage, not about a busy host
     far = 60_000.0
     post(client, step_body(t=5, deadline_ms=far))
-    found: dict[str, int] = {}
-    enabled = gc.isenabled()
-    cases = (("answer", lambda t: step_body(t=10 + t, deadline_ms=far)),
-             ("stale", lambda t: step_body(t=0, deadline_ms=far)))
-    for kind, body in cases:
-        gc.collect()
-        gc.disable()
-        try:
-            for t in range(40):
-                r = post(client, body(t))
-            found[kind] = gc.collect()
-        finally:
-            if enabled:
-                gc.enable()
-        assert r.status_code == (200 if kind == "answer" else 409)
-    assert found["stale"] <= found["answer"] + 40  # was about 86 more objects per error
+    answer, stale = (lambda t: step_body(t=10 + t, deadline_ms=far),
+                     lambda t: step_body(t=0, deadline_ms=far))
+    with _cyclic_garbage() as after_answers:
+        codes = {post(client, answer(t)).status_code for t in range(40)}
+    assert codes == {200}
+    with _cyclic_garbage() as after_errors:
+        codes = {post(client, stale(t)).status_code for t in range(40)}
+    assert codes == {409}
+    assert after_errors[0] <= after_answers[0] + 40  # was about 86 more objects per error
