@@ -225,6 +225,11 @@ def _pct(xs: Sequence[float], q: float) -> float | None:
     return float(np.percentile(np.asarray(xs), q)) if len(xs) else None
 
 
+def _spread(xs: Sequence[float]) -> dict[str, float | None]:
+    """p50, p99 and max of a level's milliseconds (None where there were none)."""
+    return {"p50": _pct(xs, 50), "p99": _pct(xs, 99), "max": max(xs) if xs else None}
+
+
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform == "linux" else None)
 """Ask the kernel to stamp each received packet (Linux: the socket option's number)."""
 _TIMESTAMP_SPACE = socket.CMSG_SPACE(16) if hasattr(socket, "CMSG_SPACE") else 0
@@ -378,15 +383,12 @@ class Ledger:
                        "not_sent": self.skipped, "late": self.late, "failed": self.failed,
                        "unanswered": self.unanswered},
             "refusals": dict(self.refusals),
-            "refusal_ms": {"p50": _pct(rtt, 50), "p99": _pct(rtt, 99),
-                           "max": max(rtt) if rtt else None},
+            "refusal_ms": _spread(rtt),
             "errors": dict(self.errors),
             "stray_answers": self.stray,
             "answered_total": self.answered_total,
-            "send_lag_ms": {"p50": _pct(lag, 50), "p99": _pct(lag, 99),
-                            "max": max(lag) if lag else None},
-            "read_lag_ms": {"p50": _pct(read, 50), "p99": _pct(read, 99),
-                            "max": max(read) if read else None} if read else None,
+            "send_lag_ms": _spread(lag),
+            "read_lag_ms": _spread(read) if read else None,
         }
 
 
