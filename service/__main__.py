@@ -87,6 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fast-path", action=argparse.BooleanOptionalAction, default=d.fast_path,
                    help="answer small POST /step requests from the HTTP parser's callbacks, "
                         "without ASGI (default: on)")
+    p.add_argument("--answers-per-turn", type=int, default=d.answers_per_turn, metavar="N",
+                   help="fast-path answers the event loop writes before it reads its sockets "
+                        "again: a batch's answers do not hold up the steps arriving meanwhile "
+                        "(default: %(default)s)")
     p.add_argument("--gc-freeze", action=argparse.BooleanOptionalAction, default=d.gc_freeze,
                    help="once started, freeze the objects start-up built out of the garbage "
                         "collector's full scans, which else pause every step (default: on)")
@@ -188,6 +192,8 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         p.error(f"--cost-quantile must be in [0, 1) (got {a.cost_quantile})")
     if not a.slack_ms >= 0:
         p.error(f"--slack-ms must be >= 0 (got {a.slack_ms})")
+    if a.answers_per_turn < 1:
+        p.error(f"--answers-per-turn must be >= 1 (got {a.answers_per_turn})")
     for name in ("deadline_ms", "header_timeout", "body_timeout", "audit_segment_mb"):
         if not getattr(a, name) > 0:
             p.error(f"--{name.replace('_', '-')} must be > 0")
@@ -214,7 +220,8 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         max_episodes_per_client=a.max_episodes_per_client, delta=a.delta,
         pgd_steps=a.pgd_steps, pgd_restarts=a.pgd_restarts, warm_start=a.warm_start,
         seed=a.seed, start_radius=a.start_radius, intra_op_threads=a.threads, fsync=a.fsync,
-        encoder_threads=a.encoder_threads, fast_path=a.fast_path, gc_freeze=a.gc_freeze,
+        encoder_threads=a.encoder_threads, fast_path=a.fast_path,
+        answers_per_turn=a.answers_per_turn, gc_freeze=a.gc_freeze,
         gc_young_threshold=a.gc_young_threshold,
         linger_ms=a.linger_ms, slack_ms=a.slack_ms, cost_quantile=a.cost_quantile,
         aci_window=a.aci_window, max_batch=a.max_batch,
@@ -283,7 +290,8 @@ def main(argv: list[str] | None = None) -> int:
             route = app.step_route
             serve(app, HttpSettings(
                 host=config.host, port=config.port, header_timeout=config.header_timeout,
-                body_timeout=config.body_timeout, max_connections=config.max_connections),
+                body_timeout=config.body_timeout, max_connections=config.max_connections,
+                answers_per_turn=config.answers_per_turn),
                 fast=route.fast_route() if config.fast_path and route is not None else None)
         else:
             print(f"skeptic: serving bundle {runtime.bundle.name} {runtime.bundle.version} over "

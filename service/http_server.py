@@ -23,10 +23,12 @@
 from __future__ import annotations
 
 import asyncio
+import collections
 import functools
 import http
 import logging
 import resource
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
@@ -62,6 +64,8 @@ class HttpSettings:
     keep_alive: float = 5.0
     max_connections: int = 1024
     backlog: int = 2048
+    answers_per_turn: int = 4
+    """Fast-path answers the event loop writes before it reads its sockets again (_Outbox)."""
 
 
 def connection_cap(wanted: int) -> tuple[int, str | None]:
@@ -119,6 +123,47 @@ class _Deadlines:
             self._armed = False
 
 
+class _Outbox:
+    """Fast-path answers resolved on other threads, written by the event loop a few per turn.
+
+    The step engine resolves a whole batch's futures at once. Written in one go, 48 answers
+    held the loop for milliseconds, and a step that arrived meanwhile (a refusal, due within
+    5 ms) waited behind all of them. Written `per_turn` at a time, the loop reads its sockets
+    between turns. A burst also costs one thread-safe wake-up instead of one per answer."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, per_turn: int) -> None:
+        self.loop = loop
+        self.per_turn = max(per_turn, 1)
+        self._items: collections.deque[tuple[Callable[[Any, Future[Any]], None], Any,
+                                             Future[Any]]] = collections.deque()
+        self._lock = threading.Lock()
+        self._armed = False
+        self._log = RateLimitedLog(log)
+
+    def put(self, done: Callable[[Any, Future[Any]], None], cycle: Any,
+            fut: Future[Any]) -> None:
+        """From any thread: `done(cycle, fut)` will run on the loop."""
+        with self._lock:
+            self._items.append((done, cycle, fut))
+            if self._armed:
+                return
+            self._armed = True
+        self.loop.call_soon_threadsafe(self._drain)
+
+    def _drain(self) -> None:
+        for _ in range(self.per_turn):
+            with self._lock:
+                if not self._items:
+                    self._armed = False
+                    return
+                done, cycle, fut = self._items.popleft()
+            try:
+                done(cycle, fut)
+            except Exception:  # one failed write must not stop the answers behind it
+                self._log("outbox", "writing a fast-path answer failed", exc_info=True)
+        self.loop.call_soon(self._drain)  # the loop polls its sockets before this runs
+
+
 class Reply(NamedTuple):
     """A fast-path answer: status, content type, body and extra headers."""
 
@@ -169,10 +214,12 @@ def _status_line(status: int) -> bytes:
 
 
 def _make_protocol(header_timeout: float, fast: FastRoute | None = None,
-                   body_timeout: float = 10.0) -> type:
+                   body_timeout: float = 10.0, answers_per_turn: int = 4) -> type:
     deadlines = _Deadlines(header_timeout)
     bodies = _Deadlines(body_timeout, "_expire_body")
     """Fast-path requests whose body is still arriving (the ASGI route times its own)."""
+    outboxes: dict[asyncio.AbstractEventLoop, _Outbox] = {}
+    """One per event loop (a server has one; tests may run several)."""
 
     class HeaderTimeoutProtocol(_Base):  # type: ignore[valid-type,misc]
         """uvicorn's HTTP protocol with a deadline on every request's headers."""
@@ -263,9 +310,11 @@ def _make_protocol(header_timeout: float, fast: FastRoute | None = None,
             if isinstance(out, Reply):
                 self._fast_write(cycle, out)
             else:
-                loop = self.loop
-                out.add_done_callback(
-                    lambda f: loop.call_soon_threadsafe(self._fast_done, cycle, f))
+                box = outboxes.get(self.loop)
+                if box is None:
+                    box = outboxes[self.loop] = _Outbox(self.loop, answers_per_turn)
+                done = self._fast_done
+                out.add_done_callback(lambda f: box.put(done, cycle, f))
 
         def _fast_done(self, cycle: _FastCycle, fut: Future[Any]) -> None:
             assert fast is not None
@@ -317,7 +366,8 @@ def serve(app: Any, settings: HttpSettings, fast: FastRoute | None = None) -> No
         log.warning(warning)
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
-        http=_make_protocol(settings.header_timeout, fast, settings.body_timeout), loop="auto",
+        http=_make_protocol(settings.header_timeout, fast, settings.body_timeout,
+                            settings.answers_per_turn), loop="auto",
         timeout_keep_alive=int(max(settings.keep_alive, 1)), limit_concurrency=cap,
         backlog=settings.backlog,
     )

@@ -93,6 +93,8 @@ class ServiceConfig:
     """Serve HTTP (uvicorn); off with --no-http for a zenoh-only service."""
     fast_path: bool = True
     """Small POST /step requests answered from the HTTP parser's callbacks (service.http_server)."""
+    answers_per_turn: int = 4
+    """Fast-path answers written per turn of the event loop (service.http_server._Outbox)."""
     gc_freeze: bool = True
     """Freeze what start-up built out of the garbage collector's scans (service.collector)."""
     gc_young_threshold: int = YOUNG_THRESHOLD
