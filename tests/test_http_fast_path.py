@@ -174,3 +174,29 @@ def test_what_the_fast_path_does_not_take_is_still_answered(
         assert s.recv(1) == b""
     text = httpx.get(svc.url + "/metrics", headers={"Authorization": f"Bearer {TOKEN}"}).text
     assert 'skeptic_request_errors_total{code="body_timeout"} 1.0' in text  # counted as ASGI's
+
+
+def test_a_batch_answered_one_per_turn_reaches_every_connection() -> None:
+    """Steps of many robots sent at once share batches; with one answer written per turn of
+    the event loop (the outbox at its smallest) each connection still gets its own answer, and
+    a second round on the same keep-alive connections too."""
+    with ServiceProcess(TOY, extra_args=["--answers-per-turn", "1"]) as svc:
+        socks = [_connect(svc) for _ in range(24)]
+        try:
+            for t in range(2):
+                for i, s in enumerate(socks):  # all sent before any is read
+                    s.sendall(_request(json.dumps(step_body(f"turn-{i}", t)).encode(),
+                                       token=None))
+                for i, s in enumerate(socks):
+                    status, _, body = _read_answers(s, 1)[0]
+                    answer = json.loads(body)
+                    assert status == 200, body
+                    assert (answer["episode_id"], answer["t"]) == (f"turn-{i}", t)
+            text = httpx.get(svc.url + "/metrics").text
+            assert 'skeptic_http_steps_total{path="fast"} 48.0' in text
+            sizes = [line for line in text.splitlines()
+                     if line.startswith("skeptic_batch_size_count")]
+            assert sizes and float(sizes[0].split()[-1]) < 48  # they did share batches
+        finally:
+            for s in socks:
+                s.close()
