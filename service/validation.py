@@ -6,6 +6,7 @@ Everything here runs before any episode state is touched, so a refused request c
 from __future__ import annotations
 
 from dataclasses import dataclass
+from math import isfinite
 
 import numpy as np
 
@@ -31,6 +32,9 @@ class StepChecker:
         self.action = manifest.action
         self.low = np.asarray(manifest.action.low)
         self.high = np.asarray(manifest.action.high)
+        self.bounds = (list(zip(manifest.action.low, manifest.action.high, strict=True))
+                       if len(manifest.action.shape) == 1 else None)
+        """Per-component (low, high) of a flat action, for `_plain_action`."""
 
     def __call__(self, req: StepRequest) -> CheckedStep:
         if req.observation.keys() != self.names:
@@ -44,11 +48,16 @@ class StepChecker:
                                 "observation")
         obs = {name: _observation(req.observation[name], spec, self.fields[name])
                for name, spec in self.wanted.items()}
-        nominal = _action(req.nominal_action, self.action, "nominal_action", self.low, self.high)
+        nominal = _plain_action(req.nominal_action, self.bounds)
+        if nominal is None:
+            nominal = _action(req.nominal_action, self.action, "nominal_action", self.low,
+                              self.high)
         executed = None
         if req.executed_action is not None:
-            executed = _action(req.executed_action, self.action, "executed_action", self.low,
-                               self.high)
+            executed = _plain_action(req.executed_action, self.bounds)
+            if executed is None:
+                executed = _action(req.executed_action, self.action, "executed_action",
+                                   self.low, self.high)
         return CheckedStep(obs, nominal, executed)
 
 
@@ -79,6 +88,20 @@ def _observation(payload: object, spec: ObservationInput, field: str) -> np.ndar
             raise ProtocolError(422, "out_of_range", f"values above {spec.high}", field)
         arr = arr.astype(np.float32, copy=False)
     return arr
+
+
+def _plain_action(payload: object, bounds: list[tuple[float, float]] | None) -> np.ndarray | None:
+    """The common action, a flat list of finite floats within bounds, accepted without numpy's
+    per-call cost (about 25 of the 55 us a Franka step's checks took on the event loop); None
+    for anything else, which `_action` then accepts or refuses with its exact error. The same
+    float64 comparisons and the same float32 array as `_action`."""
+    if bounds is None or type(payload) is not list or len(payload) != len(bounds):
+        return None
+    for x, (lo, hi) in zip(payload, bounds, strict=True):
+        # type(x) is float: no bool, int or nested list
+        if type(x) is not float or not (isfinite(x) and lo <= x <= hi):
+            return None
+    return np.array(payload, dtype=np.float32)
 
 
 def _action(payload: object, spec: ActionSpec, field: str, low: np.ndarray | None = None,

@@ -4,6 +4,7 @@ another exception; every well-formed body decodes to what was encoded."""
 from __future__ import annotations
 
 import base64
+import collections
 import json
 import random
 from collections.abc import Callable
@@ -396,3 +397,61 @@ def test_the_service_answers_the_battery_without_a_500(
     assert c.get("/episodes/ep-s").json() == before
     ok = c.post("/step", content=encode_body(step_body("ep-s", 1)), headers={"content-type": J})
     assert ok.status_code == 200, ok.text
+
+
+def _checked_or_error(checker: Any, req: StepRequest) -> tuple[str, Any]:
+    try:
+        c = checker(req)
+    except ProtocolError as e:
+        return "error", (e.status, e.code, e.field, e.message)
+    return "ok", (c.nominal.dtype, c.nominal.tolist(),
+                  None if c.executed is None else (c.executed.dtype, c.executed.tolist()))
+
+
+def test_the_plain_action_path_accepts_and_refuses_exactly_as_the_general_one() -> None:
+    """Flat lists of finite in-bounds floats skip numpy in `StepChecker`; every other action
+    (and every refusal) still goes the general way. Both must agree on every payload: the same
+    array, or the same status, code, field and message."""
+    from service.bundle import read_manifest
+    from service.validation import StepChecker
+    from tests.conftest import TOY
+
+    manifest = read_manifest(TOY)
+    fast = StepChecker(manifest)
+    slow = StepChecker(manifest)
+    slow.bounds = None  # the general path only
+    low, high = manifest.action.low, manifest.action.high
+    n = len(low)
+    rng = random.Random(0)
+    specials: list[Any] = [float("nan"), float("inf"), -float("inf"), True, False, 1, 0, -3,
+                           None, "1.0", [0.5], 1e308, -1e308, 5e-324, -0.0]
+    payloads: list[Any] = []
+    for _ in range(400):
+        a: list[Any] = [rng.uniform(lo, hi) for lo, hi in zip(low, high, strict=True)]
+        kind = rng.randrange(6)
+        if kind == 1:  # one component swapped for something odd
+            a[rng.randrange(n)] = rng.choice(specials)
+        elif kind == 2:  # one component just past, or exactly on, a bound
+            i = rng.randrange(n)
+            a[i] = rng.choice([low[i], high[i], np.nextafter(high[i], np.inf),
+                               np.nextafter(low[i], -np.inf)])
+            a[i] = float(a[i])
+        elif kind == 3:  # the wrong length
+            a = a[:-1] if rng.random() < 0.5 else [*a, 0.0]
+        elif kind == 4:  # nested
+            a = [a]
+        payloads.append(a)
+    payloads.append({"dtype": "float32", "shape": [n], "data": base64.b64encode(
+        np.zeros(n, np.float32).tobytes()).decode()})
+    seen = collections.Counter()
+    for a in payloads:
+        for extra in ({}, {"executed_action": a}):
+            body = {**step_body("ep-plain", 0), "nominal_action": a, **extra}
+            try:
+                req = StepRequest.model_validate(body)
+            except Exception:  # refused before the checker: not this test's concern
+                continue
+            got, want = _checked_or_error(fast, req), _checked_or_error(slow, req)
+            assert got == want, a
+            seen[got[0]] += 1
+    assert seen["ok"] > 100 and seen["error"] > 100  # both sides were exercised
