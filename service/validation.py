@@ -92,9 +92,9 @@ def _observation(payload: object, spec: ObservationInput, field: str) -> np.ndar
 
 def _plain_action(payload: object, bounds: list[tuple[float, float]] | None) -> np.ndarray | None:
     """The common action, a flat list of finite floats within bounds, accepted without numpy's
-    per-call cost (about 25 of the 55 us a Franka step's checks took on the event loop); None
-    for anything else, which `_action` then accepts or refuses with its exact error. The same
-    float64 comparisons and the same float32 array as `_action`."""
+    per-call cost (a Franka step's checks on the event loop: 25 to 18 us); None for anything
+    else, which `_action` then accepts or refuses with its exact error. The same float64
+    comparisons and the same float32 array as `_action`."""
     if bounds is None or type(payload) is not list or len(payload) != len(bounds):
         return None
     for x, (lo, hi) in zip(payload, bounds, strict=True):
