@@ -48,16 +48,12 @@ class StepChecker:
                                 "observation")
         obs = {name: _observation(req.observation[name], spec, self.fields[name])
                for name, spec in self.wanted.items()}
-        nominal = _plain_action(req.nominal_action, self.bounds)
-        if nominal is None:
-            nominal = _action(req.nominal_action, self.action, "nominal_action", self.low,
-                              self.high)
+        nominal = _action(req.nominal_action, self.action, "nominal_action", self.low, self.high,
+                          self.bounds)
         executed = None
         if req.executed_action is not None:
-            executed = _plain_action(req.executed_action, self.bounds)
-            if executed is None:
-                executed = _action(req.executed_action, self.action, "executed_action",
-                                   self.low, self.high)
+            executed = _action(req.executed_action, self.action, "executed_action", self.low,
+                               self.high, self.bounds)
         return CheckedStep(obs, nominal, executed)
 
 
@@ -93,8 +89,8 @@ def _observation(payload: object, spec: ObservationInput, field: str) -> np.ndar
 def _plain_action(payload: object, bounds: list[tuple[float, float]] | None) -> np.ndarray | None:
     """The common action, a flat list of finite floats within bounds, accepted without numpy's
     per-call cost (a Franka step's checks on the event loop: 25 to 18 us); None for anything
-    else, which `_action` then accepts or refuses with its exact error. The same float64
-    comparisons and the same float32 array as `_action`."""
+    else, which the rest of `_action` then accepts or refuses with its exact error. The same
+    float64 comparisons and the same float32 array."""
     if bounds is None or type(payload) is not list or len(payload) != len(bounds):
         return None
     for x, (lo, hi) in zip(payload, bounds, strict=True):
@@ -105,7 +101,11 @@ def _plain_action(payload: object, bounds: list[tuple[float, float]] | None) -> 
 
 
 def _action(payload: object, spec: ActionSpec, field: str, low: np.ndarray | None = None,
-            high: np.ndarray | None = None) -> np.ndarray:
+            high: np.ndarray | None = None,
+            bounds: list[tuple[float, float]] | None = None) -> np.ndarray:
+    plain = _plain_action(payload, bounds)
+    if plain is not None:
+        return plain
     arr = decode_array(payload, field)
     if arr.dtype.kind != "f":
         raise ProtocolError(422, "wrong_dtype", "actions are float arrays", field)
