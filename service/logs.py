@@ -15,7 +15,8 @@ class RateLimitedLog:
         self.period = period
         self._last: dict[str, tuple[float, int]] = {}
 
-    def __call__(self, kind: str, message: str, *args: object, exc_info: bool = False) -> None:
+    def __call__(self, kind: str, message: str, *args: object,
+                 exc_info: bool | BaseException = False) -> None:
         now = time.monotonic()
         last, held = self._last.get(kind, (-1e18, 0))
         if now - last < self.period:

@@ -426,7 +426,8 @@ class ZenohEndpoint:
         # holds the future, which holds the error (a cycle per error, for the collector)
         error = fut.exception()
         if error is not None:
-            if not isinstance(error, ProtocolError):
+            if not isinstance(error, ProtocolError):  # logged as the HTTP face logs it
+                self._log("answer", "unhandled error answering a zenoh step", exc_info=error)
                 error = _internal()
             self._refuse(origin, error, payload)
             if isinstance(origin, zenoh.Query):
