@@ -91,6 +91,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fast-path answers the event loop writes before it reads its sockets "
                         "again: a batch's answers do not hold up the steps arriving meanwhile "
                         "(default: %(default)s)")
+    p.add_argument("--parse-ms-per-turn", type=float, default=d.parse_ms_per_turn,
+                   metavar="MS",
+                   help="milliseconds a turn the event loop spends parsing and submitting steps "
+                        "before it reads its sockets again (at least one step): refusals and "
+                        "the next reads do not wait behind a burst of parses "
+                        "(default: %(default)s)")
     p.add_argument("--gc-freeze", action=argparse.BooleanOptionalAction, default=d.gc_freeze,
                    help="once started, freeze the objects start-up built out of the garbage "
                         "collector's full scans, which else pause every step (default: on)")
@@ -107,6 +113,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cost-quantile", type=float, default=d.cost_quantile, metavar="Q",
                    help="admission predicts each batch's time at this quantile of the recent "
                         "batches' measured / predicted times; 0: at their mean "
+                        "(default: %(default)s)")
+    p.add_argument("--late-target", type=float, default=d.late_target, metavar="P",
+                   help="admission takes a margin off every step's budget, learnt so that this "
+                        "share of the steps it admits is answered late; 0: no margin "
                         "(default: %(default)s)")
     p.add_argument("--aci-window", type=int, default=d.aci_window,
                    help="scores ACI keeps per episode at most, whatever the bundle says "
@@ -190,10 +200,14 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         p.error(f"--linger-ms must be >= 0 (got {a.linger_ms})")
     if not 0 <= a.cost_quantile < 1:
         p.error(f"--cost-quantile must be in [0, 1) (got {a.cost_quantile})")
+    if not 0 <= a.late_target < 1:
+        p.error(f"--late-target must be in [0, 1) (got {a.late_target})")
     if not a.slack_ms >= 0:
         p.error(f"--slack-ms must be >= 0 (got {a.slack_ms})")
     if a.answers_per_turn < 1:
         p.error(f"--answers-per-turn must be >= 1 (got {a.answers_per_turn})")
+    if not a.parse_ms_per_turn > 0:
+        p.error(f"--parse-ms-per-turn must be > 0 (got {a.parse_ms_per_turn})")
     for name in ("deadline_ms", "header_timeout", "body_timeout", "audit_segment_mb"):
         if not getattr(a, name) > 0:
             p.error(f"--{name.replace('_', '-')} must be > 0")
@@ -221,9 +235,11 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         pgd_steps=a.pgd_steps, pgd_restarts=a.pgd_restarts, warm_start=a.warm_start,
         seed=a.seed, start_radius=a.start_radius, intra_op_threads=a.threads, fsync=a.fsync,
         encoder_threads=a.encoder_threads, fast_path=a.fast_path,
-        answers_per_turn=a.answers_per_turn, gc_freeze=a.gc_freeze,
+        answers_per_turn=a.answers_per_turn, parse_ms_per_turn=a.parse_ms_per_turn,
+        gc_freeze=a.gc_freeze,
         gc_young_threshold=a.gc_young_threshold,
         linger_ms=a.linger_ms, slack_ms=a.slack_ms, cost_quantile=a.cost_quantile,
+        late_target=a.late_target,
         aci_window=a.aci_window, max_batch=a.max_batch,
         max_obs_age=a.max_obs_age, error_steps=a.error_steps,
         deadline_ms=a.deadline_ms, max_body_bytes=a.max_body_bytes,
@@ -291,7 +307,8 @@ def main(argv: list[str] | None = None) -> int:
             serve(app, HttpSettings(
                 host=config.host, port=config.port, header_timeout=config.header_timeout,
                 body_timeout=config.body_timeout, max_connections=config.max_connections,
-                answers_per_turn=config.answers_per_turn),
+                answers_per_turn=config.answers_per_turn,
+                parse_ms_per_turn=config.parse_ms_per_turn),
                 fast=route.fast_route() if config.fast_path and route is not None else None)
         else:
             print(f"skeptic: serving bundle {runtime.bundle.name} {runtime.bundle.version} over "

@@ -29,7 +29,7 @@ from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.auth import bearer
-from service.engine import Answer
+from service.engine import Answer, OverloadedError
 from service.http_server import FastRoute, Reply
 from service.logs import RateLimitedLog
 from service.openapi import complete
@@ -177,25 +177,36 @@ class StepRoute:
             raise ProtocolError(401, "unauthorized", "a valid bearer token is required")
         return client
 
-    def start(self, headers: dict[bytes, bytes], body: bytes, arrival: float,
-              client: str | None) -> Future[Answer]:
-        """A read body to the engine: the refusal before parsing, parse, validate, submit
-        (inline: the caller decides where a large body is parsed)."""
-        rt = self.runtime
-        if b"deadline_ms" not in body:  # the default deadline: refuse before parsing
-            refusal = rt.engine.precheck()
-            if refusal is not None:
-                # the traceback keeps this frame: with the error still in one of its locals the
-                # two would make a cycle (with the body in it) for every refusal, which only the
-                # cyclic collector frees, in a pause of every thread (docs/results/fleet.md)
-                try:
-                    raise refusal
-                finally:
-                    del refusal
+    def refusal(self, body: bytes) -> OverloadedError | None:
+        """The overload refusal of a default-deadline step, decided before its body is parsed
+        (None: parse it and let admission decide)."""
+        if b"deadline_ms" in body:
+            return None
+        return self.runtime.engine.precheck()
+
+    def submit(self, headers: dict[bytes, bytes], body: bytes, arrival: float,
+               client: str | None, screened: bool = False) -> Future[Answer]:
+        """Parse, validate and submit a read body (raises the ProtocolError refusing it)."""
         ctype = headers.get(b"content-type", b"").decode("latin-1") or None
         accept = headers.get(b"accept", b"").decode("latin-1")
         reply = MSGPACK_TYPE if MSGPACK_TYPE in accept else JSON_TYPE
-        return rt.submit(body, ctype, arrival=arrival, reply_type=reply, client=client)
+        return self.runtime.submit(body, ctype, arrival=arrival, reply_type=reply, client=client,
+                                   screened=screened)
+
+    def start(self, headers: dict[bytes, bytes], body: bytes, arrival: float,
+              client: str | None) -> Future[Answer]:
+        """A read body to the engine: the refusal before parsing, then `submit` (inline: the
+        caller decides where a large body is parsed)."""
+        refusal = self.refusal(body)
+        if refusal is not None:
+            # the traceback keeps this frame: with the error still in one of its locals the
+            # two would make a cycle (with the body in it) for every refusal, which only the
+            # cyclic collector frees, in a pause of every thread (docs/results/fleet.md)
+            try:
+                raise refusal
+            finally:
+                del refusal
+        return self.submit(headers, body, arrival, client)
 
     async def _step(self, headers: dict[bytes, bytes], receive: Receive,
                     client: str | None) -> Answer:
@@ -225,10 +236,25 @@ class StepRoute:
         return FastRoute(ROUTE_STEP.encode(), limit, self._fast, self._finish, self._timed_out)
 
     def _fast(self, headers: dict[bytes, bytes], body: bytes,
-              arrival: float) -> Reply | Future[Answer]:
+              arrival: float) -> Reply | Callable[[], Reply | Future[Answer]]:
+        """The screen, in the turn that read the request: the token and the overload precheck,
+        answered at once; what passes is parsed and submitted later (service.http_server's
+        _Intake), so that the loop's next reads do not wait behind it."""
         self.runtime.metrics.http_fast.inc()
+        held = b"deadline_ms" not in body  # a default deadline: screened, and its place held
         try:
-            return self.start(headers, body, arrival, self.authorize(headers))
+            client = self.authorize(headers)
+            refusal = self.runtime.engine.precheck(hold=True) if held else None
+        except Exception as e:
+            return self._failed(e)
+        if refusal is not None:  # not raised: no traceback, no cycle
+            return self._failed(refusal)
+        return lambda: self._admit(headers, body, arrival, client, held)
+
+    def _admit(self, headers: dict[bytes, bytes], body: bytes, arrival: float,
+               client: str | None, held: bool) -> Reply | Future[Answer]:
+        try:
+            return self.submit(headers, body, arrival, client, screened=held)
         except Exception as e:
             return self._failed(e)
 

@@ -65,6 +65,9 @@ class EngineConfig:
     cost_quantile: float = 0.9
     """Admission predicts batch times at this quantile of the recent ones (`CostModel.high`);
     0 predicts their mean."""
+    late_target: float = 0.005
+    """Admission keeps this share of the steps it admits from being answered late
+    (`LateGuard`); 0 turns the guard off."""
     saturation_seconds: float = 2.0
     """Refusing for this long without a break turns /health/ready false."""
     linger_ms: float = 12.0
@@ -89,6 +92,8 @@ class EngineConfig:
             raise ValueError(f"cost_quantile must be in [0, 1), got {self.cost_quantile}")
         if self.max_queue < 1:
             raise ValueError(f"max_queue must be >= 1, got {self.max_queue}")
+        if not 0 <= self.late_target < 1:
+            raise ValueError(f"late_target must be in [0, 1), got {self.late_target}")
 
 
 @dataclass(frozen=True)
@@ -175,6 +180,32 @@ class CostModel:
         return self.predict(n) * self.spread
 
 
+class LateGuard:
+    """Admission's margin, learnt from the steps it admitted: integral control that holds the
+    share of them answered late at `target`.
+
+    The batch-time bound (`CostModel.high`) is a quantile of batch times; a step's wait is a
+    sum of them, and on a saturated 2-core host the answers admitted at the edge of the budget
+    still came late at a few in a hundred (1.8 to 2.3 % by the service's own clock). Each
+    batch moves the margin by `gain` for every late answer and back by `gain * target` for
+    every answer in time, so it settles where the late share is the target, and is 0 while
+    nothing is late (an unsaturated service never refuses for it). Refused steps never answer,
+    so they cannot hold it up: only answered ones move it, and a service with answers in time
+    brings it down by `gain * target` each."""
+
+    def __init__(self, target: float = 0.005, gain: float = 0.0005, cap: float = 0.02) -> None:
+        self.target = target
+        self.gain = gain
+        self.cap = cap
+        self.margin = 0.0
+        """Seconds taken off every step's budget."""
+
+    def observe(self, late: int, answered: int) -> None:
+        if self.target > 0 and answered:
+            step = self.gain * (late - self.target * answered)
+            self.margin = min(max(self.margin + step, 0.0), self.cap)
+
+
 class _Job:
     __slots__ = ("arrival", "checked", "client", "deadline", "future", "reply_type", "req",
                  "started")
@@ -216,12 +247,16 @@ class StepEngine:
         self.metrics = metrics or Metrics()
         self.clock = clock
         self.cost = CostModel(quantile=self.config.cost_quantile)
+        self.late = LateGuard(self.config.late_target)
         self._log = RateLimitedLog(log)
         self._cv = threading.Condition()
         self._ready: collections.deque[_Job] = collections.deque()
         self._busy: dict[str, collections.deque[_Job]] = {}
         """Episodes with a step queued or in flight, and the later steps waiting behind it."""
         self._queued = 0
+        self._screened = 0
+        """Steps a front passed with `precheck(hold=True)` and has not submitted yet: they
+        count as queued, or a burst screened before its parses would all pass the screen."""
         self._batch_end = 0.0
         self._last_unsaturated = clock()
         self.front_lag = 0.0
@@ -263,36 +298,49 @@ class StepEngine:
 
     # -- admission -----------------------------------------------------------------------------
 
-    def precheck(self) -> OverloadedError | None:
+    def precheck(self, waited: float = 0.0, hold: bool = False) -> OverloadedError | None:
         """The refusal a step with the default deadline would get now, before its body is even
         parsed (None: it may be admitted), so that refusing under overload costs almost
-        nothing."""
+        nothing; `waited`: seconds since it arrived. `hold`: a step that passes counts as
+        queued until it is submitted (`submit(screened=True)`) or `release`d."""
         cfg = self.config
         with self._cv:
             now = self.clock()
-            wait = self._expected_finish(now, behind=False) - now + self._lag()
-            if not self._queued or (wait <= (cfg.deadline_ms - cfg.slack_ms) / 1e3
-                                    and self._queued < cfg.max_queue):
+            queued = self._queued + self._screened
+            wait = self._expected_finish(now, behind=False) - now + self._lag() + waited
+            budget = (cfg.deadline_ms - cfg.slack_ms) / 1e3 - self.late.margin
+            if not queued or (wait <= budget and queued < cfg.max_queue):
+                self._screened += hold
                 return None
             self.metrics.refusals.labels("deadline").inc()
         return OverloadedError(
             f"the service is at capacity: a step would be answered in about {wait * 1e3:.0f} "
             f"ms, past the default deadline of {cfg.deadline_ms:.0f} ms", retry_after=wait)
 
+    def release(self) -> None:
+        """A step held by `precheck(hold=True)` will not be submitted (refused, or invalid)."""
+        with self._cv:
+            self._screened = max(self._screened - 1, 0)
+
     def submit(self, req: StepRequest, checked: CheckedStep, *, arrival: float | None = None,
-               reply_type: str = JSON_TYPE, client: str | None = None) -> Future[Answer]:
+               reply_type: str = JSON_TYPE, client: str | None = None,
+               screened: bool = False) -> Future[Answer]:
         """Queue one step; the future holds its Answer or the ProtocolError refusing it.
 
         Raises `OverloadedError` at once (nothing queued, nothing changed) when the step could
-        not be answered by its deadline."""
+        not be answered by its deadline, which runs from `arrival` (the front may have held the
+        step a while: the HTTP event loop parses a few a turn)."""
         now = self.clock()
         arrival = now if arrival is None else arrival
+        waited = max(now - arrival, 0.0)
         cfg = self.config
         deadline_ms = cfg.deadline_ms if req.deadline_ms is None else req.deadline_ms
         job = _Job(req, checked, arrival, reply_type, client,
-                   deadline=now + deadline_ms / 1e3)
+                   deadline=now - waited + deadline_ms / 1e3)
         eid = req.episode_id
         with self._cv:
+            if screened:
+                self._screened = max(self._screened - 1, 0)
             if self._stopping or self._worker is None:
                 raise ProtocolError(503, "not_ready", "the step engine is not running")
             waiting = self._busy.get(eid)
@@ -302,13 +350,16 @@ class StepEngine:
                     job.future.set_result(self._encode(stored, reply_type))
                     return job.future
             expected = self._expected_finish(now, behind=waiting is not None) + self._lag()
-            budget = deadline_ms / 1e3 - cfg.slack_ms / 1e3
+            budget = (deadline_ms - cfg.slack_ms) / 1e3 - self.late.margin - waited
             # an idle engine takes any step: refusing then helps nobody, and only a batch run
             # corrects a cost model that a stall left too pessimistic (else it never would)
-            if self._queued and (expected - now > budget or self._queued >= cfg.max_queue):
-                cause = "queue_full" if self._queued >= cfg.max_queue else "deadline"
+            queued = self._queued + self._screened
+            # a screened step was admitted by its precheck (its place held since): refused now,
+            # it would be refused late, after its parse
+            if queued and not screened and (expected - now > budget or queued >= cfg.max_queue):
+                cause = "queue_full" if queued >= cfg.max_queue else "deadline"
                 self.metrics.refusals.labels(cause).inc()
-                wait_ms = (expected - now) * 1e3
+                wait_ms = (expected - now + waited) * 1e3
                 raise OverloadedError(
                     f"the service is at capacity: this step would be answered in about "
                     f"{wait_ms:.0f} ms, past its deadline of {deadline_ms:.0f} ms",
@@ -358,7 +409,7 @@ class StepEngine:
         a batch it would not run and admitted steps it then answered late."""
         mb = self.config.max_batch
         start = max(now, self._batch_end, self._linger_until)
-        full, rest = divmod(len(self._ready), mb)
+        full, rest = divmod(len(self._ready) + self._screened, mb)
         joining = min(self._rate * (start - now), self._joinable(now))
         own = min(rest + 1 + joining, mb)
         t = start + full * self.cost.high(mb) + self.cost.high(own)
@@ -369,7 +420,7 @@ class StepEngine:
     def _lag(self) -> float:
         """The front's lag counts only while steps are queued: an idle engine answers a new
         step at once, whatever one slow body did to the event loop a moment ago."""
-        return self.front_lag if self._queued else 0.0
+        return self.front_lag if self._queued or self._screened else 0.0
 
     def _mark_unsaturated(self, now: float) -> None:
         """A moment when a new step could be admitted (or nothing waited)."""
@@ -462,6 +513,11 @@ class StepEngine:
                     self.metrics.queue_depth.set(self._queued)
             # answered only once the batch has left the queue: a robot that steps as soon as it
             # is answered must not find its last step still counted ahead of its next one
+            answered = self.clock()
+            due = answered + self.config.slack_ms / 1e3
+            late = sum(job.deadline < due for job in batch)
+            self.late.observe(late, len(batch))
+            self.metrics.admission_margin.set(self.late.margin)
             for fut, outcome in outcomes:
                 if isinstance(outcome, Answer):
                     fut.set_result(outcome)

@@ -66,6 +66,9 @@ class HttpSettings:
     backlog: int = 2048
     answers_per_turn: int = 4
     """Fast-path answers the event loop writes before it reads its sockets again (_Outbox)."""
+    parse_ms_per_turn: float = 1.0
+    """Milliseconds a turn the loop spends parsing and submitting fast-path steps that passed
+    their screen, at least one step (_Intake)."""
 
 
 def connection_cap(wanted: int) -> tuple[int, str | None]:
@@ -164,6 +167,55 @@ class _Outbox:
         self.loop.call_soon(self._drain)  # the loop polls its sockets before this runs
 
 
+class _Intake:
+    """Fast-path requests that passed the route's cheap screen, parsed and submitted a few per
+    turn of the event loop.
+
+    A step's parse, check and submit cost the loop about ten times its screen (the token and
+    the overload precheck). Run where its bytes were read, a loop turn that found 20 steps
+    ready held every request behind them for milliseconds, a refusal (due within 5 ms)
+    included. Deferred here, the loop answers what it can answer at once (refusals, errors) in
+    the turn that reads it, and spends at most `budget` seconds a turn on the rest (at least
+    one step, so the queue always moves) before it reads its sockets again. Loop-only: no
+    lock."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, budget: float,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.loop = loop
+        self.budget = budget
+        self.clock = clock
+        self._items: collections.deque[tuple[Callable[[Any, Any], None], Any, Any]] = (
+            collections.deque())
+        self._armed = False
+        self._log = RateLimitedLog(log)
+
+    def put(self, run: Callable[[Any, Any], None], cycle: Any, later: Any) -> None:
+        """`run(cycle, later)` will run on the loop, after at least one poll of its sockets."""
+        self._items.append((run, cycle, later))
+        if not self._armed:
+            self._armed = True
+            self.loop.call_soon(self._drain)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def _drain(self) -> None:
+        items, clock = self._items, self.clock
+        end = clock() + self.budget
+        while items:
+            run, cycle, later = items.popleft()
+            try:
+                run(cycle, later)
+            except Exception:  # one failure must not strand the steps behind it
+                self._log("intake", "running a fast-path step failed", exc_info=True)
+            if clock() >= end:
+                break
+        if items:
+            self.loop.call_soon(self._drain)
+        else:
+            self._armed = False
+
+
 class Reply(NamedTuple):
     """A fast-path answer: status, content type, body and extra headers."""
 
@@ -176,12 +228,15 @@ class Reply(NamedTuple):
 @dataclass(frozen=True)
 class FastRoute:
     """One POST path answered from the parser's callbacks. `handle(headers, body, arrival)`
-    returns a Reply, or a Future (resolved on any thread) that `finish` turns into one on the
-    event loop; neither may raise. `timed_out()`: the answer to a body that stops arriving."""
+    returns a Reply (written at once), a Future (resolved on any thread) that `finish` turns
+    into one on the event loop, or a zero-argument callable, the rest of the work, run a few
+    per loop turn (`_Intake`) and returning a Reply or a Future itself; none may raise.
+    `timed_out()`: the answer to a body that stops arriving."""
 
     path: bytes
     max_body: int
-    handle: Callable[[dict[bytes, bytes], bytes, float], Reply | Future[Any]]
+    handle: Callable[[dict[bytes, bytes], bytes, float],
+                     Reply | Future[Any] | Callable[[], Reply | Future[Any]]]
     finish: Callable[[Future[Any]], Reply]
     timed_out: Callable[[], Reply]
 
@@ -214,12 +269,14 @@ def _status_line(status: int) -> bytes:
 
 
 def _make_protocol(header_timeout: float, fast: FastRoute | None = None,
-                   body_timeout: float = 10.0, answers_per_turn: int = 4) -> type:
+                   body_timeout: float = 10.0, answers_per_turn: int = 4,
+                   parse_ms_per_turn: float = 1.0) -> type:
     deadlines = _Deadlines(header_timeout)
     bodies = _Deadlines(body_timeout, "_expire_body")
     """Fast-path requests whose body is still arriving (the ASGI route times its own)."""
     outboxes: dict[asyncio.AbstractEventLoop, _Outbox] = {}
     """One per event loop (a server has one; tests may run several)."""
+    intakes: dict[asyncio.AbstractEventLoop, _Intake] = {}
 
     class HeaderTimeoutProtocol(_Base):  # type: ignore[valid-type,misc]
         """uvicorn's HTTP protocol with a deadline on every request's headers."""
@@ -307,14 +364,27 @@ def _make_protocol(header_timeout: float, fast: FastRoute | None = None,
             self.flow.pause_reading()  # the next request waits for this answer
             out = fast.handle(self._fast_headers, b"".join(cycle.body), self._fast_arrival)
             cycle.body = []
+            if isinstance(out, Reply | Future):
+                self._fast_answer(cycle, out)
+                return
+            intake = intakes.get(self.loop)
+            if intake is None:
+                intake = intakes[self.loop] = _Intake(self.loop, parse_ms_per_turn / 1e3)
+            intake.put(self._fast_later, cycle, out)
+
+        def _fast_later(self, cycle: _FastCycle,
+                        later: Callable[[], Reply | Future[Any]]) -> None:
+            self._fast_answer(cycle, later())  # run even if the client left: it may hold a place
+
+        def _fast_answer(self, cycle: _FastCycle, out: Reply | Future[Any]) -> None:
             if isinstance(out, Reply):
                 self._fast_write(cycle, out)
-            else:
-                box = outboxes.get(self.loop)
-                if box is None:
-                    box = outboxes[self.loop] = _Outbox(self.loop, answers_per_turn)
-                done = self._fast_done
-                out.add_done_callback(lambda f: box.put(done, cycle, f))
+                return
+            box = outboxes.get(self.loop)
+            if box is None:
+                box = outboxes[self.loop] = _Outbox(self.loop, answers_per_turn)
+            done = self._fast_done
+            out.add_done_callback(lambda f: box.put(done, cycle, f))
 
         def _fast_done(self, cycle: _FastCycle, fut: Future[Any]) -> None:
             assert fast is not None
@@ -367,7 +437,8 @@ def serve(app: Any, settings: HttpSettings, fast: FastRoute | None = None) -> No
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
         http=_make_protocol(settings.header_timeout, fast, settings.body_timeout,
-                            settings.answers_per_turn), loop="auto",
+                            settings.answers_per_turn, settings.parse_ms_per_turn),
+        loop="auto",
         timeout_keep_alive=int(max(settings.keep_alive, 1)), limit_concurrency=cap,
         backlog=settings.backlog,
     )

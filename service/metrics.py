@@ -48,6 +48,11 @@ class Metrics:
         self.queue_depth = Gauge(
             "skeptic_queue_depth", "Steps admitted and not yet answered", registry=r,
         )
+        self.admission_margin = Gauge(
+            "skeptic_admission_margin_seconds",
+            "Taken off every step's budget by admission, learnt from late answers (LateGuard)",
+            registry=r,
+        )
         self.batch_spread = Gauge(
             "skeptic_batch_time_spread",
             "Admission's bound on batch times over their mean fit (a quantile of the recent "

@@ -80,6 +80,8 @@ class ServiceConfig:
     """Of each deadline, what admission keeps for what its prediction misses (EngineConfig)."""
     cost_quantile: float = EngineConfig.cost_quantile
     """Admission bounds batch times at this quantile of the recent ones (EngineConfig)."""
+    late_target: float = EngineConfig.late_target
+    """The share of admitted steps admission lets be answered late (LateGuard); 0: off."""
     fsync: bool = False
     audit_segment_bytes: int = DEFAULT_SEGMENT_BYTES
     max_batch: int = 64
@@ -95,6 +97,8 @@ class ServiceConfig:
     """Small POST /step requests answered from the HTTP parser's callbacks (service.http_server)."""
     answers_per_turn: int = 4
     """Fast-path answers written per turn of the event loop (service.http_server._Outbox)."""
+    parse_ms_per_turn: float = 1.0
+    """Milliseconds a turn of the event loop parsing fast-path steps (_Intake)."""
     gc_freeze: bool = True
     """Freeze what start-up built out of the garbage collector's scans (service.collector)."""
     gc_young_threshold: int = YOUNG_THRESHOLD
@@ -182,7 +186,8 @@ class Runtime:
             bundle_digest=self.bundle.digest,
             config=EngineConfig(max_batch=config.max_batch, deadline_ms=config.deadline_ms,
                                 linger_ms=config.linger_ms, slack_ms=config.slack_ms,
-                                cost_quantile=config.cost_quantile),
+                                cost_quantile=config.cost_quantile,
+                                late_target=config.late_target),
             audit=self.audit, metrics=self.metrics,
         )
         self.ready = False
@@ -221,13 +226,21 @@ class Runtime:
             self.audit.close()
 
     def submit(self, body: bytes, content_type: str | None, *, arrival: float | None = None,
-               reply_type: str = JSON_TYPE, client: str | None = None) -> Future[Answer]:
+               reply_type: str = JSON_TYPE, client: str | None = None,
+               screened: bool = False) -> Future[Answer]:
         """Parse, validate and queue one step body (raises the ProtocolError refusing it);
-        `client`: the token's client, who owns the episodes it starts."""
+        `client`: the token's client, who owns the episodes it starts; `screened`: it holds
+        a place from `engine.precheck(hold=True)`, given up here whatever happens."""
         t0 = time.perf_counter() if arrival is None else arrival
-        req = parse_step_request(body, content_type, max_bytes=self.max_body_bytes)
-        checked = self.check(req)
-        return self.engine.submit(req, checked, arrival=t0, reply_type=reply_type, client=client)
+        try:
+            req = parse_step_request(body, content_type, max_bytes=self.max_body_bytes)
+            checked = self.check(req)
+        except BaseException:
+            if screened:
+                self.engine.release()
+            raise
+        return self.engine.submit(req, checked, arrival=t0, reply_type=reply_type, client=client,
+                                  screened=screened)
 
     def client_of(self, token: bytes) -> tuple[bool, str | None]:
         """Whether a presented bearer token may pass, and the client it names."""

@@ -18,12 +18,20 @@ from benchmarks.step_latency import random_action, random_observation
 from service.aci import ACIConfig
 from service.audit import AuditLog, read_episode, segments
 from service.bundle import Bundle
-from service.engine import CostModel, EngineConfig, OverloadedError, StepEngine, _Job
+from service.engine import (
+    CostModel,
+    EngineConfig,
+    LateGuard,
+    OverloadedError,
+    StepEngine,
+    _Job,
+)
 from service.episodes import EpisodeStore, StoreConfig
 from service.filters import FilterSettings, NonFiniteOutputError, SafetyFilter, StepInput
 from service.latent import LatentModel
 from service.metrics import Metrics
 from service.protocol import ProtocolError, StepRequest
+from service.runtime import Runtime, ServiceConfig
 from service.validation import CheckedStep, check_step
 from tests.conftest import TOY
 
@@ -380,6 +388,138 @@ def test_admission_refuses_on_the_bound_not_the_mean() -> None:
         assert eng.queue_depth() == 1
         eng.cost.spread = 1.0  # 30 + 20 ms
         ok = eng.submit(*noisy)
+        gate.set()
+        assert ok.result(5).response["t"] == 0 and first.result(5).response["t"] == 0
+    finally:
+        gate.set()
+        eng.stop()
+
+
+def test_a_screened_step_holds_its_place_until_it_is_submitted() -> None:
+    """The HTTP front screens a step (`precheck(hold=True)`) in the loop turn that reads it and
+    parses it a few turns later: meanwhile it counts as queued, so a burst screened before any
+    of its parses cannot all pass; once screened it is admitted, whatever came since."""
+    eng = _engine()
+    now = [100.0]
+    eng.clock = lambda: now[0]
+    gate, first = _hold_the_worker(eng)
+    try:
+        eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.0, 0.010, 1.0
+        eng._batch_end = now[0] + 0.030  # 30 ms to go, then 10 ms a step of its own batch
+        eng._rate, eng._rate_at = 0.0, now[0]
+        # 40, 50 and 60 ms fit the 63.7 ms budget; a fourth held place would make it 70
+        assert [eng.precheck(hold=True) for _ in range(3)] == [None] * 3
+        assert eng._screened == 3
+        assert isinstance(eng.precheck(hold=True), OverloadedError)
+        assert eng._screened == 3
+        with pytest.raises(OverloadedError):  # an unscreened step sees the held places too
+            eng.submit(*_req("unscreened", 0))
+        eng.cost.spread = 3.0  # the host slowed down after the screen: a held place is kept
+        futs = [eng.submit(*_req(f"held{i}", 0), screened=True) for i in range(3)]
+        assert eng._screened == 0 and eng.queue_depth() == 4
+        gate.set()
+        assert [f.result(5).response["t"] for f in [first, *futs]] == [0] * 4
+        assert eng.precheck(hold=True) is None and eng._screened == 1
+        eng.release()  # refused or invalid after all: the place is given back
+        assert eng._screened == 0
+    finally:
+        gate.set()
+        eng.stop()
+
+
+def test_an_invalid_screened_body_gives_its_place_back() -> None:
+    rt = Runtime(ServiceConfig(bundle=TOY))
+    try:
+        assert rt.engine.precheck(hold=True) is None and rt.engine._screened == 1
+        with pytest.raises(ProtocolError):
+            rt.submit(b"\xc1", "application/msgpack", screened=True)
+        assert rt.engine._screened == 0
+    finally:
+        rt.close()
+
+
+def test_a_steps_deadline_runs_from_its_arrival() -> None:
+    """A step the front held before submitting it has that much less of its deadline left."""
+    eng = _engine()
+    now = [100.0]
+    eng.clock = lambda: now[0]
+    gate, first = _hold_the_worker(eng)
+    try:
+        eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.010, 0.0, 1.0
+        eng._batch_end = now[0] + 0.010  # answered 20 ms after submission
+        eng._rate, eng._rate_at = 0.0, now[0]
+        with pytest.raises(OverloadedError):  # arrived 50 ms ago: 70 ms in all
+            eng.submit(*_req("held-long", 0), arrival=now[0] - 0.050)
+        ok = eng.submit(*_req("held-short", 0), arrival=now[0] - 0.030)  # 50 ms in all
+        job = eng._ready[-1]
+        assert job.deadline == pytest.approx(now[0] - 0.030 + 1 / 15)
+        gate.set()
+        assert ok.result(5).response["t"] == 0 and first.result(5).response["t"] == 0
+    finally:
+        gate.set()
+        eng.stop()
+
+
+def test_late_guard_is_zero_while_nothing_is_late_and_capped() -> None:
+    guard = LateGuard(target=0.005, gain=0.0005, cap=0.02)
+    for _ in range(200):
+        guard.observe(0, 25)
+    assert guard.margin == 0.0
+    for _ in range(100):
+        guard.observe(25, 25)
+    assert guard.margin == 0.02
+    for _ in range(8000 // 25 + 1):  # 2.5 us back for every answer in time
+        guard.observe(0, 25)
+    assert guard.margin == 0.0
+    off = LateGuard(target=0.0)
+    off.observe(25, 25)
+    assert off.margin == 0.0
+
+
+def test_late_guard_settles_where_the_late_share_is_its_target() -> None:
+    """A host on which a step is answered late with probability 10 % at no margin, falling by
+    one point a millisecond of margin: the guard settles near 9.5 ms, at 0.5 % late."""
+    rng = np.random.default_rng(0)
+    guard = LateGuard(target=0.005, gain=0.0005, cap=0.05)
+    late = answered = 0
+    for k in range(40_000):
+        p = max(0.10 - 10.0 * guard.margin, 0.0)
+        n_late = int(rng.binomial(25, p))
+        guard.observe(n_late, 25)
+        if k >= 20_000:
+            late, answered = late + n_late, answered + 25
+    assert late / answered == pytest.approx(0.005, abs=0.0015)
+    assert guard.margin == pytest.approx(0.0095, abs=0.0015)
+
+
+def test_late_answers_raise_the_margin_and_the_margin_refuses() -> None:
+    eng = _engine()
+    gate, first = _hold_the_worker(eng)
+    try:
+        time.sleep(0.1)  # the step in flight is now past its 66.7 ms deadline
+        gate.set()
+        first.result(5)
+        margin = eng.late.margin
+        assert margin == pytest.approx(eng.late.gain * (1 - eng.late.target))
+        assert "skeptic_admission_margin_seconds " + repr(margin) in eng.metrics.render().decode()
+    finally:
+        gate.set()
+        eng.stop()
+    eng = _engine()
+    now = [100.0]
+    eng.clock = lambda: now[0]
+    gate, first = _hold_the_worker(eng)
+    try:
+        eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.020, 0.0, 1.0
+        eng._batch_end = now[0] + 0.030  # 30 + 20 ms: within 63.7 ms, not within 48.7
+        eng._rate, eng._rate_at = 0.0, now[0]
+        eng.late.margin = 0.015
+        assert isinstance(eng.precheck(), OverloadedError)
+        with pytest.raises(OverloadedError):
+            eng.submit(*_req("margin", 0))
+        eng.late.margin = 0.0
+        assert eng.precheck() is None
+        ok = eng.submit(*_req("margin", 0))
         gate.set()
         assert ok.result(5).response["t"] == 0 and first.result(5).response["t"] == 0
     finally:

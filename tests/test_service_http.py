@@ -8,6 +8,7 @@ import json
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, wait
 from pathlib import Path
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -17,6 +18,7 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.audit import read_episode
 from service.engine import OverloadedError
+from service.http_server import Reply
 from service.protocol import (
     JSON_TYPE,
     ProtocolError,
@@ -351,18 +353,61 @@ def test_refused_and_invalid_steps_leave_no_cycle_for_the_collector() -> None:
     try:
         for overloaded in (False, True):
             if overloaded:  # the engine refuses every default-deadline step before parsing
-                rt.engine.precheck = lambda: OverloadedError("at capacity", retry_after=0.01)
+                rt.engine.precheck = (  # type: ignore[method-assign]
+                    lambda waited=0.0, hold=False: OverloadedError("at capacity",
+                                                                   retry_after=0.01))
             for name, body in cases.items():
                 with _cyclic_garbage() as found:
                     for t in range(50):
                         out = route._fast(headers, body(100 + t), 0.0)
+                        if not isinstance(out, Reply | Future):  # parsed later (_Intake)
+                            out = out()
                         if isinstance(out, Future):
                             wait([out], timeout=10)
                             out = route._finish(out)
                         del out
                 assert found == [0], (name, overloaded)
             if overloaded:
-                assert route._fast(headers, cases["answered"](0), 0.0).status == 503
+                refused = route._fast(headers, cases["answered"](0), 0.0)
+                assert isinstance(refused, Reply) and refused.status == 503
+    finally:
+        rt.close()
+
+
+def test_the_fast_route_answers_a_refusal_at_once_and_parses_the_rest_later() -> None:
+    """In the loop turn that reads a step, the fast route only screens it (token, overload
+    precheck): a refusal is its answer there and then, unparsed; a step that passes holds its
+    place in admission and comes back as the rest of the work, which the loop runs later."""
+    rt = Runtime(ServiceConfig(bundle=TOY))
+    rt.warm_up()
+    route = create_app(rt).step_route
+    assert route is not None
+    headers = {b"content-type": b"application/msgpack", b"accept": b"application/msgpack"}
+    parsed: list[bytes] = []
+    submit = rt.submit
+
+    def counting_submit(body: bytes, *args: Any, **kwargs: Any) -> Future[Any]:
+        parsed.append(body)
+        return submit(body, *args, **kwargs)
+
+    rt.submit = counting_submit  # type: ignore[method-assign]
+    try:
+        later = route._fast(headers, msgpack.packb(step_body("screened", 0)), 0.0)
+        assert callable(later) and not isinstance(later, Reply | Future)
+        assert rt.engine._screened == 1 and parsed == []
+        fut = later()
+        assert isinstance(fut, Future) and rt.engine._screened == 0 and len(parsed) == 1
+        assert msgpack.unpackb(route._finish(fut).body)["t"] == 0
+        bad = route._fast(headers, b"\xc1", 0.0)
+        assert callable(bad) and rt.engine._screened == 1
+        reply = bad()
+        assert isinstance(reply, Reply) and reply.status == 400 and rt.engine._screened == 0
+        rt.engine.precheck = (  # type: ignore[method-assign]
+            lambda waited=0.0, hold=False: OverloadedError("at capacity", retry_after=0.01))
+        parsed.clear()
+        refused = route._fast(headers, msgpack.packb(step_body("screened", 1)), 0.0)
+        assert isinstance(refused, Reply) and refused.status == 503 and parsed == []
+        assert json.loads(refused.body)["error"]["code"] == "overloaded"
     finally:
         rt.close()
 
