@@ -978,7 +978,31 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
                 http.post(base + episode_route(e, end=True), headers={EPISODE_HEADER: e})
                 break
     row["service_steps"] = counted
+    row["admission"] = [admission_state(http, base) for base in service.control_urls or
+                        [service.url]]
     return row
+
+
+ADMISSION_GAUGES = {"skeptic_admission_margin_seconds": "margin_ms",
+                    "skeptic_batch_time_spread": "batch_spread"}
+
+
+def admission_state(http: Any, base: str) -> dict[str, float]:
+    """Admission's learnt state at the end of a level (a worker's /metrics): the margin taken
+    off every budget (ms) and the batch-time bound's spread. Empty if /metrics is unreachable."""
+    try:
+        r = http.get(base + "/metrics")
+    except Exception:
+        return {}
+    if r.status_code != 200:
+        return {}
+    out: dict[str, float] = {}
+    for line in r.text.splitlines():
+        name, _, value = line.partition(" ")
+        if name in ADMISSION_GAUGES:
+            x = float(value)
+            out[ADMISSION_GAUGES[name]] = x * 1e3 if name.endswith("_seconds") else x
+    return out
 
 
 def format_row(r: dict[str, Any]) -> str:
@@ -1009,6 +1033,8 @@ def format_row(r: dict[str, Any]) -> str:
             f"load {r['loadavg']['end'][0]:.2f}"
             + (f"  steal {r['steal_pct']:.1f}%" if r.get("steal_pct") is not None else "")
             + (f"  probe {r['probe_ms']:.1f} ms" if r.get("probe_ms") is not None else "")
+            + ("  margin " + "/".join(f"{a['margin_ms']:.1f}" for a in r["admission"]) + " ms"
+               if r.get("admission") and all("margin_ms" in a for a in r["admission"]) else "")
             + (f"  [host-limited: the hypervisor took {r['steal_pct']:.0f} % of the CPU]"
                if host_limited(r) else ""))
 

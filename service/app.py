@@ -165,6 +165,7 @@ class StepRoute:
                                                  "internal error; the episode was not changed"))
             return
         await _send(send, 200, answer.body, answer.content_type)
+        rt.engine.delivered(answer)
 
     def authorize(self, headers: dict[bytes, bytes]) -> str | None:
         """The token's client (None without tokens), or the 401."""
@@ -265,6 +266,7 @@ class StepRoute:
         if error is not None:
             return self._failed(error)
         answer = fut.result()
+        self.runtime.engine.delivered(answer)  # written next, in this turn
         return Reply(200, answer.content_type, answer.body)
 
     def _timed_out(self) -> Reply:

@@ -103,6 +103,8 @@ class Answer:
     response: dict[str, Any]
     body: bytes
     content_type: str
+    deadline: float = math.inf
+    """When it was due (the engine's clock); inf for a retry's stored answer."""
 
 
 class OverloadedError(ProtocolError):
@@ -186,12 +188,13 @@ class LateGuard:
 
     The batch-time bound (`CostModel.high`) is a quantile of batch times; a step's wait is a
     sum of them, and on a saturated 2-core host the answers admitted at the edge of the budget
-    still came late at a few in a hundred (1.8 to 2.3 % by the service's own clock). Each
-    batch moves the margin by `gain` for every late answer and back by `gain * target` for
-    every answer in time, so it settles where the late share is the target, and is 0 while
+    still came late at a few in a hundred (1.8 to 2.3 % by the service's own clock), and a
+    batch's last answers waited up to 10 ms more for the event loop to write them. Every answer
+    sent (`StepEngine.delivered`) moves the margin up by `gain` if it was late and down by
+    `gain * target` if not, so it settles where the late share is the target, and is 0 while
     nothing is late (an unsaturated service never refuses for it). Refused steps never answer,
-    so they cannot hold it up: only answered ones move it, and a service with answers in time
-    brings it down by `gain * target` each."""
+    so they cannot hold it up; `cap` bounds it, so that a stalled host cannot make admission
+    refuse all but an idle engine's steps."""
 
     def __init__(self, target: float = 0.005, gain: float = 0.0005, cap: float = 0.02) -> None:
         self.target = target
@@ -316,6 +319,18 @@ class StepEngine:
         return OverloadedError(
             f"the service is at capacity: a step would be answered in about {wait * 1e3:.0f} "
             f"ms, past the default deadline of {cfg.deadline_ms:.0f} ms", retry_after=wait)
+
+    def delivered(self, answer: Answer) -> None:
+        """A front has just sent `answer`: whether it was late, as its robot sees it (the event
+        loop's lag before the step's arrival was stamped, the slack for the way back), is what
+        admission's margin learns from (`LateGuard`). Called by the front that writes it, so
+        the time a batch's answers wait for the event loop counts. From any front's thread:
+        a lost update of the margin between two threads costs one answer's evidence."""
+        if answer.deadline == math.inf:
+            return
+        due = self.clock() + self.config.slack_ms / 1e3 + self.front_lag
+        self.late.observe(int(answer.deadline < due), 1)
+        self.metrics.admission_margin.set(self.late.margin)
 
     def release(self) -> None:
         """A step held by `precheck(hold=True)` will not be submitted (refused, or invalid)."""
@@ -513,11 +528,6 @@ class StepEngine:
                     self.metrics.queue_depth.set(self._queued)
             # answered only once the batch has left the queue: a robot that steps as soon as it
             # is answered must not find its last step still counted ahead of its next one
-            answered = self.clock()
-            due = answered + self.config.slack_ms / 1e3
-            late = sum(job.deadline < due for job in batch)
-            self.late.observe(late, len(batch))
-            self.metrics.admission_margin.set(self.late.margin)
             for fut, outcome in outcomes:
                 if isinstance(outcome, Answer):
                     fut.set_result(outcome)
@@ -584,7 +594,7 @@ class StepEngine:
                 "bundle_digest": self.bundle_digest,
             }
             try:
-                answers[i] = self._encode(response, job.reply_type)
+                answers[i] = self._encode(response, job.reply_type, job.deadline)
             except (ValueError, TypeError) as e:  # a number JSON cannot carry
                 failures[i] = ProtocolError(422, "non_finite_model_output", str(e), None)
                 continue
@@ -645,5 +655,5 @@ class StepEngine:
         return outcomes
 
     @staticmethod
-    def _encode(response: dict[str, Any], reply_type: str) -> Answer:
-        return Answer(response, encode_body(response, reply_type), reply_type)
+    def _encode(response: dict[str, Any], reply_type: str, deadline: float = math.inf) -> Answer:
+        return Answer(response, encode_body(response, reply_type), reply_type, deadline)

@@ -442,6 +442,7 @@ class ZenohEndpoint:
             else:
                 self._put(self.keys.action if self._action else f"{origin}/action",
                           answer.body, answer.content_type, self._action)
+            self.runtime.engine.delivered(answer)
             self._publish_diagnostics(answer.response, base_of(key))
         finally:
             if isinstance(origin, zenoh.Query):

@@ -494,16 +494,22 @@ def test_late_guard_settles_where_the_late_share_is_its_target() -> None:
 
 def test_late_answers_raise_the_margin_and_the_margin_refuses() -> None:
     eng = _engine()
-    gate, first = _hold_the_worker(eng)
     try:
-        time.sleep(0.1)  # the step in flight is now past its 66.7 ms deadline
-        gate.set()
-        first.result(5)
+        answer = eng.submit(*_req("late", 0)).result(5)
+        assert math.isfinite(answer.deadline)
+        eng.clock = lambda: answer.deadline - 0.010  # sent 10 ms early, within the slack of 3
+        eng.delivered(answer)
+        assert eng.late.margin == 0.0
+        eng.clock = lambda: answer.deadline - 0.002  # 2 ms early: inside the slack, so late
+        eng.delivered(answer)
         margin = eng.late.margin
         assert margin == pytest.approx(eng.late.gain * (1 - eng.late.target))
         assert "skeptic_admission_margin_seconds " + repr(margin) in eng.metrics.render().decode()
+        retry = eng.submit(*_req("late", 0)).result(5)  # a retry's stored answer: no evidence
+        assert retry.deadline == math.inf
+        eng.delivered(retry)
+        assert eng.late.margin == margin
     finally:
-        gate.set()
         eng.stop()
     eng = _engine()
     now = [100.0]
