@@ -663,3 +663,20 @@ def test_under_load_a_batch_waits_for_the_steps_about_to_arrive() -> None:
         assert sizes == [6]
     finally:
         eng.stop()
+
+
+def test_the_cli_sets_the_late_target_and_the_parse_budget() -> None:
+    from service.__main__ import parse_args
+
+    default = parse_args(["--bundle", str(TOY)])
+    assert default.late_target == EngineConfig.late_target and default.parse_ms_per_turn == 1.0
+    c = parse_args(["--bundle", str(TOY), "--late-target", "0.01", "--parse-ms-per-turn", "0.5"])
+    assert c.late_target == 0.01 and c.parse_ms_per_turn == 0.5
+    rt = Runtime(c)
+    try:
+        assert rt.engine.late.target == 0.01
+    finally:
+        rt.close()
+    for bad in (["--late-target", "1"], ["--late-target", "-0.1"], ["--parse-ms-per-turn", "0"]):
+        with pytest.raises(SystemExit):
+            parse_args(["--bundle", str(TOY), *bad])

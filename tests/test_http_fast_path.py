@@ -177,10 +177,12 @@ def test_what_the_fast_path_does_not_take_is_still_answered(
 
 
 def test_a_batch_answered_one_per_turn_reaches_every_connection() -> None:
-    """Steps of many robots sent at once share batches; with one answer written per turn of
-    the event loop (the outbox at its smallest) each connection still gets its own answer, and
-    a second round on the same keep-alive connections too."""
-    with ServiceProcess(TOY, extra_args=["--answers-per-turn", "1"]) as svc:
+    """Steps of many robots sent at once share batches; with one step parsed and one answer
+    written per turn of the event loop (the intake and the outbox at their smallest) each
+    connection still gets its own answer, and a second round on the same keep-alive
+    connections too."""
+    with ServiceProcess(TOY, extra_args=["--answers-per-turn", "1",
+                                         "--parse-ms-per-turn", "0.000001"]) as svc:
         socks = [_connect(svc) for _ in range(24)]
         try:
             for t in range(2):
