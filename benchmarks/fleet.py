@@ -1279,6 +1279,72 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def overload_points(results: Sequence[dict[str, Any]],
+                    robots: int) -> list[tuple[float, float]]:
+    """(refusal p99, admitted p99) in ms of each result's level of `robots` that refused
+    something: what the overload target reads."""
+    pts = []
+    for res in results:
+        for r in res["levels"]:
+            if (r["robots"] == robots and r["refusals"] and r["refusal_ms"]["p99"] is not None
+                    and r["latency_ms"]["p99"] is not None):
+                pts.append((float(r["refusal_ms"]["p99"]), float(r["latency_ms"]["p99"])))
+    return pts
+
+
+def overload_plot(groups: Sequence[tuple[str, Sequence[dict[str, Any]]]], robots: int, out: Path,
+                  deadline_ms: float = 1e3 / 15, refusal_ms: float = 5.0,
+                  title: str | None = None) -> dict[str, tuple[int, int]]:
+    """Each run at `robots` as a point (refusal p99, admitted p99), one colour per group, with
+    the target's corner drawn in; returns each group's (runs meeting both, runs)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    met: dict[str, tuple[int, int]] = {}
+    ys: list[float] = [deadline_ms]
+    for label, results in groups:
+        pts = overload_points(results, robots)
+        ys += [y for _, y in pts]
+        ok = sum(x <= refusal_ms and y < deadline_ms for x, y in pts)
+        met[label] = (ok, len(pts))
+        if pts:
+            ax.scatter([x for x, _ in pts], [y for _, y in pts], s=28, alpha=0.8,
+                       label=f"{label}: both met in {ok} of {len(pts)}")
+    ax.axhline(deadline_ms, color="grey", ls="--", lw=1)
+    ax.axvline(refusal_ms, color="grey", ls="--", lw=1)
+    bottom = min(40.0, min(ys) - 5.0)
+    ax.fill_between([0, refusal_ms], bottom, deadline_ms, color="tab:green", alpha=0.08,
+                    label=f"target: refused within {refusal_ms:g} ms, admitted p99 < "
+                          f"{deadline_ms:.1f} ms")
+    ax.set_xlim(left=0)
+    ax.set_ylim(bottom, max(ys) + 8.0)
+    ax.set_xlabel("refusal p99 (ms, from the request's send)")
+    ax.set_ylabel("admitted p99 (ms, from the tick)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title(title or f"{robots} robots: one point per run", fontsize=10)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=130)
+    plt.close(fig)
+    return met
+
+
+def build_overload_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.fleet overload",
+                                description="Refusal p99 against admitted p99 at one level, "
+                                            "a point per run, groups side by side.")
+    p.add_argument("--robots", type=int, required=True, help="the level to read")
+    p.add_argument("--group", nargs="+", action="append", required=True,
+                   metavar=("LABEL", "RESULT"), help="a label, then its runs' --json files")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--title", default=None)
+    return p
+
+
 def build_plot_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m benchmarks.fleet plot",
                                 description="p99 and missed deadlines of fleet runs, together.")
@@ -1359,6 +1425,17 @@ def main(argv: list[str] | None = None) -> int:
             print("usage: python -m benchmarks.fleet table RESULT.json [...]", file=sys.stderr)
             return 2
         print(table([json.loads(f.read_text()) for f in files]))
+        return 0
+    if argv[:1] == ["overload"]:
+        o = build_overload_parser()
+        oa = o.parse_args(argv[1:])
+        if any(len(g) < 2 for g in oa.group):
+            o.error("each --group needs a label and at least one result")
+        groups = [(g[0], [json.loads(Path(f).read_text()) for f in g[1:]]) for g in oa.group]
+        met = overload_plot(groups, oa.robots, oa.out, title=oa.title)
+        for label, (ok, n) in met.items():
+            print(f"{label}: both targets met in {ok} of {n} runs at {oa.robots} robots")
+        print(f"wrote {oa.out}")
         return 0
     if argv[:1] == ["plot"]:
         a = build_plot_parser().parse_args(argv[1:])

@@ -258,6 +258,8 @@ def test_live_http_run_started_by_the_generator(tmp_path: Path) -> None:
     r = res["levels"][0]
     assert r["service_cpu_cores"] is not None and r["service_rss_mb"]["end"] > 0
     assert 0 < r["service_main_thread_cores"] < r["service_cpu_cores"]  # the event loop's share
+    assert r["admission"] and r["admission"][0]["margin_ms"] >= 0  # read from /metrics
+    assert r["admission"][0]["batch_spread"] >= 1
     assert r["probe_ms"] > 0  # the machine's speed before the level, and its steal during it
     assert r["steal_pct"] is None or 0.0 <= r["steal_pct"] <= 100.0
     assert res["command"].startswith("python -m benchmarks.fleet --bundle")
@@ -337,3 +339,26 @@ def test_a_level_the_host_starved_says_so() -> None:
     assert "host-limited" not in format_row(r)
     r["steal_pct"] = 44.9
     assert "host-limited: the hypervisor took 45 % of the CPU" in format_row(r)
+
+
+def test_the_overload_plot_counts_the_runs_that_meet_both_targets(tmp_path: Path) -> None:
+    def run(refusal: float | None, p99: float, refused: int = 10) -> dict:
+        level = {"robots": 128, "refusals": {"overloaded": refused} if refused else {},
+                 "refusal_ms": {"p50": None, "p99": refusal, "max": None},
+                 "latency_ms": {"p50": 30.0, "p99": p99, "max": 90.0}}
+        held = {**level, "robots": 64, "refusals": {}, "refusal_ms": {"p99": None}}
+        return {"levels": [held, level]}
+
+    paths = []
+    for i, r in enumerate([run(4.0, 60.0), run(6.0, 60.0), run(4.0, 70.0), run(3.0, 66.0),
+                           run(None, 50.0, refused=0)]):  # the last refused nothing: no point
+        paths.append(tmp_path / f"r{i}.json")
+        paths[-1].write_text(json.dumps(r))
+    fig = tmp_path / "overload.png"
+    assert fleet.overload_plot([("after", [json.loads(p.read_text()) for p in paths])], 128,
+                               fig) == {"after": (2, 4)}
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert fleet.main(["overload", "--robots", "128", "--group", "a", *map(str, paths[:2]),
+                       "--group", "b", str(paths[2]), "--out", str(fig)]) == 0
+    with pytest.raises(SystemExit):
+        fleet.main(["overload", "--robots", "128", "--group", "lonely", "--out", str(fig)])
