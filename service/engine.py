@@ -301,16 +301,16 @@ class StepEngine:
 
     # -- admission -----------------------------------------------------------------------------
 
-    def precheck(self, waited: float = 0.0, hold: bool = False) -> OverloadedError | None:
+    def precheck(self, hold: bool = False) -> OverloadedError | None:
         """The refusal a step with the default deadline would get now, before its body is even
         parsed (None: it may be admitted), so that refusing under overload costs almost
-        nothing; `waited`: seconds since it arrived. `hold`: a step that passes counts as
-        queued until it is submitted (`submit(screened=True)`) or `release`d."""
+        nothing. `hold`: a step that passes counts as queued until it is submitted
+        (`submit(screened=True)`, which then admits it) or `release`d."""
         cfg = self.config
         with self._cv:
             now = self.clock()
             queued = self._queued + self._screened
-            wait = self._expected_finish(now, behind=False) - now + self._lag() + waited
+            wait = self._expected_finish(now, behind=False) - now + self._lag()
             budget = (cfg.deadline_ms - cfg.slack_ms) / 1e3 - self.late.margin
             if not queued or (wait <= budget and queued < cfg.max_queue):
                 self._screened += hold

@@ -14,10 +14,12 @@
   A request to the fast route with a Content-Length within its limit, on a connection with
   nothing else in flight, is answered from the parser's callbacks: the body is gathered in
   `on_body`, handed to the route's handler in `on_message_complete`, and its reply written to
-  the transport when ready (a future resolved on another thread comes back with
-  `call_soon_threadsafe`). Everything else (other paths, larger or chunked bodies, pipelined
-  requests) takes uvicorn's path unchanged, so the fast path only ever answers what the ASGI
-  route would have answered the same way.
+  the transport when ready. The handler only screens the step there (a refusal is its answer at
+  once); the rest of its work runs a time budget's worth a turn (`_Intake`), and answers
+  resolved on another thread come back through one wake-up a burst and go out a few a turn
+  (`_Outbox`), so the loop reads its sockets between turns. Everything else (other paths,
+  larger or chunked bodies, pipelined requests) takes uvicorn's path unchanged, so the fast
+  path only ever answers what the ASGI route would have answered the same way.
 """
 
 from __future__ import annotations

@@ -354,7 +354,7 @@ def test_refused_and_invalid_steps_leave_no_cycle_for_the_collector() -> None:
         for overloaded in (False, True):
             if overloaded:  # the engine refuses every default-deadline step before parsing
                 rt.engine.precheck = (  # type: ignore[method-assign]
-                    lambda waited=0.0, hold=False: OverloadedError("at capacity",
+                    lambda hold=False: OverloadedError("at capacity",
                                                                    retry_after=0.01))
             for name, body in cases.items():
                 with _cyclic_garbage() as found:
@@ -403,7 +403,7 @@ def test_the_fast_route_answers_a_refusal_at_once_and_parses_the_rest_later() ->
         reply = bad()
         assert isinstance(reply, Reply) and reply.status == 400 and rt.engine._screened == 0
         rt.engine.precheck = (  # type: ignore[method-assign]
-            lambda waited=0.0, hold=False: OverloadedError("at capacity", retry_after=0.01))
+            lambda hold=False: OverloadedError("at capacity", retry_after=0.01))
         parsed.clear()
         refused = route._fast(headers, msgpack.packb(step_body("screened", 1)), 0.0)
         assert isinstance(refused, Reply) and refused.status == 503 and parsed == []
