@@ -990,9 +990,11 @@ ADMISSION_GAUGES = {"skeptic_admission_margin_seconds": "margin_ms",
 def admission_state(http: Any, base: str) -> dict[str, float]:
     """Admission's learnt state at the end of a level (a worker's /metrics): the margin taken
     off every budget (ms) and the batch-time bound's spread. Empty if /metrics is unreachable."""
+    import httpx
+
     try:
         r = http.get(base + "/metrics")
-    except Exception:
+    except httpx.HTTPError:
         return {}
     if r.status_code != 200:
         return {}
