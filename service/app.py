@@ -119,6 +119,11 @@ class TokenGuard:
         await self.app(scope, receive, send)
 
 
+def _default_deadline(body: bytes) -> bool:
+    """A step that names no deadline of its own: admission can decide it before the parse."""
+    return b"deadline_ms" not in body
+
+
 def _is_step(scope: Scope) -> bool:
     return scope["type"] == "http" and scope["path"] == ROUTE_STEP and scope["method"] == "POST"
 
@@ -181,9 +186,7 @@ class StepRoute:
     def refusal(self, body: bytes) -> OverloadedError | None:
         """The overload refusal of a default-deadline step, decided before its body is parsed
         (None: parse it and let admission decide)."""
-        if b"deadline_ms" in body:
-            return None
-        return self.runtime.engine.precheck()
+        return self.runtime.engine.precheck() if _default_deadline(body) else None
 
     def submit(self, headers: dict[bytes, bytes], body: bytes, arrival: float,
                client: str | None, screened: bool = False) -> Future[Answer]:
@@ -242,7 +245,7 @@ class StepRoute:
         answered at once; what passes is parsed and submitted later (service.http_server's
         _Intake), so that the loop's next reads do not wait behind it."""
         self.runtime.metrics.http_fast.inc()
-        held = b"deadline_ms" not in body  # a default deadline: screened, and its place held
+        held = _default_deadline(body)  # screened, and its place held
         try:
             client = self.authorize(headers)
             refusal = self.runtime.engine.precheck(hold=True) if held else None

@@ -170,8 +170,8 @@ class _Outbox:
 
 
 class _Intake:
-    """Fast-path requests that passed the route's cheap screen, parsed and submitted a few per
-    turn of the event loop.
+    """Fast-path requests that passed the route's cheap screen, parsed and submitted within a
+    time budget a turn of the event loop.
 
     A step's parse, check and submit cost the loop about ten times its screen (the token and
     the overload precheck). Run where its bytes were read, a loop turn that found 20 steps

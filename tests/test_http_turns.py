@@ -94,25 +94,31 @@ def _parses(budget: float, n: int) -> Callable[[asyncio.AbstractEventLoop, Work]
     return start
 
 
-# -- the outbox ------------------------------------------------------------------------------
+QUEUES = {"outbox": _answers, "intake": _parses}
+"""Each queue by its limit a turn (answers, or units of the intake's fake clock) and burst."""
 
 
+@pytest.mark.parametrize("queue", sorted(QUEUES))
 @pytest.mark.parametrize("loop_name", sorted(LOOPS))
-def test_a_burst_of_answers_is_written_in_order_with_reads_between_turns(loop_name: str) -> None:
-    events = _burst(LOOPS[loop_name], _answers(per_turn=2, n=40), 40)
+def test_a_burst_runs_in_order_with_reads_between_turns(loop_name: str, queue: str) -> None:
+    events = _burst(LOOPS[loop_name], QUEUES[queue](2, 40), 40)
     assert [e for e in events if e != "read"] == list(range(40))
-    # the request that arrived during the first turn was read within two turns (uvloop polls
-    # before the next turn; asyncio queues the read behind the turn already scheduled), not
-    # after all 40 answers
+    # two a turn: the request that arrived during the first turn was read within two turns
+    # (uvloop polls before the next turn; asyncio queues the read behind the turn already
+    # scheduled), not after all 40
     assert events.index("read") <= 2 * 2
 
 
+@pytest.mark.parametrize("queue", sorted(QUEUES))
 @pytest.mark.parametrize("loop_name", sorted(LOOPS))
-def test_one_turn_for_everything_writes_the_whole_burst_before_reading(loop_name: str) -> None:
-    """The control: with no limit per turn the read waits behind the whole burst (what the
-    outbox exists to avoid), so the test above measures the turns."""
-    events = _burst(LOOPS[loop_name], _answers(per_turn=10_000, n=40), 40)
+def test_no_limit_a_turn_runs_the_whole_burst_before_reading(loop_name: str, queue: str) -> None:
+    """The control: with no limit a turn the read waits behind the whole burst (what both
+    queues exist to avoid), so the test above measures the turns."""
+    events = _burst(LOOPS[loop_name], QUEUES[queue](10**9, 40), 40)
     assert events == [*range(40), "read"]
+
+
+# -- the outbox ------------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("loop_name", sorted(LOOPS))
@@ -154,20 +160,6 @@ def test_answers_put_from_other_threads_all_arrive_in_each_threads_order() -> No
 
 
 # -- the intake ------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("loop_name", sorted(LOOPS))
-def test_a_burst_is_parsed_in_order_within_a_budget_a_turn(loop_name: str) -> None:
-    events = _burst(LOOPS[loop_name], _parses(budget=2.0, n=40), 40)
-    assert [e for e in events if e != "read"] == list(range(40))
-    assert events.index("read") <= 2 * 2  # two steps a turn, as the outbox's two answers
-
-
-@pytest.mark.parametrize("loop_name", sorted(LOOPS))
-def test_an_unlimited_budget_parses_the_whole_burst_before_reading(loop_name: str) -> None:
-    """The control, as the outbox's: the test above measures the turns."""
-    events = _burst(LOOPS[loop_name], _parses(budget=1e9, n=40), 40)
-    assert events == [*range(40), "read"]
 
 
 @pytest.mark.parametrize("loop_name", sorted(LOOPS))
