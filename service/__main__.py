@@ -141,6 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds a connection may take to send a request's headers")
     p.add_argument("--body-timeout", type=float, default=d.body_timeout,
                    help="seconds a step's body may take to arrive")
+    p.add_argument("--keep-alive", type=float, default=d.keep_alive,
+                   help="seconds an idle keep-alive connection stays open (whole seconds, "
+                        "at least 1)")
     p.add_argument("--max-connections", type=int, default=None,
                    help="HTTP connections at most (default: max-episodes + 64, lowered to "
                         "what RLIMIT_NOFILE allows)")
@@ -208,7 +211,8 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         p.error(f"--answers-per-turn must be >= 1 (got {a.answers_per_turn})")
     if not a.parse_ms_per_turn > 0:
         p.error(f"--parse-ms-per-turn must be > 0 (got {a.parse_ms_per_turn})")
-    for name in ("deadline_ms", "header_timeout", "body_timeout", "audit_segment_mb"):
+    for name in ("deadline_ms", "header_timeout", "body_timeout", "keep_alive",
+                 "audit_segment_mb"):
         if not getattr(a, name) > 0:
             p.error(f"--{name.replace('_', '-')} must be > 0")
     zenoh_on = bool(a.zenoh_listen or a.zenoh_connect or a.zenoh_multicast)
@@ -243,7 +247,7 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         aci_window=a.aci_window, max_batch=a.max_batch,
         max_obs_age=a.max_obs_age, error_steps=a.error_steps,
         deadline_ms=a.deadline_ms, max_body_bytes=a.max_body_bytes,
-        header_timeout=a.header_timeout, body_timeout=a.body_timeout,
+        header_timeout=a.header_timeout, body_timeout=a.body_timeout, keep_alive=a.keep_alive,
         audit_segment_bytes=int(a.audit_segment_mb * 2**20),
         max_connections=a.max_connections or a.max_episodes + 64, http=a.http,
         zenoh_listen=tuple(a.zenoh_listen), zenoh_connect=tuple(a.zenoh_connect),
@@ -306,7 +310,8 @@ def main(argv: list[str] | None = None) -> int:
             route = app.step_route
             serve(app, HttpSettings(
                 host=config.host, port=config.port, header_timeout=config.header_timeout,
-                body_timeout=config.body_timeout, max_connections=config.max_connections,
+                body_timeout=config.body_timeout, keep_alive=config.keep_alive,
+                max_connections=config.max_connections,
                 answers_per_turn=config.answers_per_turn,
                 parse_ms_per_turn=config.parse_ms_per_turn),
                 fast=route.fast_route() if config.fast_path and route is not None else None)

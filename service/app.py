@@ -23,6 +23,7 @@ from concurrent.futures import Future
 from contextlib import asynccontextmanager
 from typing import Any
 
+import orjson
 from fastapi import FastAPI, Header, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
@@ -37,7 +38,6 @@ from service.protocol import (
     EpisodeSummary,
     ProtocolError,
     StepResponse,
-    encode_body,
 )
 from service.runtime import Runtime
 from service.wire import (
@@ -88,12 +88,18 @@ def _error_headers(e: ProtocolError) -> list[tuple[bytes, bytes]]:
     return [(b"retry-after", str(max(1, round(wait + 0.4999))).encode())]
 
 
+def _error_body(e: ProtocolError) -> bytes:
+    """The error body: strings and null only, so no finiteness walk (`encode_body`'s) is due;
+    at overload every other step gets one."""
+    return orjson.dumps(e.body())
+
+
 async def send_error(send: Send, e: ProtocolError) -> None:
-    await _send(send, e.status, encode_body(e.body()), JSON_TYPE, _error_headers(e))
+    await _send(send, e.status, _error_body(e), JSON_TYPE, _error_headers(e))
 
 
 def error_reply(e: ProtocolError) -> Reply:
-    return Reply(e.status, JSON_TYPE, encode_body(e.body()), tuple(_error_headers(e)))
+    return Reply(e.status, JSON_TYPE, _error_body(e), tuple(_error_headers(e)))
 
 
 class TokenGuard:
@@ -112,7 +118,7 @@ class TokenGuard:
         ok, client = self.runtime.client_of(bearer(header) if header else b"")
         scope.setdefault("state", {})[CLIENT_KEY] = client
         if not ok and not scope["path"].startswith(HEALTH_PREFIX):
-            self.runtime.metrics.errors.labels("unauthorized").inc()
+            self.runtime.metrics.error("unauthorized")
             await send_error(send, ProtocolError(401, "unauthorized",
                                                  "a valid bearer token is required"))
             return
@@ -160,12 +166,12 @@ class StepRoute:
                 scope.setdefault("state", {})[CLIENT_KEY] = client
             answer = await self._step(headers, receive, client)
         except ProtocolError as e:
-            rt.metrics.errors.labels(e.code).inc()
+            rt.metrics.error(e.code)
             await send_error(send, e)
             return
         except Exception:  # the service never falls over on a request
             self.log("internal", "unhandled error on POST /step", exc_info=True)
-            rt.metrics.errors.labels("internal").inc()
+            rt.metrics.error("internal")
             await send_error(send, ProtocolError(500, "internal",
                                                  "internal error; the episode was not changed"))
             return
@@ -185,8 +191,14 @@ class StepRoute:
 
     def refusal(self, body: bytes) -> OverloadedError | None:
         """The overload refusal of a default-deadline step, decided before its body is parsed
-        (None: parse it and let admission decide)."""
-        return self.runtime.engine.precheck() if _default_deadline(body) else None
+        (None: parse it and let admission decide). The body is searched for a deadline of its
+        own only when the precheck refuses: a 25 KB search costs 8 us."""
+        engine = self.runtime.engine
+        refusal = engine.precheck(count=False)
+        if refusal is None or not _default_deadline(body):
+            return None
+        self.runtime.metrics.refused("deadline")
+        return refusal
 
     def submit(self, headers: dict[bytes, bytes], body: bytes, arrival: float,
                client: str | None, screened: bool = False) -> Future[Answer]:
@@ -244,16 +256,19 @@ class StepRoute:
         """The screen, in the turn that read the request: the token and the overload precheck,
         answered at once; what passes is parsed and submitted later (service.http_server's
         _Intake), so that the loop's next reads do not wait behind it."""
-        self.runtime.metrics.http_fast.inc()
-        held = _default_deadline(body)  # screened, and its place held
+        rt = self.runtime
+        rt.metrics.http_fast.inc()
         try:
             client = self.authorize(headers)
-            refusal = self.runtime.engine.precheck(hold=True) if held else None
+            refusal = rt.engine.precheck(hold=True, count=False)
         except Exception as e:
             return self._failed(e)
-        if refusal is not None:  # not raised: no traceback, no cycle
-            return self._failed(refusal)
-        return lambda: self._admit(headers, body, arrival, client, held)
+        if refusal is None:  # its place held (given back if it names a deadline of its own)
+            return lambda: self._admit(headers, body, arrival, client, True)
+        if not _default_deadline(body):  # its own deadline decides, after the parse
+            return lambda: self._admit(headers, body, arrival, client, False)
+        rt.metrics.refused("deadline")
+        return self._failed(refusal)  # not raised: no traceback, no cycle
 
     def _admit(self, headers: dict[bytes, bytes], body: bytes, arrival: float,
                client: str | None, held: bool) -> Reply | Future[Answer]:
@@ -284,7 +299,7 @@ class StepRoute:
         if not isinstance(e, ProtocolError):
             self.log("internal", "unhandled error on POST /step", exc_info=e)
             e = ProtocolError(500, "internal", "internal error; the episode was not changed")
-        self.runtime.metrics.errors.labels(e.code).inc()
+        self.runtime.metrics.error(e.code)
         return error_reply(e)
 
     async def _read(self, receive: Receive, limit: int) -> bytes:
@@ -351,7 +366,7 @@ def create_app(runtime: Runtime) -> FastAPI:
 
     @app.exception_handler(ProtocolError)
     async def protocol_error(request: Request, exc: ProtocolError) -> JSONResponse:
-        runtime.metrics.errors.labels(exc.code).inc()
+        runtime.metrics.error(exc.code)
         return _error(exc.status, exc.code, exc.message, exc.field)
 
     @app.exception_handler(StarletteHTTPException)

@@ -301,11 +301,13 @@ class StepEngine:
 
     # -- admission -----------------------------------------------------------------------------
 
-    def precheck(self, hold: bool = False) -> OverloadedError | None:
+    def precheck(self, hold: bool = False, count: bool = True) -> OverloadedError | None:
         """The refusal a step with the default deadline would get now, before its body is even
         parsed (None: it may be admitted), so that refusing under overload costs almost
         nothing. `hold`: a step that passes counts as queued until it is submitted
-        (`submit(screened=True)`, which then admits it) or `release`d."""
+        (`submit(screened=True)`, which then admits it, or checks it afresh if it names a
+        deadline of its own) or `release`d. `count=False`: the caller counts the refusal
+        (`metrics.refused("deadline")`) if it answers with it."""
         cfg = self.config
         with self._cv:
             now = self.clock()
@@ -315,7 +317,8 @@ class StepEngine:
             if not queued or (wait <= budget and queued < cfg.max_queue):
                 self._screened += hold
                 return None
-            self.metrics.refusals.labels("deadline").inc()
+            if count:
+                self.metrics.refused("deadline")
         return OverloadedError(
             f"the service is at capacity: a step would be answered in about {wait * 1e3:.0f} "
             f"ms, past the default deadline of {cfg.deadline_ms:.0f} ms", retry_after=wait)
@@ -356,6 +359,8 @@ class StepEngine:
         with self._cv:
             if screened:
                 self._screened = max(self._screened - 1, 0)
+                # screened on the default deadline; a deadline of its own is checked afresh
+                screened = req.deadline_ms is None
             if self._stopping or self._worker is None:
                 raise ProtocolError(503, "not_ready", "the step engine is not running")
             waiting = self._busy.get(eid)
@@ -373,7 +378,7 @@ class StepEngine:
             # it would be refused late, after its parse
             if queued and not screened and (expected - now > budget or queued >= cfg.max_queue):
                 cause = "queue_full" if queued >= cfg.max_queue else "deadline"
-                self.metrics.refusals.labels(cause).inc()
+                self.metrics.refused(cause)
                 wait_ms = (expected - now + waited) * 1e3
                 raise OverloadedError(
                     f"the service is at capacity: this step would be answered in about "

@@ -243,6 +243,19 @@ class FastRoute:
     timed_out: Callable[[], Reply]
 
 
+class _Unawaited:
+    """The message event of a fast-path cycle: uvicorn sets it when the client leaves, and
+    nothing waits on it (an asyncio.Event per request was a measurable cost)."""
+
+    __slots__ = ()
+
+    def set(self) -> None:
+        pass
+
+
+_UNAWAITED = _Unawaited()
+
+
 class _FastCycle:
     """Stands in for uvicorn's RequestResponseCycle while a fast-path request is in flight, so
     uvicorn queues a pipelined request behind it and a shutdown waits for its answer."""
@@ -257,7 +270,7 @@ class _FastCycle:
         self.response_started = False
         self.response_complete = False
         self.disconnected = False
-        self.message_event = asyncio.Event()
+        self.message_event = _UNAWAITED
 
 
 @functools.cache
@@ -272,10 +285,12 @@ def _status_line(status: int) -> bytes:
 
 def _make_protocol(header_timeout: float, fast: FastRoute | None = None,
                    body_timeout: float = 10.0, answers_per_turn: int = 4,
-                   parse_ms_per_turn: float = 1.0) -> type:
+                   parse_ms_per_turn: float = 1.0, keep_alive: float = 5.0) -> type:
     deadlines = _Deadlines(header_timeout)
     bodies = _Deadlines(body_timeout, "_expire_body")
     """Fast-path requests whose body is still arriving (the ASGI route times its own)."""
+    idle = _Deadlines(keep_alive, "_expire")
+    """Keep-alive connections idle after a fast-path answer (uvicorn arms a timer per answer)."""
     outboxes: dict[asyncio.AbstractEventLoop, _Outbox] = {}
     """One per event loop (a server has one; tests may run several)."""
     intakes: dict[asyncio.AbstractEventLoop, _Intake] = {}
@@ -294,7 +309,12 @@ def _make_protocol(header_timeout: float, fast: FastRoute | None = None,
         def connection_lost(self, exc: Exception | None) -> None:
             deadlines.done(self)
             bodies.done(self)
+            idle.done(self)
             super().connection_lost(exc)
+
+        def data_received(self, data: bytes) -> None:
+            idle.done(self)
+            super().data_received(data)
 
         def on_message_begin(self) -> None:
             super().on_message_begin()
@@ -412,7 +432,21 @@ def _make_protocol(header_timeout: float, fast: FastRoute | None = None,
             if not cycle.keep_alive:
                 self.transport.close()
                 return
-            self.on_response_complete()  # uvicorn's: resume reading, pipeline, keep-alive timer
+            self._fast_complete()
+
+        def _fast_complete(self) -> None:
+            """uvicorn's `on_response_complete`, with the keep-alive timeout swept (`idle`)
+            instead of a timer armed per answer."""
+            self.server_state.total_requests += 1
+            if self.transport.is_closing():
+                return
+            self._unset_keepalive_if_required()
+            self.flow.resume_reading()
+            if self.pipeline:
+                cycle, app = self.pipeline.pop()
+                self._start_asgi_task(cycle, app)
+            else:
+                idle.start(self, self.loop.time())
 
     if _Base is H11Protocol:  # h11 has no parser callbacks: time the whole connection's start
         class H11HeaderTimeout(H11Protocol):
@@ -439,7 +473,8 @@ def serve(app: Any, settings: HttpSettings, fast: FastRoute | None = None) -> No
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
         http=_make_protocol(settings.header_timeout, fast, settings.body_timeout,
-                            settings.answers_per_turn, settings.parse_ms_per_turn),
+                            settings.answers_per_turn, settings.parse_ms_per_turn,
+                            float(int(max(settings.keep_alive, 1)))),
         loop="auto",
         timeout_keep_alive=int(max(settings.keep_alive, 1)), limit_concurrency=cap,
         backlog=settings.backlog,

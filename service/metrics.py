@@ -28,6 +28,7 @@ class Metrics:
     def __init__(self, registry: CollectorRegistry | None = None) -> None:
         self.registry = registry or CollectorRegistry()
         self._children: dict[str, _FilterChildren] = {}
+        self._labelled: dict[tuple[str, str], Any] = {}
         r = self.registry
         self.step_latency = Histogram(
             "skeptic_step_latency_seconds",
@@ -106,6 +107,22 @@ class Metrics:
         if c is None:
             c = self._children[name] = _FilterChildren(self.step_latency.labels(name),
                                                        self.radius.labels(name))
+        return c
+
+    def error(self, code: str) -> None:
+        """One refused request, by its wire code."""
+        self._child("errors", code).inc()
+
+    def refused(self, cause: str) -> None:
+        """One step refused by admission (or a transport's queue), by cause."""
+        self._child("refusals", cause).inc()
+
+    def _child(self, counter: str, label: str) -> Any:
+        """A counter's child, looked up once: at overload every other step is refused, and
+        `labels()` costs a few microseconds of the event loop's time each."""
+        c = self._labelled.get((counter, label))
+        if c is None:
+            c = self._labelled[(counter, label)] = getattr(self, counter).labels(label)
         return c
 
     def render(self) -> bytes:

@@ -26,6 +26,7 @@ from service.filters import FilterSettings, SafetyFilter, StepInput
 from service.latent import LatentModel
 from service.metrics import Metrics
 from service.protocol import JSON_TYPE, MAX_OBS_AGE, parse_step_request
+from service.quick_step import QuickStep
 from service.validation import StepChecker
 
 log = logging.getLogger("skeptic.service")
@@ -90,6 +91,9 @@ class ServiceConfig:
     """None: what the bundle's largest possible request needs (`body_limit`)."""
     header_timeout: float = 10.0
     body_timeout: float = 10.0
+    keep_alive: float = 5.0
+    """Seconds an idle keep-alive connection stays open after its last answer (whole seconds,
+    at least 1: uvicorn's)."""
     max_connections: int = 320
     http: bool = True
     """Serve HTTP (uvicorn); off with --no-http for a zenoh-only service."""
@@ -165,6 +169,8 @@ class Runtime:
                               f"available: {', '.join(self.filter.available())}")
         self.max_body_bytes = config.max_body_bytes or body_limit(m)
         self.check = StepChecker(m)
+        self.quick = QuickStep(m)
+        """The common msgpack step in one pass; None sends a body the general way."""
         self.metrics = Metrics()
         self.audit = (AuditLog(config.log_dir, fsync=config.fsync,
                                segment_bytes=config.audit_segment_bytes)
@@ -233,8 +239,12 @@ class Runtime:
         a place from `engine.precheck(hold=True)`, given up here whatever happens."""
         t0 = time.perf_counter() if arrival is None else arrival
         try:
-            req = parse_step_request(body, content_type, max_bytes=self.max_body_bytes)
-            checked = self.check(req)
+            quick = self.quick(body, content_type, self.max_body_bytes)
+            if quick is not None:
+                req, checked = quick
+            else:
+                req = parse_step_request(body, content_type, max_bytes=self.max_body_bytes)
+                checked = self.check(req)
         except BaseException:
             if screened:
                 self.engine.release()

@@ -317,13 +317,13 @@ class ZenohEndpoint:
         and each refusal is counted."""
         waiting = self._inbox.qsize()
         if waiting >= HARD_LIMIT * self.settings.max_pending and kind != "answer":
-            self.runtime.metrics.refusals.labels("zenoh_dropped").inc()
+            self.runtime.metrics.refused("zenoh_dropped")
             if isinstance(obj, zenoh.Query):
                 obj.drop()  # finalised without a reply: the querier stops waiting at once
             return
         limit = self.settings.max_pending * (1 if kind in ("step", "request") else 2)
         if waiting >= limit:
-            self.runtime.metrics.refusals.labels("zenoh_queue").inc()
+            self.runtime.metrics.refused("zenoh_queue")
             kind = "overloaded_request" if kind == "request" else "overloaded_query"
         self._inbox.put((kind, obj))
 
@@ -362,7 +362,7 @@ class ZenohEndpoint:
                     obj.drop()  # finalise now: the querier stops waiting for more replies
 
     def _count_error(self, e: ProtocolError) -> None:
-        self.runtime.metrics.errors.labels(e.code).inc()
+        self.runtime.metrics.error(e.code)
 
     def _authorized(self, attachment: zenoh.ZBytes | None) -> bool:
         return self.runtime.client_of(bearer(_bytes(attachment)))[0]

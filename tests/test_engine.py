@@ -427,6 +427,32 @@ def test_a_screened_step_holds_its_place_until_it_is_submitted() -> None:
         eng.stop()
 
 
+def test_a_screened_step_naming_its_own_deadline_is_checked_on_it() -> None:
+    """The screen decides on the default deadline, before the parse. A step whose body names a
+    deadline of its own gives its held place back when submitted and is admitted or refused on
+    that deadline, as an unscreened step is."""
+    eng = _engine()
+    now = [100.0]
+    eng.clock = lambda: now[0]
+    gate, first = _hold_the_worker(eng)
+    try:
+        eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.0, 0.010, 1.0
+        eng._batch_end = now[0] + 0.030  # answered in about 40 ms
+        eng._rate, eng._rate_at = 0.0, now[0]
+        assert eng.precheck(hold=True) is None and eng._screened == 1
+        with pytest.raises(OverloadedError):  # 40 ms is past its own 20 ms
+            eng.submit(*_req("own", 0, deadline_ms=20.0), screened=True)
+        assert eng._screened == 0 and eng.queue_depth() == 1
+        assert eng.precheck(hold=True) is None
+        fut = eng.submit(*_req("own", 0, deadline_ms=500.0), screened=True)
+        assert eng._screened == 0 and eng.queue_depth() == 2
+        gate.set()
+        assert fut.result(5).response["t"] == 0 and first.result(5).response["t"] == 0
+    finally:
+        gate.set()
+        eng.stop()
+
+
 def test_an_invalid_screened_body_gives_its_place_back() -> None:
     rt = Runtime(ServiceConfig(bundle=TOY))
     try:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import socket
+import time
 from collections.abc import Iterator
 
 import httpx
@@ -147,6 +148,22 @@ def test_connection_close_is_honoured_and_keep_alive_is_the_default(
         status, headers, _ = _read_answers(s, 1)[0]
         assert status == 200 and headers[b"connection"] == b"close"
         assert s.recv(1) == b""  # and the server closed it
+
+
+def test_an_idle_keep_alive_connection_is_closed_after_its_timeout_and_a_busy_one_is_not(
+) -> None:
+    """After a fast-path answer the keep-alive timeout is swept (not a timer per answer): a
+    connection idle past `--keep-alive` is closed; one that steps more often stays open."""
+    with ServiceProcess(TOY, extra_args=["--keep-alive", "1"]) as svc, \
+            _connect(svc) as busy, _connect(svc) as idle:
+        idle.sendall(_request(json.dumps(step_body("idle", 0)).encode(), token=None))
+        assert _read_answers(idle, 1)[0][0] == 200
+        for t in range(8):  # 2 s of steps, every 0.25 s, on the other connection
+            busy.sendall(_request(json.dumps(step_body("busy", t)).encode(), token=None))
+            assert _read_answers(busy, 1)[0][0] == 200, t
+            time.sleep(0.25)
+        idle.settimeout(10)
+        assert idle.recv(1) == b""  # closed by the server, 1 to 1.25 s after its answer
 
 
 def test_what_the_fast_path_does_not_take_is_still_answered(

@@ -354,7 +354,7 @@ def test_refused_and_invalid_steps_leave_no_cycle_for_the_collector() -> None:
         for overloaded in (False, True):
             if overloaded:  # the engine refuses every default-deadline step before parsing
                 rt.engine.precheck = (  # type: ignore[method-assign]
-                    lambda hold=False: OverloadedError("at capacity",
+                    lambda hold=False, count=True: OverloadedError("at capacity",
                                                                    retry_after=0.01))
             for name, body in cases.items():
                 with _cyclic_garbage() as found:
@@ -403,11 +403,23 @@ def test_the_fast_route_answers_a_refusal_at_once_and_parses_the_rest_later() ->
         reply = bad()
         assert isinstance(reply, Reply) and reply.status == 400 and rt.engine._screened == 0
         rt.engine.precheck = (  # type: ignore[method-assign]
-            lambda hold=False: OverloadedError("at capacity", retry_after=0.01))
+            lambda hold=False, count=True: OverloadedError("at capacity", retry_after=0.01))
         parsed.clear()
         refused = route._fast(headers, msgpack.packb(step_body("screened", 1)), 0.0)
         assert isinstance(refused, Reply) and refused.status == 503 and parsed == []
         assert json.loads(refused.body)["error"]["code"] == "overloaded"
+        # a step naming a deadline of its own is not refused on the default one: parsed, and
+        # decided on its own (the engine is idle, so it is answered)
+        own = route._fast(headers, msgpack.packb(step_body("screened", 1, deadline_ms=500.0)),
+                          0.0)
+        assert callable(own) and not isinstance(own, Reply | Future) and parsed == []
+        fut = own()
+        assert isinstance(fut, Future) and len(parsed) == 1 and rt.engine._screened == 0
+        assert msgpack.unpackb(route._finish(fut).body)["t"] == 1
+        text = rt.metrics.render().decode()
+        # the refusal counted once, by the route (the mock counts nothing), the other not at all
+        assert 'skeptic_refusals_total{cause="deadline"} 1.0' in text
+        assert 'skeptic_request_errors_total{code="overloaded"} 1.0' in text
     finally:
         rt.close()
 
