@@ -118,6 +118,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="admission takes a margin off every step's budget, learnt so that this "
                         "share of the steps it admits is answered late; 0: no margin "
                         "(default: %(default)s)")
+    p.add_argument("--late-cap-ms", type=float, default=d.late_cap_ms,
+                   help="that margin at most (default: %(default)s)")
+    p.add_argument("--late-quiet-s", type=float, default=d.late_quiet_s, metavar="S",
+                   help="after S seconds with no late answer the margin also halves every S "
+                        "seconds (default: only per answer)")
     p.add_argument("--aci-window", type=int, default=d.aci_window,
                    help="scores ACI keeps per episode at most, whatever the bundle says "
                         f"(default: {DEFAULT_ACI_WINDOW}; bounds memory and step time)")
@@ -243,7 +248,7 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         gc_freeze=a.gc_freeze,
         gc_young_threshold=a.gc_young_threshold,
         linger_ms=a.linger_ms, slack_ms=a.slack_ms, cost_quantile=a.cost_quantile,
-        late_target=a.late_target,
+        late_target=a.late_target, late_cap_ms=a.late_cap_ms, late_quiet_s=a.late_quiet_s,
         aci_window=a.aci_window, max_batch=a.max_batch,
         max_obs_age=a.max_obs_age, error_steps=a.error_steps,
         deadline_ms=a.deadline_ms, max_body_bytes=a.max_body_bytes,

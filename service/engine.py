@@ -68,6 +68,11 @@ class EngineConfig:
     late_target: float = 0.005
     """Admission keeps this share of the steps it admits from being answered late
     (`LateGuard`); 0 turns the guard off."""
+    late_cap_ms: float = 20.0
+    """The guard's margin at most."""
+    late_quiet_s: float | None = None
+    """After this long with no late answer the margin also decays in time (`LateGuard`);
+    None: only per answer."""
     saturation_seconds: float = 2.0
     """Refusing for this long without a break turns /health/ready false."""
     linger_ms: float = 12.0
@@ -94,6 +99,10 @@ class EngineConfig:
             raise ValueError(f"max_queue must be >= 1, got {self.max_queue}")
         if not 0 <= self.late_target < 1:
             raise ValueError(f"late_target must be in [0, 1), got {self.late_target}")
+        if not self.late_cap_ms >= 0:
+            raise ValueError(f"late_cap_ms must be >= 0, got {self.late_cap_ms}")
+        if self.late_quiet_s is not None and not self.late_quiet_s > 0:
+            raise ValueError(f"late_quiet_s must be > 0, got {self.late_quiet_s}")
 
 
 @dataclass(frozen=True)
@@ -196,17 +205,32 @@ class LateGuard:
     so they cannot hold it up; `cap` bounds it, so that a stalled host cannot make admission
     refuse all but an idle engine's steps."""
 
-    def __init__(self, target: float = 0.005, gain: float = 0.0005, cap: float = 0.02) -> None:
+    def __init__(self, target: float = 0.005, gain: float = 0.0005, cap: float = 0.02,
+                 quiet: float | None = None) -> None:
         self.target = target
         self.gain = gain
         self.cap = cap
+        self.quiet = quiet
+        """With no late answer for this long, the margin also halves every `quiet` seconds:
+        a stall's burst of late answers raises it at once, and per answer alone it took some
+        8,000 answers in time to fall back."""
         self.margin = 0.0
         """Seconds taken off every step's budget."""
+        self._late_at = self._at = -math.inf
 
-    def observe(self, late: int, answered: int) -> None:
-        if self.target > 0 and answered:
-            step = self.gain * (late - self.target * answered)
-            self.margin = min(max(self.margin + step, 0.0), self.cap)
+    def observe(self, late: int, answered: int, now: float | None = None) -> None:
+        if not (self.target > 0 and answered):
+            return
+        margin = self.margin
+        if now is not None and self.quiet is not None:
+            if late:
+                self._late_at = now
+            elif margin > 0 and now - self._late_at > self.quiet:
+                dt = now - max(self._at, self._late_at + self.quiet)
+                margin *= 0.5 ** (max(dt, 0.0) / self.quiet)
+            self._at = now
+        step = self.gain * (late - self.target * answered)
+        self.margin = min(max(margin + step, 0.0), self.cap)
 
 
 class _Job:
@@ -250,7 +274,8 @@ class StepEngine:
         self.metrics = metrics or Metrics()
         self.clock = clock
         self.cost = CostModel(quantile=self.config.cost_quantile)
-        self.late = LateGuard(self.config.late_target)
+        self.late = LateGuard(self.config.late_target, cap=self.config.late_cap_ms / 1e3,
+                              quiet=self.config.late_quiet_s)
         self._log = RateLimitedLog(log)
         self._cv = threading.Condition()
         self._ready: collections.deque[_Job] = collections.deque()
@@ -331,8 +356,9 @@ class StepEngine:
         a lost update of the margin between two threads costs one answer's evidence."""
         if answer.deadline == math.inf:
             return
-        due = self.clock() + self.config.slack_ms / 1e3 + self.front_lag
-        self.late.observe(int(answer.deadline < due), 1)
+        now = self.clock()
+        due = now + self.config.slack_ms / 1e3 + self.front_lag
+        self.late.observe(int(answer.deadline < due), 1, now)
         self.metrics.admission_margin.set(self.late.margin)
 
     def release(self) -> None:

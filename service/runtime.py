@@ -82,6 +82,8 @@ class ServiceConfig:
     cost_quantile: float = EngineConfig.cost_quantile
     """Admission bounds batch times at this quantile of the recent ones (EngineConfig)."""
     late_target: float = EngineConfig.late_target
+    late_cap_ms: float = EngineConfig.late_cap_ms
+    late_quiet_s: float | None = EngineConfig.late_quiet_s
     """The share of admitted steps admission lets be answered late (LateGuard); 0: off."""
     fsync: bool = False
     audit_segment_bytes: int = DEFAULT_SEGMENT_BYTES
@@ -193,7 +195,9 @@ class Runtime:
             config=EngineConfig(max_batch=config.max_batch, deadline_ms=config.deadline_ms,
                                 linger_ms=config.linger_ms, slack_ms=config.slack_ms,
                                 cost_quantile=config.cost_quantile,
-                                late_target=config.late_target),
+                                late_target=config.late_target,
+                                late_cap_ms=config.late_cap_ms,
+                                late_quiet_s=config.late_quiet_s),
             audit=self.audit, metrics=self.metrics,
         )
         self.ready = False

@@ -502,6 +502,38 @@ def test_late_guard_is_zero_while_nothing_is_late_and_capped() -> None:
     assert off.margin == 0.0
 
 
+def test_late_guard_with_a_quiet_time_falls_back_in_seconds_after_a_stall() -> None:
+    """A stall's burst of late answers raises the margin to its cap; per answer alone, 1,000
+    answers a second in time bring it down by 2.5 ms a second. With `quiet`, once no answer
+    has been late for that long, it also halves every `quiet` seconds; while answers keep
+    coming late it is the per-answer guard."""
+    slow = LateGuard(target=0.005, gain=0.0005, cap=0.02)
+    fast = LateGuard(target=0.005, gain=0.0005, cap=0.02, quiet=1.0)
+    for g in (slow, fast):
+        for k in range(50):
+            g.observe(1, 1, 9.99 + k * 1e-3)
+        assert g.margin == 0.02
+    for k in range(1, 3001):  # 3 s of answers in time, 1,000 a second
+        now = 10.04 + k * 1e-3
+        slow.observe(0, 1, now)
+        fast.observe(0, 1, now)
+        if k == 900:  # inside the quiet second: no decay yet, only the per-answer steps
+            assert fast.margin == pytest.approx(slow.margin)
+    assert slow.margin == pytest.approx(0.02 - 3000 * 0.0005 * 0.005)
+    # 1 s quiet (20 -> 17.5 ms), then 2 s of halving every second as well as 2.5 ms a second
+    # down: dm/dt = -m ln 2 - 0.0025
+    c = 0.0025 / math.log(2)
+    assert fast.margin == pytest.approx((0.0175 + c) * 0.25 - c, rel=0.02)
+    # answers late at the target share keep the margin where the plain guard holds it
+    held = LateGuard(target=0.005, gain=0.0005, cap=0.02, quiet=1.0)
+    held.margin = plain = 0.01
+    for k in range(20_000):
+        late = int(k % 200 == 0)
+        held.observe(late, 1, k * 1e-3)
+        plain += 0.0005 * (late - 0.005)
+    assert held.margin == pytest.approx(plain, abs=1e-9)
+
+
 def test_late_guard_settles_where_the_late_share_is_its_target() -> None:
     """A host on which a step is answered late with probability 10 % at no margin, falling by
     one point a millisecond of margin: the guard settles near 9.5 ms, at 0.5 % late."""
