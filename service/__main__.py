@@ -122,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="that margin at most (default: %(default)s)")
     p.add_argument("--late-quiet-s", type=float, default=d.late_quiet_s, metavar="S",
                    help="after S seconds with no late answer the margin also halves every S "
-                        "seconds (default: only per answer)")
+                        "seconds; 0: it falls only per answer in time (default: %(default)s)")
     p.add_argument("--aci-window", type=int, default=d.aci_window,
                    help="scores ACI keeps per episode at most, whatever the bundle says "
                         f"(default: {DEFAULT_ACI_WINDOW}; bounds memory and step time)")
@@ -210,6 +210,10 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         p.error(f"--cost-quantile must be in [0, 1) (got {a.cost_quantile})")
     if not 0 <= a.late_target < 1:
         p.error(f"--late-target must be in [0, 1) (got {a.late_target})")
+    if not a.late_cap_ms >= 0:
+        p.error(f"--late-cap-ms must be >= 0 (got {a.late_cap_ms})")
+    if not a.late_quiet_s >= 0:
+        p.error(f"--late-quiet-s must be >= 0 (got {a.late_quiet_s})")
     if not a.slack_ms >= 0:
         p.error(f"--slack-ms must be >= 0 (got {a.slack_ms})")
     if a.answers_per_turn < 1:

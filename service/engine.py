@@ -68,11 +68,11 @@ class EngineConfig:
     late_target: float = 0.005
     """Admission keeps this share of the steps it admits from being answered late
     (`LateGuard`); 0 turns the guard off."""
-    late_cap_ms: float = 20.0
+    late_cap_ms: float = 30.0
     """The guard's margin at most."""
-    late_quiet_s: float | None = None
-    """After this long with no late answer the margin also decays in time (`LateGuard`);
-    None: only per answer."""
+    late_quiet_s: float = 1.0
+    """After this long with no late answer the margin also halves every as long
+    (`LateGuard`); 0: it falls only per answer in time."""
     saturation_seconds: float = 2.0
     """Refusing for this long without a break turns /health/ready false."""
     linger_ms: float = 12.0
@@ -101,8 +101,8 @@ class EngineConfig:
             raise ValueError(f"late_target must be in [0, 1), got {self.late_target}")
         if not self.late_cap_ms >= 0:
             raise ValueError(f"late_cap_ms must be >= 0, got {self.late_cap_ms}")
-        if self.late_quiet_s is not None and not self.late_quiet_s > 0:
-            raise ValueError(f"late_quiet_s must be > 0, got {self.late_quiet_s}")
+        if not self.late_quiet_s >= 0:
+            raise ValueError(f"late_quiet_s must be >= 0, got {self.late_quiet_s}")
 
 
 @dataclass(frozen=True)
@@ -203,10 +203,14 @@ class LateGuard:
     `gain * target` if not, so it settles where the late share is the target, and is 0 while
     nothing is late (an unsaturated service never refuses for it). Refused steps never answer,
     so they cannot hold it up; `cap` bounds it, so that a stalled host cannot make admission
-    refuse all but an idle engine's steps."""
+    refuse all but an idle engine's steps. A stall makes a whole batch late at once and raises
+    the margin to its cap in one go; per answer alone it then fell 2.5 us an answer, some 8 s
+    at 64 robots of refusing what was no longer late. So after `quiet` seconds with no late
+    answer it also halves every `quiet` seconds (measured at 128 robots: both overload targets
+    in 5 of 6 runs at cap 30 ms with quiet 1 s, 3 of 6 at cap 20 without)."""
 
-    def __init__(self, target: float = 0.005, gain: float = 0.0005, cap: float = 0.02,
-                 quiet: float | None = None) -> None:
+    def __init__(self, target: float = 0.005, gain: float = 0.0005, cap: float = 0.03,
+                 quiet: float | None = 1.0) -> None:
         self.target = target
         self.gain = gain
         self.cap = cap
@@ -275,7 +279,7 @@ class StepEngine:
         self.clock = clock
         self.cost = CostModel(quantile=self.config.cost_quantile)
         self.late = LateGuard(self.config.late_target, cap=self.config.late_cap_ms / 1e3,
-                              quiet=self.config.late_quiet_s)
+                              quiet=self.config.late_quiet_s or None)
         self._log = RateLimitedLog(log)
         self._cv = threading.Condition()
         self._ready: collections.deque[_Job] = collections.deque()

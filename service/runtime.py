@@ -83,7 +83,7 @@ class ServiceConfig:
     """Admission bounds batch times at this quantile of the recent ones (EngineConfig)."""
     late_target: float = EngineConfig.late_target
     late_cap_ms: float = EngineConfig.late_cap_ms
-    late_quiet_s: float | None = EngineConfig.late_quiet_s
+    late_quiet_s: float = EngineConfig.late_quiet_s
     """The share of admitted steps admission lets be answered late (LateGuard); 0: off."""
     fsync: bool = False
     audit_segment_bytes: int = DEFAULT_SEGMENT_BYTES

@@ -507,7 +507,7 @@ def test_late_guard_with_a_quiet_time_falls_back_in_seconds_after_a_stall() -> N
     answers a second in time bring it down by 2.5 ms a second. With `quiet`, once no answer
     has been late for that long, it also halves every `quiet` seconds; while answers keep
     coming late it is the per-answer guard."""
-    slow = LateGuard(target=0.005, gain=0.0005, cap=0.02)
+    slow = LateGuard(target=0.005, gain=0.0005, cap=0.02, quiet=None)
     fast = LateGuard(target=0.005, gain=0.0005, cap=0.02, quiet=1.0)
     for g in (slow, fast):
         for k in range(50):
@@ -723,18 +723,22 @@ def test_under_load_a_batch_waits_for_the_steps_about_to_arrive() -> None:
         eng.stop()
 
 
-def test_the_cli_sets_the_late_target_and_the_parse_budget() -> None:
+def test_the_cli_sets_the_late_guard_the_parse_budget_and_the_keep_alive() -> None:
     from service.__main__ import parse_args
 
     default = parse_args(["--bundle", str(TOY)])
     assert default.late_target == EngineConfig.late_target and default.parse_ms_per_turn == 1.0
-    c = parse_args(["--bundle", str(TOY), "--late-target", "0.01", "--parse-ms-per-turn", "0.5"])
-    assert c.late_target == 0.01 and c.parse_ms_per_turn == 0.5
+    assert default.late_quiet_s == 1.0 and default.keep_alive == 5.0
+    c = parse_args(["--bundle", str(TOY), "--late-target", "0.01", "--parse-ms-per-turn", "0.5",
+                    "--late-cap-ms", "30", "--late-quiet-s", "2", "--keep-alive", "2"])
+    assert c.late_target == 0.01 and c.parse_ms_per_turn == 0.5 and c.keep_alive == 2.0
     rt = Runtime(c)
     try:
-        assert rt.engine.late.target == 0.01
+        late = rt.engine.late
+        assert late.target == 0.01 and late.cap == 0.030 and late.quiet == 2.0
     finally:
         rt.close()
-    for bad in (["--late-target", "1"], ["--late-target", "-0.1"], ["--parse-ms-per-turn", "0"]):
+    for bad in (["--late-target", "1"], ["--late-target", "-0.1"], ["--parse-ms-per-turn", "0"],
+                ["--late-cap-ms", "-1"], ["--late-quiet-s", "-1"], ["--keep-alive", "0"]):
         with pytest.raises(SystemExit):
             parse_args(["--bundle", str(TOY), *bad])
