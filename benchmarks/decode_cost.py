@@ -8,7 +8,9 @@ element count, integer range, duplicate keys. This times them where they run, on
 random request of the bundle in four forms (JSON with base64-packed arrays, msgpack with raw
 bytes, and both with nested lists): `decode_body` (the parse and the structural checks),
 `parse_step_request` (and the pydantic model), and that followed by `check_step` (everything
-before the filter runs). All calls run interleaved, in a fresh seeded order every round, so
+before the filter runs), and what the service runs for it: `QuickStep`, the one-pass parse of
+the common msgpack step, else the general path with the service's prebuilt `StepChecker`.
+All calls run interleaved, in a fresh seeded order every round, so
 machine noise and garbage collection land on all of them alike. With --baseline,
 service/protocol.py as of a git revision is timed in the same loop (its decode_body and
 parse_step_request), so a change to the decoder is measured against the previous one under the
@@ -45,7 +47,8 @@ from service.protocol import (
     encode_body,
     parse_step_request,
 )
-from service.validation import check_step
+from service.quick_step import QuickStep
+from service.validation import StepChecker, check_step
 
 
 @dataclass(frozen=True)
@@ -102,6 +105,7 @@ def measure(cfg: DecodeCostConfig) -> dict[str, Any]:
     forms = bodies(manifest, cfg.seed)
     calls: dict[str, Callable[[], object]] = {}
     old = protocol_at(cfg.baseline) if cfg.baseline else None
+    quick, checker = QuickStep(manifest), StepChecker(manifest)
     for form, (raw, ctype) in forms.items():
         calls[f"decode_body ({form})"] = lambda raw=raw, ctype=ctype: decode_body(raw, ctype)
         calls[f"parse_step_request ({form})"] = (
@@ -113,6 +117,11 @@ def measure(cfg: DecodeCostConfig) -> dict[str, Any]:
                 lambda raw=raw, ctype=ctype: old.parse_step_request(raw, ctype))
         calls[f"parse + check_step ({form})"] = (
             lambda raw=raw, ctype=ctype: check_step(parse_step_request(raw, ctype), manifest))
+        calls[f"parse + StepChecker ({form})"] = (
+            lambda raw=raw, ctype=ctype: checker(parse_step_request(raw, ctype)))
+        calls[f"the service's (QuickStep, else parse + StepChecker) ({form})"] = (
+            lambda raw=raw, ctype=ctype: quick(raw, ctype, MAX_BODY_BYTES)
+            or checker(parse_step_request(raw, ctype)))
     names = list(calls)
     times: dict[str, list[float]] = {n: [] for n in names}
     for fn in calls.values():
