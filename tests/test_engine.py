@@ -4,9 +4,11 @@ admission by expected wait, retries, failures that stay in their row, and bounde
 from __future__ import annotations
 
 import collections
+import contextlib
 import math
 import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
@@ -254,6 +256,26 @@ def _hold_the_worker(eng: StepEngine) -> tuple[threading.Event, Future]:
     return gate, first
 
 
+@contextlib.contextmanager
+def _busy(per_row: float, batch_left: float) -> Iterator[tuple[StepEngine, Future]]:
+    """An engine on a frozen clock, its worker held in a batch that ends in `batch_left`
+    seconds, every step costing `per_row` (no fixed cost, no arrivals expected); the batch's
+    step is yielded, released on the way out."""
+    eng = _engine()
+    now = [100.0]
+    eng.clock = lambda: now[0]
+    gate, first = _hold_the_worker(eng)
+    try:
+        eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.0, per_row, 1.0
+        eng._batch_end = now[0] + batch_left
+        eng._rate, eng._rate_at = 0.0, now[0]
+        yield eng, first
+        gate.set()
+    finally:
+        gate.set()
+        eng.stop()
+
+
 def test_a_step_that_would_miss_its_deadline_is_refused_at_once() -> None:
     eng = _engine()
     gate, first = _hold_the_worker(eng)
@@ -431,14 +453,7 @@ def test_a_screened_step_naming_its_own_deadline_is_checked_on_it() -> None:
     """The screen decides on the default deadline, before the parse. A step whose body names a
     deadline of its own gives its held place back when submitted and is admitted or refused on
     that deadline, as an unscreened step is."""
-    eng = _engine()
-    now = [100.0]
-    eng.clock = lambda: now[0]
-    gate, first = _hold_the_worker(eng)
-    try:
-        eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.0, 0.010, 1.0
-        eng._batch_end = now[0] + 0.030  # answered in about 40 ms
-        eng._rate, eng._rate_at = 0.0, now[0]
+    with _busy(per_row=0.010, batch_left=0.030) as (eng, first):  # answered in about 40 ms
         assert eng.precheck(hold=True) is None and eng._screened == 1
         with pytest.raises(OverloadedError):  # 40 ms is past its own 20 ms
             eng.submit(*_req("own", 0, deadline_ms=20.0), screened=True)
@@ -446,11 +461,7 @@ def test_a_screened_step_naming_its_own_deadline_is_checked_on_it() -> None:
         assert eng.precheck(hold=True) is None
         fut = eng.submit(*_req("own", 0, deadline_ms=500.0), screened=True)
         assert eng._screened == 0 and eng.queue_depth() == 2
-        gate.set()
-        assert fut.result(5).response["t"] == 0 and first.result(5).response["t"] == 0
-    finally:
-        gate.set()
-        eng.stop()
+    assert fut.result(5).response["t"] == 0 and first.result(5).response["t"] == 0
 
 
 def test_an_invalid_screened_body_gives_its_place_back() -> None:

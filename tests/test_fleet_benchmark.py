@@ -160,6 +160,13 @@ def test_kernel_arrival_reads_the_stamp_and_falls_back_to_now() -> None:
 def _answer_read_late(kernel_timestamps: bool, hold: float) -> dict:
     """One step over HttpDriver to a bare socket that answers at once; the generator reads the
     answer `hold` seconds later."""
+    # Linux turns receive stamping on in deferred work once the first socket asks for it, and
+    # a packet that arrives before then is stamped when it is read: ask early, as a fleet
+    # run's warm-up does (a CI run met exactly that, latency 200 ms)
+    keeper = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    if kernel_timestamps:
+        fleet.enable_kernel_timestamps(keeper)
+        time.sleep(0.2)
     srv = socket.create_server(("127.0.0.1", 0))
     led = Ledger(robots=1, period=1.0, window=(0.0, 1e12))
     driver = HttpDriver(f"http://127.0.0.1:{srv.getsockname()[1]}", [build_step_body(_request())],
@@ -184,6 +191,7 @@ def _answer_read_late(kernel_timestamps: bool, hold: float) -> dict:
         driver.close()
         peer.close()
         srv.close()
+        keeper.close()
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="SO_TIMESTAMPNS is Linux's")
