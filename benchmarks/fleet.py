@@ -1218,11 +1218,18 @@ def plot(results: Sequence[dict[str, Any]], out: Path, labels: Sequence[str] | N
     ax2.legend(fontsize=8)
     if title:
         fig.suptitle(title)
+    _save(fig, out)
+    return out
+
+
+def _save(fig: Any, out: Path) -> None:
+    """Both figures' ending: laid out, written at 130 dpi (its folder made), closed."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=130)
     plt.close(fig)
-    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -1328,10 +1335,7 @@ def overload_plot(groups: Sequence[tuple[str, Sequence[dict[str, Any]]]], robots
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
     ax.set_title(title or f"{robots} robots: one point per run", fontsize=10)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=130)
-    plt.close(fig)
+    _save(fig, out)
     return met
 
 
