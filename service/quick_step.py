@@ -58,9 +58,6 @@ def _construct(cls: type[Any], values: dict[str, Any], fields_set: set[str]) -> 
     return obj
 
 
-_ARRAY_FIELDS = {"dtype", "shape", "data"}
-
-
 SMALL = 64
 """Arrays up to this size are checked as Python floats: three numpy reductions on 11 floats
 cost 8 us, the same checks on a list 1."""
@@ -159,7 +156,7 @@ class QuickStep:
                 arr = arr.astype(np.float32, copy=False)
             arrays[name] = arr
             payloads[name] = _construct(EncodedArray, {"dtype": dtype, "shape": dims,
-                                                       "data": raw}, set(_ARRAY_FIELDS))
+                                                       "data": raw}, set(_ARRAY_KEYS))
         fields["observation"] = payloads
         req = _construct(StepRequest, {k: fields[k] for k in _ORDER}, set(data))
         return req, CheckedStep(arrays, nominal, executed_arr)
