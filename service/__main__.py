@@ -84,9 +84,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder-threads", type=int, default=d.encoder_threads,
                    help="intra-op threads of the encoder, most of a batched step "
                         "(default: %(default)s)")
-    p.add_argument("--engine-workers", type=int, default=d.engine_workers, metavar="N",
-                   help="inference threads taking batches from the one step queue: with two, "
-                        "a batch forms and runs while another runs (default: %(default)s)")
     p.add_argument("--fast-path", action=argparse.BooleanOptionalAction, default=d.fast_path,
                    help="answer small POST /step requests from the HTTP parser's callbacks, "
                         "without ASGI (default: on)")
@@ -200,7 +197,7 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         p.error(f"--token-file {a.token_file} does not exist")
     if a.robot != ANY_ROBOT and not re.fullmatch(ROBOT_PATTERN, a.robot):
         p.error(f"--robot {a.robot!r} is not 1 to 64 of [A-Za-z0-9_.-] (or '*')")
-    for name in ("encoder_threads", "aci_window", "max_batch", "threads", "engine_workers"):
+    for name in ("encoder_threads", "aci_window", "max_batch", "threads"):
         if getattr(a, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
     if not 1 <= a.error_steps <= MAX_ERROR_STEPS:
@@ -250,8 +247,7 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         max_episodes_per_client=a.max_episodes_per_client, delta=a.delta,
         pgd_steps=a.pgd_steps, pgd_restarts=a.pgd_restarts, warm_start=a.warm_start,
         seed=a.seed, start_radius=a.start_radius, intra_op_threads=a.threads, fsync=a.fsync,
-        encoder_threads=a.encoder_threads, engine_workers=a.engine_workers,
-        fast_path=a.fast_path,
+        encoder_threads=a.encoder_threads, fast_path=a.fast_path,
         answers_per_turn=a.answers_per_turn, parse_ms_per_turn=a.parse_ms_per_turn,
         gc_freeze=a.gc_freeze,
         gc_young_threshold=a.gc_young_threshold,

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import threading
 import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -43,8 +42,6 @@ class AuditLog:
         self._size = 0
         self.path: Path | None = None
         """The segment being written."""
-        self._lock = threading.Lock()
-        """Writes and rotation, one at a time: several engine workers append."""
 
     def _open(self) -> IO[bytes]:
         if self._file is not None:
@@ -72,21 +69,19 @@ class AuditLog:
         )
         if not data:
             return
-        with self._lock:
-            f = self._file
-            if f is None or (self._size and self._size + len(data) > self.segment_bytes):
-                f = self._open()
-            f.write(data)
-            f.flush()
-            if self.fsync:
-                os.fsync(f.fileno())
-            self._size += len(data)
+        f = self._file
+        if f is None or (self._size and self._size + len(data) > self.segment_bytes):
+            f = self._open()
+        f.write(data)
+        f.flush()
+        if self.fsync:
+            os.fsync(f.fileno())
+        self._size += len(data)
 
     def close(self) -> None:
-        with self._lock:
-            if self._file is not None:
-                self._file.close()
-                self._file = None
+        if self._file is not None:
+            self._file.close()
+            self._file = None
 
     def open_files(self) -> int:
         return int(self._file is not None)

@@ -2,8 +2,7 @@
 
 HTTP and zenoh hand parsed, validated steps to `StepEngine.submit`, which answers with a future.
 An inference worker thread takes everything pending (at most one step per episode: a later t of
-the same episode waits behind its predecessor) and runs it as one batch (`EngineConfig.workers`
-threads share the one queue; each takes what is pending when it is free): the filter's stages are
+the same episode waits behind its predecessor) and runs it as one batch: the filter's stages are
 one onnxruntime call each for the whole batch (`SafetyFilter.step_batch`), then the answers are
 encoded, the audit lines written in one write, the states committed, the batch taken off the
 queue's count, and the futures resolved, in that order, so nothing after the commit can fail, no
@@ -84,16 +83,8 @@ class EngineConfig:
     the arrival rate says another step will come within it, never past a step's deadline, and
     never by a lone robot (15 Hz x 12 ms = 0.18 expected arrivals): an idle engine starts at
     once."""
-    workers: int = 1
-    """Inference threads taking batches from the one queue. One thread runs one batch at a
-    time and can use at most one core for the Python around the network calls; with two, a
-    batch runs while the next one forms and runs (onnxruntime releases the GIL), so a
-    two-core machine's second core serves steps rather than idling between intra-op
-    parallel regions."""
 
     def __post_init__(self) -> None:
-        if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {self.max_batch}")
         if not self.deadline_ms > 0:
@@ -298,20 +289,15 @@ class StepEngine:
         self._screened = 0
         """Steps a front passed with `precheck(hold=True)` and has not submitted yet: they
         count as queued, or a burst screened before its parses would all pass the screen."""
-        self._ends = [0.0] * self.config.workers
-        """Per worker, when its batch in flight should end (0: none in flight)."""
-        self._planned_new = 0
-        self._planned_by_client: collections.Counter[str | None] = collections.Counter()
-        """New episodes planned by a batch in flight and not committed yet (under the store's
-        lock): another worker's batch counts them against the caps."""
+        self._batch_end = 0.0
         self._last_unsaturated = clock()
         self.front_lag = 0.0
         """Seconds a request waits in front of the engine before it is submitted (the HTTP
         event loop's lag, measured by the app): admission counts it too."""
-        self._workers: list[threading.Thread] = []
+        self._worker: threading.Thread | None = None
         self._stopping = False
-        self._idle = 0
-        """Workers waiting for work (only then does a submit need to wake one)."""
+        self._idle = False
+        """The worker waits for work (only then does a submit need to wake it)."""
         self._linger_until = 0.0
         """While the worker lets a batch gather (linger_ms), when it will start at the latest."""
         self._rate = 0.0
@@ -323,30 +309,24 @@ class StepEngine:
     # -- lifecycle -----------------------------------------------------------------------------
 
     def start(self) -> StepEngine:
-        if not self._workers:
+        if self._worker is None:
             self._stopping = False
-            n = self.config.workers
-            self._workers = [
-                threading.Thread(target=self._run, args=(i,), daemon=True,
-                                 name="skeptic-engine" if n == 1 else f"skeptic-engine-{i}")
-                for i in range(n)]
-            for w in self._workers:
-                w.start()
+            self._worker = threading.Thread(target=self._run, name="skeptic-engine", daemon=True)
+            self._worker.start()
         return self
 
     def stop(self, timeout: float = 10.0) -> None:
-        """Answer what was admitted, then stop the workers."""
+        """Answer what was admitted, then stop the worker."""
         with self._cv:
             self._stopping = True
             self._cv.notify_all()
-        end = time.monotonic() + timeout
-        for w in self._workers:
-            w.join(max(end - time.monotonic(), 0.0))
-        self._workers = []
+        if self._worker is not None:
+            self._worker.join(timeout)
+            self._worker = None
 
     @property
     def running(self) -> bool:
-        return bool(self._workers) and all(w.is_alive() for w in self._workers)
+        return self._worker is not None and self._worker.is_alive()
 
     # -- admission -----------------------------------------------------------------------------
 
@@ -411,7 +391,7 @@ class StepEngine:
                 self._screened = max(self._screened - 1, 0)
                 # screened on the default deadline; a deadline of its own is checked afresh
                 screened = req.deadline_ms is None
-            if self._stopping or not self._workers:
+            if self._stopping or self._worker is None:
                 raise ProtocolError(503, "not_ready", "the step engine is not running")
             waiting = self._busy.get(eid)
             if waiting is None:
@@ -473,21 +453,13 @@ class StepEngine:
     def _expected_finish(self, now: float, behind: bool) -> float:
         """When a step admitted now would be answered: after the batch in flight, the full
         batches ahead of it, and its own (one more if it waits behind its episode's step).
-        With several workers the batches ahead go to whichever is free first, in turn.
 
         Its own batch also holds the steps that arrive until that batch starts (continuous
         batching takes everything pending): without them, a busy service predicted the wait of
         a batch it would not run and admitted steps it then answered late."""
         mb = self.config.max_batch
+        start = max(now, self._batch_end, self._linger_until)
         full, rest = divmod(len(self._ready) + self._screened, mb)
-        ends = self._ends
-        if len(ends) == 1:
-            free = ends[0]
-        else:
-            rounds, turn = divmod(full, len(ends))
-            free = sorted(ends)[turn]
-            full = rounds
-        start = max(now, free, self._linger_until)
         joining = min(self._rate * (start - now), self._joinable(now))
         own = min(rest + 1 + joining, mb)
         t = start + full * self.cost.high(mb) + self.cost.high(own)
@@ -537,7 +509,7 @@ class StepEngine:
         until = min(until, due - self.cost.predict(n) - cfg.slack_ms / 1e3)
         return max(until - now, 0.0)
 
-    def _run(self, worker: int = 0) -> None:
+    def _run(self) -> None:
         while True:
             with self._cv:
                 while True:
@@ -545,23 +517,23 @@ class StepEngine:
                     wait = self._linger(now)
                     if wait > 0:
                         self._linger_until = now + wait
-                        self._idle += 1
+                        self._idle = True
                         self._cv.wait(wait)
-                        self._idle -= 1
+                        self._idle = False
                         self._linger_until = 0.0
                         continue
                     n = min(len(self._ready), self.config.max_batch)
                     batch = [self._ready.popleft() for _ in range(n)]
                     if batch or (self._stopping and not self._ready):
                         break
-                    self._idle += 1
+                    self._idle = True
                     self._cv.wait()
-                    self._idle -= 1
+                    self._idle = False
                 if not batch:
                     return
                 n = len(batch)
                 now = self.clock()
-                self._ends[worker] = now + self.cost.high(n)
+                self._batch_end = now + self.cost.high(n)
                 if not self._ready:
                     self._mark_unsaturated(now)
             started = self.clock()
@@ -574,11 +546,11 @@ class StepEngine:
                 outcomes = [(job.future, err) for job in batch if not job.future.done()]
             finally:
                 elapsed = self.clock() - started
+                self.cost.observe(len(batch), elapsed)
+                self.metrics.batch_spread.set(self.cost.spread)
                 self.metrics.batch_seconds.observe(elapsed)
                 self.metrics.batch_size.observe(len(batch))
                 with self._cv:
-                    self.cost.observe(len(batch), elapsed)
-                    self.metrics.batch_spread.set(self.cost.spread)
                     for job in batch:
                         eid = job.req.episode_id
                         waiting = self._busy.get(eid)
@@ -587,7 +559,7 @@ class StepEngine:
                         else:
                             self._busy.pop(eid, None)
                     self._queued -= len(batch)
-                    self._ends[worker] = 0.0
+                    self._batch_end = 0.0
                     self.metrics.queue_depth.set(self._queued)
             # answered only once the batch has left the queue: a robot that steps as soon as it
             # is answered must not find its last step still counted ahead of its next one
@@ -601,48 +573,25 @@ class StepEngine:
                  started: float) -> list[tuple[Future[Answer], Answer | ProtocolError]]:
         """Plan, step, log and commit one batch; returns each step's answer or refusal, which
         the worker hands out once the batch has left the queue."""
-        store = self.store
+        store, m = self.store, self.metrics
         plans: list[Plan | ProtocolError] = []
-        mine: collections.Counter[str | None] = collections.Counter()
         with store.lock:
-            new, by_client = self._planned_new, self._planned_by_client
+            new = 0
+            new_by_client: collections.Counter[str | None] = collections.Counter()
             for job in batch:
                 job.started = started
-                self.metrics.queue_wait.observe(started - job.arrival)
+                m.queue_wait.observe(started - job.arrival)
                 try:
                     p = store.plan(job.req, pending_new=new, client=job.client,
-                                   client_new=by_client[job.client])
-                    if p.is_new:
-                        new += 1
-                        by_client[job.client] += 1
-                        mine[job.client] += 1
+                                   client_new=new_by_client[job.client])
+                    new += int(p.is_new)
+                    new_by_client[job.client] += int(p.is_new)
                     plans.append(p)
                 except ProtocolError as e:
                     # kept without its traceback, whose frames (this one: the batch, its
                     # bodies) would make a cycle with the error that only the collector frees
                     plans.append(e.with_traceback(None))
-            self._planned_new = new
-            self.metrics.episodes_live.set(len(store))
-        try:
-            return self._step_and_commit(batch, plans, mine)
-        finally:
-            if mine:
-                with store.lock:  # committed or not, this batch's new episodes are no longer
-                    self._unplan(mine)  # pending
-
-    def _unplan(self, mine: collections.Counter[str | None]) -> None:
-        """This batch's new episodes leave the pending count (under the store's lock)."""
-        self._planned_new -= sum(mine.values())
-        for client, n in mine.items():
-            self._planned_by_client[client] -= n
-            if self._planned_by_client[client] <= 0:
-                del self._planned_by_client[client]
-        mine.clear()
-
-    def _step_and_commit(self, batch: list[_Job], plans: list[Plan | ProtocolError],
-                         mine: collections.Counter[str | None],
-                         ) -> list[tuple[Future[Answer], Answer | ProtocolError]]:
-        store, m = self.store, self.metrics
+            m.episodes_live.set(len(store))
         rows = [i for i, p in enumerate(plans) if isinstance(p, Plan) and p.retry is None]
         inputs = []
         for i in rows:
@@ -711,7 +660,6 @@ class StepEngine:
                 p = plans[i]
                 assert isinstance(p, Plan)
                 store.commit(p, batch[i].req.t, state, response, decision.intervened)
-            self._unplan(mine)
             m.episodes_live.set(len(store))
         counts: collections.Counter[tuple[str, str]] = collections.Counter()
         interventions: collections.Counter[str] = collections.Counter()

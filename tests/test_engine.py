@@ -249,10 +249,10 @@ def _hold_the_worker(eng: StepEngine) -> tuple[threading.Event, Future]:
     eng.safety.model.embed = gated  # type: ignore[method-assign]
     first = eng.submit(*_req("first", 0))
     for _ in range(500):
-        if eng._ends[0]:  # the worker took it
+        if eng._batch_end:  # the worker took it
             break
         time.sleep(0.01)
-    assert eng._ends[0], "the worker never took the first step"
+    assert eng._batch_end, "the worker never took the first step"
     return gate, first
 
 
@@ -267,7 +267,7 @@ def _busy(per_row: float, batch_left: float) -> Iterator[tuple[StepEngine, Futur
     gate, first = _hold_the_worker(eng)
     try:
         eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.0, per_row, 1.0
-        eng._ends[0] = now[0] + batch_left
+        eng._batch_end = now[0] + batch_left
         eng._rate, eng._rate_at = 0.0, now[0]
         yield eng, first
         gate.set()
@@ -323,7 +323,7 @@ def test_admission_counts_the_steps_that_will_join_its_batch() -> None:
     gate, first = _hold_the_worker(eng)
     try:
         eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.0, 0.002, 1.0
-        eng._ends[0] = now[0] + 0.040  # the batch in flight ends in 40 ms
+        eng._batch_end = now[0] + 0.040  # the batch in flight ends in 40 ms
         eng._rate, eng._rate_at = 0.0, now[0]
         eng._seen.update({f"robot{i}": now[0] for i in range(60)})  # a fleet that could join
         assert eng._expected_finish(now[0], behind=False) == pytest.approx(100.042)
@@ -403,7 +403,7 @@ def test_admission_refuses_on_the_bound_not_the_mean() -> None:
     gate, first = _hold_the_worker(eng)
     try:
         eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.020, 0.0, 1.0
-        eng._ends[0] = now[0] + 0.030  # in flight: 30 ms to go, then 20 ms its own
+        eng._batch_end = now[0] + 0.030  # in flight: 30 ms to go, then 20 ms its own
         eng.cost.spread = 2.0  # its own batch at the bound: 30 + 40 ms, past 63.7
         with pytest.raises(OverloadedError):
             eng.submit(*noisy)
@@ -427,7 +427,7 @@ def test_a_screened_step_holds_its_place_until_it_is_submitted() -> None:
     gate, first = _hold_the_worker(eng)
     try:
         eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.0, 0.010, 1.0
-        eng._ends[0] = now[0] + 0.030  # 30 ms to go, then 10 ms a step of its own batch
+        eng._batch_end = now[0] + 0.030  # 30 ms to go, then 10 ms a step of its own batch
         eng._rate, eng._rate_at = 0.0, now[0]
         # 40, 50 and 60 ms fit the 63.7 ms budget; a fourth held place would make it 70
         assert [eng.precheck(hold=True) for _ in range(3)] == [None] * 3
@@ -483,7 +483,7 @@ def test_a_steps_deadline_runs_from_its_arrival() -> None:
     gate, first = _hold_the_worker(eng)
     try:
         eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.010, 0.0, 1.0
-        eng._ends[0] = now[0] + 0.010  # answered 20 ms after submission
+        eng._batch_end = now[0] + 0.010  # answered 20 ms after submission
         eng._rate, eng._rate_at = 0.0, now[0]
         with pytest.raises(OverloadedError):  # arrived 50 ms ago: 70 ms in all
             eng.submit(*_req("held-long", 0), arrival=now[0] - 0.050)
@@ -586,7 +586,7 @@ def test_late_answers_raise_the_margin_and_the_margin_refuses() -> None:
     gate, first = _hold_the_worker(eng)
     try:
         eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.020, 0.0, 1.0
-        eng._ends[0] = now[0] + 0.030  # 30 + 20 ms: within 63.7 ms, not within 48.7
+        eng._batch_end = now[0] + 0.030  # 30 + 20 ms: within 63.7 ms, not within 48.7
         eng._rate, eng._rate_at = 0.0, now[0]
         eng.late.margin = 0.015
         assert isinstance(eng.precheck(), OverloadedError)
