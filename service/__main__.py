@@ -84,11 +84,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder-threads", type=int, default=d.encoder_threads,
                    help="intra-op threads of the encoder, most of a batched step "
                         "(default: %(default)s)")
-    p.add_argument("--embed-ahead", action=argparse.BooleanOptionalAction,
-                   default=d.embed_ahead,
-                   help="embed admitted steps' observations on a thread of their own while they "
-                        "wait for their batch, so the encoder runs beside the rest of a batch "
-                        "(default: on)")
     p.add_argument("--fast-path", action=argparse.BooleanOptionalAction, default=d.fast_path,
                    help="answer small POST /step requests from the HTTP parser's callbacks, "
                         "without ASGI (default: on)")
@@ -252,8 +247,7 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         max_episodes_per_client=a.max_episodes_per_client, delta=a.delta,
         pgd_steps=a.pgd_steps, pgd_restarts=a.pgd_restarts, warm_start=a.warm_start,
         seed=a.seed, start_radius=a.start_radius, intra_op_threads=a.threads, fsync=a.fsync,
-        encoder_threads=a.encoder_threads, embed_ahead=a.embed_ahead,
-        fast_path=a.fast_path,
+        encoder_threads=a.encoder_threads, fast_path=a.fast_path,
         answers_per_turn=a.answers_per_turn, parse_ms_per_turn=a.parse_ms_per_turn,
         gc_freeze=a.gc_freeze,
         gc_young_threshold=a.gc_young_threshold,

@@ -11,15 +11,6 @@ There is no fixed wait when idle: a step that arrives to an idle engine starts a
 arrives during a batch forms the next one. onnxruntime releases the GIL, so parsing and answering
 on the event loop overlap the compute.
 
-The encoder, most of a batch's time, needs nothing but the step's observation, so a second thread
-(`EngineConfig.embed_ahead`) embeds admitted steps as they arrive, in small batches, while they
-wait for theirs; a batch then runs the encoder only for the steps that thread has not finished.
-That thread runs at the idle scheduling class: it takes the CPU the event loop and the worker
-leave, so under overload it yields and the batches embed their own steps as before, and the
-refusals, which the event loop answers, do not wait behind it. The second core serves the
-encoder's onnxruntime calls, which release the GIL, rather than a second Python worker, which
-would contend for it with the event loop (tried: refusals took 7 to 13 ms against 2 to 4).
-
 Overload is explicit: `submit` predicts how long the step would wait and take (the queue ahead of
 it, at the batch cost the engine measures as it runs, bounded at a quantile of the recent batches'
 times rather than their mean: `CostModel`) and refuses a step that would miss its deadline at once,
@@ -36,15 +27,12 @@ import collections
 import itertools
 import logging
 import math
-import os
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
-
-import numpy as np
 
 from service.audit import AuditLog
 from service.episodes import EpisodeStore, Plan
@@ -95,15 +83,8 @@ class EngineConfig:
     the arrival rate says another step will come within it, never past a step's deadline, and
     never by a lone robot (15 Hz x 12 ms = 0.18 expected arrivals): an idle engine starts at
     once."""
-    embed_ahead: bool = True
-    """Embed admitted steps on a thread of their own while they wait for their batch."""
-    embed_batch: int = 16
-    """Steps that thread embeds in one encoder call at most: the encoder costs about the same a
-    row at any batch size, and a smaller call leaves a batch less to wait for."""
 
     def __post_init__(self) -> None:
-        if self.embed_batch < 1:
-            raise ValueError(f"embed_batch must be >= 1, got {self.embed_batch}")
         if self.max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {self.max_batch}")
         if not self.deadline_ms > 0:
@@ -122,15 +103,6 @@ class EngineConfig:
             raise ValueError(f"late_cap_ms must be >= 0, got {self.late_cap_ms}")
         if not self.late_quiet_s >= 0:
             raise ValueError(f"late_quiet_s must be >= 0, got {self.late_quiet_s}")
-
-
-def _idle_class() -> None:
-    """The calling thread at SCHED_IDLE (Linux; elsewhere it stays as it is): it runs on
-    what no other thread of the machine wants."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # type: ignore[attr-defined]
-    except (AttributeError, OSError):
-        log.info("no idle scheduling class here: the embedding thread runs at normal priority")
 
 
 @dataclass(frozen=True)
@@ -265,14 +237,9 @@ class LateGuard:
         self.margin = min(max(margin + step, 0.0), self.cap)
 
 
-_WAITING, _EMBEDDING, _TAKEN = 0, 1, 2
-"""A job's embedding: not started; being computed by the embedding thread; done, or left to
-its batch (`_Job.embedding` None)."""
-
-
 class _Job:
-    __slots__ = ("arrival", "checked", "client", "deadline", "embed_state", "embedding",
-                 "future", "reply_type", "req", "started")
+    __slots__ = ("arrival", "checked", "client", "deadline", "future", "reply_type", "req",
+                 "started")
 
     def __init__(self, req: StepRequest, checked: CheckedStep, arrival: float,
                  reply_type: str, client: str | None, deadline: float = math.inf) -> None:
@@ -285,8 +252,6 @@ class _Job:
         self.reply_type = reply_type
         self.future: Future[Answer] = Future()
         self.started = 0.0
-        self.embed_state = _WAITING
-        self.embedding: Any = None
 
 
 class StepEngine:
@@ -316,13 +281,7 @@ class StepEngine:
         self.late = LateGuard(self.config.late_target, cap=self.config.late_cap_ms / 1e3,
                               quiet=self.config.late_quiet_s or None)
         self._log = RateLimitedLog(log)
-        lock = threading.Lock()
-        self._cv = threading.Condition(lock)
-        self._embedded = threading.Condition(lock)
-        """Notified when there are steps to embed."""
-        self._to_embed: collections.deque[_Job] = collections.deque()
-        """Admitted steps for the embedding thread, oldest first (some taken by their batch)."""
-        self._embedder: threading.Thread | None = None
+        self._cv = threading.Condition()
         self._ready: collections.deque[_Job] = collections.deque()
         self._busy: dict[str, collections.deque[_Job]] = {}
         """Episodes with a step queued or in flight, and the later steps waiting behind it."""
@@ -354,10 +313,6 @@ class StepEngine:
             self._stopping = False
             self._worker = threading.Thread(target=self._run, name="skeptic-engine", daemon=True)
             self._worker.start()
-            if self.config.embed_ahead:
-                self._embedder = threading.Thread(target=self._embed_ahead,
-                                                  name="skeptic-embed", daemon=True)
-                self._embedder.start()
         return self
 
     def stop(self, timeout: float = 10.0) -> None:
@@ -365,13 +320,9 @@ class StepEngine:
         with self._cv:
             self._stopping = True
             self._cv.notify_all()
-            self._embedded.notify_all()
-        end = time.monotonic() + timeout
-        for name in ("_worker", "_embedder"):
-            th = getattr(self, name)
-            if th is not None:
-                th.join(max(end - time.monotonic(), 0.0))
-                setattr(self, name, None)
+        if self._worker is not None:
+            self._worker.join(timeout)
+            self._worker = None
 
     @property
     def running(self) -> bool:
@@ -470,9 +421,6 @@ class StepEngine:
                 self._ready.append(job)
             else:
                 waiting.append(job)
-            if self._embedder is not None:
-                self._to_embed.append(job)
-                self._embedded.notify_all()
             if waiting is None and self._idle and (
                     not self._linger_until or len(self._ready) >= cfg.max_batch):
                 self._cv.notify()
@@ -583,11 +531,6 @@ class StepEngine:
                     self._idle = False
                 if not batch:
                     return
-                # what the embedding thread has not reached is embedded in the batch, and what it
-                # has not finished by the time the batch asks (it may be starved: never waited for)
-                for job in batch:
-                    if job.embed_state == _WAITING:
-                        job.embed_state = _TAKEN
                 n = len(batch)
                 now = self.clock()
                 self._batch_end = now + self.cost.high(n)
@@ -626,36 +569,6 @@ class StepEngine:
                 else:
                     fut.set_exception(outcome)
 
-    def _embed_ahead(self) -> None:
-        """The embedding thread: admitted steps' observations through the encoder, in calls of
-        at most `embed_batch`, oldest first, while they wait for their batch."""
-        cfg = self.config
-        _idle_class()
-        while True:
-            with self._cv:
-                jobs: list[_Job] = []
-                while not jobs:
-                    while self._to_embed and len(jobs) < cfg.embed_batch:
-                        job = self._to_embed.popleft()
-                        if job.embed_state == _WAITING:
-                            job.embed_state = _EMBEDDING
-                            jobs.append(job)
-                    if jobs:
-                        break
-                    if self._stopping:
-                        return
-                    self._embedded.wait()
-            out: Any = None
-            try:
-                obs = [job.checked.observation for job in jobs]
-                out = self.safety.model.embed({k: np.stack([o[k] for o in obs]) for k in obs[0]})
-            except Exception:  # left to the batch, which reports what fails
-                self._log("embed", "embedding %d steps ahead failed", len(jobs), exc_info=True)
-            with self._cv:
-                for i, job in enumerate(jobs):
-                    job.embedding = None if out is None else out[i]
-                    job.embed_state = _TAKEN
-
     def _process(self, batch: list[_Job],
                  started: float) -> list[tuple[Future[Answer], Answer | ProtocolError]]:
         """Plan, step, log and commit one batch; returns each step's answer or refusal, which
@@ -686,7 +599,7 @@ class StepEngine:
             assert isinstance(p, Plan)
             inputs.append(StepInput(p.episode.state, c.observation, c.nominal, p.episode.filter,
                                     anchor=p.anchor, executed=None if p.anchor else c.executed,
-                                    age=p.age, embedding=batch[i].embedding))
+                                    age=p.age))
         results = self.safety.step_batch(inputs)
 
         answers: dict[int, Answer] = {}

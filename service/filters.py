@@ -210,9 +210,6 @@ class StepInput:
     """What the robot really did at t - 1 (default: what this service returned)."""
     age: int = 0
     """How many steps old the observation is (the request's `obs_age`; ignored at an anchor)."""
-    embedding: np.ndarray | None = None
-    """The encoder's output for `observation`, if already computed (the step engine embeds
-    steps while they wait for their batch); None: the batch embeds it."""
 
 
 @dataclass
@@ -512,9 +509,13 @@ class SafetyFilter:
         cont = [i for i in fresh if plan[i] is not None]
         prior = s[cont].copy()
         if len(fresh) == B:
-            s = m.posterior(h, _embed_rows(m, inputs, fresh))
+            embed = m.embed({k: np.stack([inp.observation[k] for inp in inputs])
+                             for k in inputs[0].observation})
+            s = m.posterior(h, embed)
         elif fresh:  # rows whose observation is no newer than their posterior skip the encoder
-            s[fresh] = m.posterior(h[fresh], _embed_rows(m, inputs, fresh))
+            embed = m.embed({k: np.stack([inputs[i].observation[k] for i in fresh])
+                             for k in inputs[0].observation})
+            s[fresh] = m.posterior(h[fresh], embed)
         # on to the current step, open loop through the actions executed since the observation
         later = [None if p is None or p.split == len(p.actions) else p.actions[p.split:]
                  for p in plan]
@@ -672,23 +673,6 @@ def _next_past(inp: StepInput, p: _BeliefPlan | None, k: int
             break
         kept.insert(0, entry)
     return tuple(kept)
-
-
-def _embed_rows(m: LatentModel, inputs: Sequence[StepInput], rows: list[int]) -> np.ndarray:
-    """The embeddings of these rows: those given, and one encoder call for the rest."""
-    given = [inputs[i].embedding for i in rows]
-    if all(e is not None for e in given):
-        return np.stack(given)  # type: ignore[arg-type]
-    need = [i for i, e in zip(rows, given, strict=True) if e is None]
-    fresh = m.embed({k: np.stack([inputs[i].observation[k] for i in need])
-                     for k in inputs[0].observation})
-    if len(need) == len(rows):
-        return fresh
-    out = np.empty((len(rows), fresh.shape[1]), dtype=fresh.dtype)
-    it = iter(fresh)
-    for j, e in enumerate(given):
-        out[j] = next(it) if e is None else e
-    return out
 
 
 def _roll(m: LatentModel, h: np.ndarray, s: np.ndarray,

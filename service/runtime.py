@@ -75,8 +75,6 @@ class ServiceConfig:
     encoder_threads: int = 2
     """The encoder is most of a batched step and gains from a second core; the small networks
     do not."""
-    embed_ahead: bool = EngineConfig.embed_ahead
-    """Embed admitted steps on a thread of their own while they wait (EngineConfig)."""
     linger_ms: float = EngineConfig.linger_ms
     """Under load, how long a batch may wait for more steps (service.engine.EngineConfig)."""
     slack_ms: float = EngineConfig.slack_ms
@@ -199,8 +197,7 @@ class Runtime:
                                 cost_quantile=config.cost_quantile,
                                 late_target=config.late_target,
                                 late_cap_ms=config.late_cap_ms,
-                                late_quiet_s=config.late_quiet_s,
-                                embed_ahead=config.embed_ahead),
+                                late_quiet_s=config.late_quiet_s),
             audit=self.audit, metrics=self.metrics,
         )
         self.ready = False
