@@ -1,0 +1,133 @@
+"""A narrower encoder fitted to a bundle's embedding (training/distill.py), on the tiny Franka
+pipeline's bundle and the episodes it recorded."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from onnx import numpy_helper
+
+from service.bundle import Bundle
+from service.filters import FilterSettings, SafetyFilter
+from service.latent import LatentModel
+from training.distill import (
+    DistillConfig,
+    distill_bundle,
+    franka_episodes,
+    main,
+    rssm_config,
+    student_from,
+)
+from training.quantize import relative_errors
+
+pytestmark = [pytest.mark.train, pytest.mark.sim]
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _data(bundle: Path) -> tuple[Path, ...]:
+    """The tiny pipeline's recorded episodes (`training.franka_data`'s folder)."""
+    folder = bundle.parent / "data"
+    assert any((folder / "train").glob("shard_*.meta.json")), "no recorded episodes kept"
+    return (folder,)
+
+
+def _rows(bundle: Path) -> dict[str, np.ndarray]:
+    """A few recorded frames as the encoder's inputs."""
+    eps = franka_episodes(_data(bundle), _names(bundle))
+    return {k: np.concatenate([e[k] for e in eps[:3]]) for k in eps[0]}
+
+
+def _names(bundle: Path) -> list[str]:
+    return [i.name for i in Bundle.load(bundle).manifest.networks["encoder"].inputs]
+
+
+def test_the_teachers_own_weights_at_its_own_depth_give_its_embedding(
+    franka_tiny_bundle: Path,
+) -> None:
+    """The frozen parts are copied right: the detector unfolded from the rewritten graph and the
+    output layer, with the CNN's weights copied too, reproduce the teacher."""
+    from training.distill import _export
+
+    doc = json.loads((franka_tiny_bundle / "manifest.json").read_text())
+    cfg = rssm_config(doc)
+    before = (franka_tiny_bundle / "encoder.onnx").read_bytes()
+    teacher = onnx.load_from_string(before)
+    student = student_from(teacher, cfg, cfg.cnn_depth)
+    w = {t.name: numpy_helper.to_array(t) for t in teacher.graph.initializer}
+    with torch.no_grad():
+        for name, p in student.named_parameters():
+            key = f"m.encoder.{name}"
+            if key in w and not name.startswith(("out.", "centroids.")):
+                p.copy_(torch.from_numpy(w[key].copy()))
+    names = _names(franka_tiny_bundle)
+    rows = _rows(franka_tiny_bundle)
+    err = relative_errors(before, _export(student, names, rows), rows)
+    assert float(err.max()) < 1e-4
+    # and without the copied CNN the same student is far off: the test can fail
+    fresh = student_from(teacher, cfg, cfg.cnn_depth)
+    assert float(np.median(relative_errors(before, _export(fresh, names, rows), rows))) > 1e-2
+
+
+def test_a_distilled_bundle_fits_its_teacher_and_serves(franka_tiny_bundle: Path,
+                                                         tmp_path: Path) -> None:
+    out = tmp_path / "small"
+    r = distill_bundle(DistillConfig(bundle=franka_tiny_bundle, out=out,
+                                     franka_data=_data(franka_tiny_bundle), depth=4, steps=200,
+                                     batch=32, max_rel_error=1.0, progress=False, threads=1))
+    assert r.depth == 4 and r.teacher_depth == 8 and r.held_out_rows > 0
+    assert r.rel_error_p50 < 0.7 * r.rel_error_start  # the fit gained
+    teacher, small = Bundle.load(franka_tiny_bundle), Bundle.load(out)  # hashes verified
+    assert small.manifest.name == f"{teacher.manifest.name}_d4"
+    assert small.manifest.networks["encoder"].inputs == teacher.manifest.networks["encoder"].inputs
+    for role, net in teacher.manifest.networks.items():
+        same = (out / net.file).read_bytes() == (franka_tiny_bundle / net.file).read_bytes()
+        assert same == (role != "encoder"), role
+    doc = json.loads((out / "manifest.json").read_text())
+    assert doc["training"]["metrics"]["rssm"]["cnn_depth"] == 4
+    assert "distilled to cnn_depth 4 (was 8)" in doc["description"]
+    graph = onnx.load(out / "encoder.onnx").graph
+    w = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    assert w["m.encoder.conv1.weight"].shape[0] == 4  # narrower
+    # the service's filter steps with it
+    safety = SafetyFilter(LatentModel(small), FilterSettings.from_defaults(small.manifest.filter))
+    rows = _rows(franka_tiny_bundle)
+    obs = {k: v[0] for k, v in rows.items()}
+    a = np.zeros(small.manifest.action.shape, dtype=np.float32)
+    d, _ = safety.step(None, obs, a, "pessimistic", anchor=True)
+    assert np.isfinite(d.value)
+
+
+def test_refusals_leave_nothing_behind(franka_tiny_bundle: Path, tmp_path: Path) -> None:
+    out = tmp_path / "refused"
+    with pytest.raises(ValueError, match="differs by up to"):
+        distill_bundle(DistillConfig(bundle=franka_tiny_bundle, out=out,
+                                     franka_data=_data(franka_tiny_bundle), depth=2, steps=2,
+                                     batch=8, max_rel_error=1e-6, progress=False, threads=1))
+    assert not out.exists() and not any(tmp_path.iterdir())
+    with pytest.raises(ValueError, match="no RSSM configuration"):  # not training.rssm's encoder
+        distill_bundle(DistillConfig(bundle=REPO / "exported_models" / "dubins", out=out,
+                                     franka_data=_data(franka_tiny_bundle), progress=False))
+    out.mkdir()
+    with pytest.raises(ValueError, match="exists"):
+        distill_bundle(DistillConfig(bundle=franka_tiny_bundle, out=out, progress=False))
+
+
+def test_the_command_line(franka_tiny_bundle: Path, tmp_path: Path,
+                          capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "cli"
+    data = [str(p) for p in _data(franka_tiny_bundle)]
+    assert main(["--bundle", str(franka_tiny_bundle), "--out", str(out), "--franka-data",
+                 *data, "--depth", "4", "--steps", "5", "--batch", "16", "--max-rel-error", "10",
+                 "--threads", "1", "--no-progress"]) == 0
+    assert "held-out frames" in capsys.readouterr().out and Bundle.load(out)
+    assert main(["--bundle", str(franka_tiny_bundle), "--out", str(out), "--franka-data",
+                 *data, "--no-progress"]) == 2  # exists
+    for bad in (["--depth", "0"], ["--held-out", "1"], ["--lr", "0"]):
+        with pytest.raises(SystemExit):
+            main(["--bundle", str(franka_tiny_bundle), "--out", str(tmp_path / "x"), *bad])

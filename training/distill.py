@@ -1,0 +1,330 @@
+"""A bundle whose encoder is a narrower network trained to give another bundle's embedding.
+
+Why: the encoder is most of a batched step's CPU (about half of the step engine's time at 64
+Franka robots, `docs/results/fleet.md`), and its cost is in the CNN branch: three strided
+convolutions whose width, `cnn_depth` (32 in the case-study bundles), sets their arithmetic by
+its square. A student with the teacher's architecture at a smaller depth (16: about a quarter of
+the CNN's multiply-adds) is fitted to the teacher's embedding on recorded observations; the
+colour-detector centroids and the output layer are the teacher's own weights, frozen (they are
+cheap, and they carry the precise positions the prediction error depends on), so only the CNN
+and its projection learn. Everything after the encoder (dynamics, posterior, value, policies,
+calibration) is the teacher bundle's, byte for byte: the embedding is the only interface, so a
+student within a few percent of it decides as the teacher does, which
+`python -m benchmarks.bundle_agreement` then counts on recorded episodes, as for the int8
+variants.
+
+    python -m training.distill --bundle exported_models/franka --franka-data DATA \
+        --out exported_models/franka_small [--depth 16] [--steps 4000] [--seed 0]
+
+Data: a folder `python -m training.franka_data` wrote (`--franka-data DIR`: its train split,
+episode by episode), ManiSkill trajectory files whose observation datasets are named like the
+encoder's inputs (`--data`), or frame caches (`--frames`, .npz, as `training.quantize` reads).
+Whole episodes (or files) are held out
+(`--held-out`) and the embedding's relative error on them is reported; above `--max-rel-error`
+nothing is written. The new bundle has its own name and version, its manifest says what it was
+distilled from; quantize it (`training.quantize`) and sign it (`python -m training sign`) after.
+One job in one file, in the manner of CleanRL.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+import sys
+import tempfile
+from dataclasses import dataclass, fields
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+from onnx import numpy_helper
+from torch import Tensor, nn
+
+from service.bundle import MANIFEST_NAME, read_manifest
+from training.quantize import SIGNATURE_NAME, load_rows, relative_errors
+from training.rssm import Encoder, RSSMConfig
+
+DETECTOR_WEIGHT = "/encoder/centroids/detect/Conv_output_0/detect_weight"
+DETECTOR_BIAS = "/encoder/centroids/detect/Conv_output_0/detect_bias"
+"""The detector as `training.graph_passes.centroids_channels_last` leaves it: a Gemm on the raw
+channels-last pixels, x / 255 - 0.5 folded in."""
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    bundle: Path
+    out: Path
+    frames: tuple[Path, ...] = ()
+    data: tuple[Path, ...] = ()
+    franka_data: tuple[Path, ...] = ()
+    """Folders of `training.franka_data`: their train split."""
+    depth: int = 16
+    """The student's cnn_depth (the teacher's is in its manifest)."""
+    steps: int = 4000
+    batch: int = 128
+    lr: float = 1e-3
+    held_out: float = 0.2
+    max_rel_error: float = 0.05
+    name: str | None = None
+    """The new bundle's name (default: the teacher's with `_d<depth>`)."""
+    seed: int = 0
+    threads: int = 2
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class DistillReport:
+    out: Path
+    depth: int
+    teacher_depth: int
+    train_rows: int
+    held_out_rows: int
+    rel_error_start: float
+    """The held-out median before training: what the fit gained."""
+    rel_error_p50: float
+    rel_error_p99: float
+    rel_error_max: float
+
+
+def rssm_config(manifest_doc: dict) -> RSSMConfig:
+    """The teacher's RSSM configuration, as its training recorded it (`training.metrics.rssm`)."""
+    rssm = manifest_doc.get("training", {}).get("metrics", {}).get("rssm")
+    if not isinstance(rssm, dict):
+        raise ValueError("the bundle's manifest records no RSSM configuration "
+                         "(training.metrics.rssm): its encoder is not training.rssm's")
+    known = {f.name for f in fields(RSSMConfig)}
+    return RSSMConfig(**{k: v for k, v in rssm.items() if k in known})
+
+
+class _Holder(nn.Module):
+    """`training.pipeline.CameraEncoder` reads `.encoder`; the export names follow from it."""
+
+    def __init__(self, encoder: Encoder) -> None:
+        super().__init__()
+        self.encoder = encoder
+
+
+def student_from(teacher: onnx.ModelProto, cfg: RSSMConfig, depth: int) -> Encoder:
+    """A fresh encoder at `depth`, the teacher's detector and output layer copied in, frozen."""
+    w = {t.name: numpy_helper.to_array(t) for t in teacher.graph.initializer}
+    missing = [k for k in (DETECTOR_WEIGHT, DETECTOR_BIAS, "m.encoder.out.0.weight",
+                           "m.encoder.out.0.bias", "m.encoder.out.1.weight",
+                           "m.encoder.out.1.bias") if k not in w]
+    if missing:
+        raise ValueError(f"the teacher's encoder lacks {', '.join(missing)}: not an export of "
+                         "training.rssm.Encoder")
+    student = Encoder(RSSMConfig(**{**cfg.__dict__, "cnn_depth": depth}))
+    folded, folded_b = w[DETECTOR_WEIGHT].astype(np.float64), w[DETECTOR_BIAS].astype(np.float64)
+    weight = 255.0 * folded.T  # [K, C]: undo x / 255
+    bias = folded_b + 0.5 * weight.sum(axis=1)  # undo - 0.5
+    with torch.no_grad():
+        det = student.centroids.detect
+        det.weight.copy_(torch.from_numpy(weight).float().reshape(det.weight.shape))
+        det.bias.copy_(torch.from_numpy(bias).float())
+        for i in (0, 1):
+            layer = student.out[i]
+            layer.weight.copy_(torch.from_numpy(w[f"m.encoder.out.{i}.weight"].copy()))
+            layer.bias.copy_(torch.from_numpy(w[f"m.encoder.out.{i}.bias"].copy()))
+    for p in (*student.centroids.parameters(), *student.out.parameters()):
+        p.requires_grad_(False)
+    return student
+
+
+def franka_episodes(folders: tuple[Path, ...], names: list[str]) -> list[dict[str, np.ndarray]]:
+    """Each recorded episode of these `training.franka_data` folders' train split, as the
+    encoder's inputs."""
+    from training.franka_data import load_split
+
+    out: list[dict[str, np.ndarray]] = []
+    for folder in folders:
+        d = load_split(folder, "train")
+        arrays = {"wrist_rgb": d.wrist_rgb, "top_rgb": d.top_rgb, "proprio": d.proprio}
+        if set(names) != set(arrays):
+            raise ValueError(f"{folder}: Franka episodes give {sorted(arrays)}, the encoder "
+                             f"takes {names}")
+        for a, n in zip(d.episode_start, d.episode_frames, strict=True):
+            out.append({k: arrays[k][a:a + n] for k in names})
+    return out
+
+
+def _episodes(cfg: DistillConfig, names: list[str]) -> list[dict[str, np.ndarray]]:
+    found = franka_episodes(cfg.franka_data, names) if cfg.franka_data else []
+    if cfg.frames or cfg.data or not found:
+        found += load_rows(cfg.frames, cfg.data, names)
+    return found
+
+
+def _split(episodes: list[dict[str, np.ndarray]], held_out: float, seed: int
+           ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Training and held-out rows, by whole episode (or file batch)."""
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(episodes))
+    n_held = max(1, round(held_out * len(episodes))) if len(episodes) > 1 else 0
+
+    def cat(idx: np.ndarray) -> dict[str, np.ndarray]:
+        return {k: np.concatenate([episodes[i][k] for i in idx]) for k in episodes[0]}
+
+    train = cat(order[n_held:])
+    return train, (cat(order[:n_held]) if n_held else train)
+
+
+def _teacher_embed(model: bytes, rows: dict[str, np.ndarray], batch: int = 256) -> np.ndarray:
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.log_severity_level = 3
+    s = ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
+    n = len(next(iter(rows.values())))
+    return np.concatenate([s.run(None, {k: v[i:i + batch] for k, v in rows.items()})[0]
+                           for i in range(0, n, batch)])
+
+
+def _image(rows: dict[str, np.ndarray], cams: list[str], idx: np.ndarray) -> Tensor:
+    x = [torch.from_numpy(rows[c][idx]) for c in cams]
+    return x[0] if len(x) == 1 else torch.cat(x, dim=-1)
+
+
+def fit(student: Encoder, rows: dict[str, np.ndarray], target: np.ndarray, cams: list[str],
+        proprio: str, cfg: DistillConfig) -> None:
+    """Adam on the mean squared error to the teacher's embedding, cosine-decayed."""
+    from tqdm import tqdm
+
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    params = [p for p in student.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.steps, 1))
+    n = len(target)
+    y_all = torch.from_numpy(target)
+    student.train()
+    bar = tqdm(range(cfg.steps), desc="distil", disable=not cfg.progress, file=sys.stderr)
+    for _ in bar:
+        idx = rng.integers(0, n, size=min(cfg.batch, n))
+        pred = student(_image(rows, cams, idx), torch.from_numpy(rows[proprio][idx]))
+        loss = torch.mean((pred - y_all[idx]) ** 2)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        bar.set_postfix(mse=f"{loss.item():.2e}", refresh=False)
+    student.eval()
+
+
+def _export(student: Encoder, names: list[str], rows: dict[str, np.ndarray]) -> bytes:
+    from training.export import export_onnx
+    from training.pipeline import CameraEncoder
+
+    examples = tuple(torch.from_numpy(rows[k][:2]) for k in names)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "encoder.onnx"
+        export_onnx(CameraEncoder(_Holder(student)), examples, path, names, ["embed"])  # type: ignore[arg-type]
+        return path.read_bytes()
+
+
+def distill_bundle(cfg: DistillConfig) -> DistillReport:
+    """Write the distilled bundle to `cfg.out` (which must not exist yet)."""
+    if cfg.out.exists():
+        raise ValueError(f"{cfg.out} exists; give a new directory")
+    if cfg.depth < 1 or cfg.steps < 0 or cfg.batch < 1 or not cfg.lr > 0:
+        raise ValueError("depth and batch must be >= 1, steps >= 0, lr > 0")
+    torch.set_num_threads(cfg.threads)
+    manifest = read_manifest(cfg.bundle)
+    doc = json.loads((cfg.bundle / MANIFEST_NAME).read_text())
+    rssm = rssm_config(doc)
+    enc = manifest.networks["encoder"]
+    before = (cfg.bundle / enc.file).read_bytes()
+    names = [i.name for i in enc.inputs]
+    cams, proprio = names[:-1], names[-1]
+    train, held = _split(_episodes(cfg, names), cfg.held_out, cfg.seed)
+    student = student_from(onnx.load_from_string(before), rssm, cfg.depth)
+    start = float(np.median(relative_errors(before, _export(student, names, train), held)))
+    fit(student, train, _teacher_embed(before, train), cams, proprio, cfg)
+    after = _export(student, names, train)
+    err = relative_errors(before, after, held)
+    if float(err.max()) > cfg.max_rel_error:
+        raise ValueError(f"the student's embedding differs by up to {err.max():.3g} (relative, "
+                         f"held out; limit {cfg.max_rel_error:g}); nothing written")
+    source = hashlib.sha256((cfg.bundle / MANIFEST_NAME).read_bytes()).hexdigest()
+    doc["name"] = cfg.name or f"{manifest.name}_d{cfg.depth}"
+    doc["created"] = datetime.now(UTC).isoformat(timespec="seconds")
+    doc["description"] = (
+        f"{manifest.name} {manifest.version} (manifest sha256 {source[:16]}) with its encoder "
+        f"distilled to cnn_depth {cfg.depth} (was {rssm.cnn_depth}): the teacher's colour "
+        f"detector and output layer, a CNN fitted to its embedding on "
+        f"{len(next(iter(train.values())))} recorded frames for {cfg.steps} steps; embedding "
+        f"relative error p50 {np.median(err):.2g}, max {err.max():.2g} on {len(err)} held-out "
+        f"frames. {manifest.description}")
+    doc["networks"]["encoder"]["sha256"] = hashlib.sha256(after).hexdigest()
+    doc["training"]["metrics"]["rssm"] = {**doc["training"]["metrics"]["rssm"],
+                                          "cnn_depth": cfg.depth}
+    tmp = Path(tempfile.mkdtemp(dir=cfg.out.parent if cfg.out.parent.exists() else None))
+    try:
+        for f in cfg.bundle.iterdir():
+            if f.is_file() and f.name not in (MANIFEST_NAME, SIGNATURE_NAME):
+                shutil.copy2(f, tmp / f.name)
+        (tmp / enc.file).write_bytes(after)
+        (tmp / MANIFEST_NAME).write_text(json.dumps(doc, indent=2) + "\n")
+        read_manifest(tmp)  # the schema still holds
+        cfg.out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(tmp, cfg.out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return DistillReport(
+        out=cfg.out, depth=cfg.depth, teacher_depth=rssm.cnn_depth,
+        train_rows=len(next(iter(train.values()))), held_out_rows=len(err),
+        rel_error_start=start, rel_error_p50=float(np.median(err)),
+        rel_error_p99=float(np.quantile(err, 0.99)), rel_error_max=float(err.max()))
+
+
+def main(argv: list[str] | None = None) -> int:
+    d = DistillConfig(Path("."), Path("."))
+    p = argparse.ArgumentParser(prog="python -m training.distill", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--bundle", type=Path, required=True, help="the teacher bundle")
+    p.add_argument("--out", type=Path, required=True, help="the new bundle's directory")
+    p.add_argument("--frames", type=Path, nargs="*", default=[],
+                   help="recorded frames (.npz, arrays named like the encoder's inputs)")
+    p.add_argument("--data", type=Path, nargs="*", default=[],
+                   help="ManiSkill trajectory files (.h5) with observations")
+    p.add_argument("--franka-data", type=Path, nargs="*", default=[],
+                   help="folders written by python -m training.franka_data (their train split)")
+    p.add_argument("--depth", type=int, default=d.depth,
+                   help="the student's cnn_depth (default: %(default)s)")
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--batch", type=int, default=d.batch)
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--held-out", type=float, default=d.held_out)
+    p.add_argument("--max-rel-error", type=float, default=d.max_rel_error)
+    p.add_argument("--name", default=None, help="the new bundle's name (default: NAME_d<depth>)")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--threads", type=int, default=d.threads, help="torch threads")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    if not 0 <= a.held_out < 1:
+        p.error(f"--held-out must be in [0, 1) (got {a.held_out})")
+    if a.depth < 1 or a.batch < 1 or a.steps < 0 or not a.lr > 0 or a.threads < 1:
+        p.error("--depth, --batch and --threads must be >= 1, --steps >= 0, --lr > 0")
+    cfg = DistillConfig(bundle=a.bundle, out=a.out, frames=tuple(a.frames), data=tuple(a.data),
+                        franka_data=tuple(a.franka_data),
+                        depth=a.depth, steps=a.steps, batch=a.batch, lr=a.lr,
+                        held_out=a.held_out, max_rel_error=a.max_rel_error, name=a.name,
+                        seed=a.seed, threads=a.threads, progress=not a.no_progress)
+    try:
+        r = distill_bundle(cfg)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {r.out}: cnn_depth {r.depth} (teacher {r.teacher_depth}), {r.train_rows} "
+          f"training frames; embedding relative error on {r.held_out_rows} held-out frames: "
+          f"p50 {r.rel_error_p50:.3g} (before fitting {r.rel_error_start:.3g}), p99 "
+          f"{r.rel_error_p99:.3g}, max {r.rel_error_max:.3g}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
