@@ -247,7 +247,9 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
     err = relative_errors(before, after, held)
     if float(err.max()) > cfg.max_rel_error:
         raise ValueError(f"the student's embedding differs by up to {err.max():.3g} (relative, "
-                         f"held out; limit {cfg.max_rel_error:g}); nothing written")
+                         f"on {len(err)} held-out frames; p50 {np.median(err):.3g}, "
+                         f"{start:.3g} before fitting; limit {cfg.max_rel_error:g}); "
+                         "nothing written")
     source = hashlib.sha256((cfg.bundle / MANIFEST_NAME).read_bytes()).hexdigest()
     doc["name"] = cfg.name or f"{manifest.name}_d{cfg.depth}"
     doc["created"] = datetime.now(UTC).isoformat(timespec="seconds")
