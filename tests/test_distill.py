@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
-import torch
 from onnx import numpy_helper
 
 from service.bundle import Bundle
@@ -50,28 +49,26 @@ def _names(bundle: Path) -> list[str]:
 def test_the_teachers_own_weights_at_its_own_depth_give_its_embedding(
     franka_tiny_bundle: Path,
 ) -> None:
-    """The frozen parts are copied right: the detector unfolded from the rewritten graph and the
-    output layer, with the CNN's weights copied too, reproduce the teacher."""
+    """The copied parts are copied right: the detector unfolded from the rewritten graph, the
+    output layer and, pruned to the teacher's own depth (nothing removed), the CNN reproduce the
+    teacher; pruned narrower it starts nearer than a fresh CNN does."""
     from training.distill import _export
 
     doc = json.loads((franka_tiny_bundle / "manifest.json").read_text())
     cfg = rssm_config(doc)
     before = (franka_tiny_bundle / "encoder.onnx").read_bytes()
     teacher = onnx.load_from_string(before)
-    student = student_from(teacher, cfg, cfg.cnn_depth)
-    w = {t.name: numpy_helper.to_array(t) for t in teacher.graph.initializer}
-    with torch.no_grad():
-        for name, p in student.named_parameters():
-            key = f"m.encoder.{name}"
-            if key in w and not name.startswith(("out.", "centroids.")):
-                p.copy_(torch.from_numpy(w[key].copy()))
     names = _names(franka_tiny_bundle)
     rows = _rows(franka_tiny_bundle)
-    err = relative_errors(before, _export(student, names, rows), rows)
-    assert float(err.max()) < 1e-4
-    # and without the copied CNN the same student is far off: the test can fail
-    fresh = student_from(teacher, cfg, cfg.cnn_depth)
-    assert float(np.median(relative_errors(before, _export(fresh, names, rows), rows))) > 1e-2
+
+    def error(depth: int, prune: bool) -> np.ndarray:
+        student = student_from(teacher, cfg, depth, prune=prune)
+        return relative_errors(before, _export(student, names, rows), rows)
+
+    assert float(error(cfg.cnn_depth, prune=True).max()) < 1e-4
+    fresh = float(np.median(error(cfg.cnn_depth, prune=False)))
+    assert fresh > 1e-2  # without the teacher's CNN the same student is far off
+    assert float(np.median(error(cfg.cnn_depth // 2, prune=True))) < fresh
 
 
 def test_a_distilled_bundle_fits_its_teacher_and_serves(franka_tiny_bundle: Path,

@@ -7,9 +7,10 @@ its square. A student with the teacher's architecture at a smaller depth (16: ab
 the CNN's multiply-adds) is fitted to the teacher's embedding on recorded observations; the
 colour-detector centroids and the output layer are the teacher's own weights, frozen (they are
 cheap, and they carry the precise positions the prediction error depends on), so only the CNN
-and its projection learn. Everything after the encoder (dynamics, posterior, value, policies,
-calibration) is the teacher bundle's, byte for byte: the embedding is the only interface, so a
-student within a few percent of it decides as the teacher does, which
+and its projection learn, starting from the teacher's own: in each convolution the channels of
+largest weight norm (`--no-prune`: from scratch). Everything after the encoder (dynamics,
+posterior, value, policies, calibration) is the teacher bundle's, byte for byte: the embedding
+is the only interface, so a student within a few percent of it decides as the teacher does, which
 `python -m benchmarks.bundle_agreement` then counts on recorded episodes, as for the int8
 variants.
 
@@ -71,6 +72,8 @@ class DistillConfig:
     max_rel_error: float = 0.05
     name: str | None = None
     """The new bundle's name (default: the teacher's with `_d<depth>`)."""
+    prune: bool = True
+    """Start the CNN from the teacher's strongest channels (else fresh)."""
     seed: int = 0
     threads: int = 2
     progress: bool = True
@@ -108,8 +111,11 @@ class _Holder(nn.Module):
         self.encoder = encoder
 
 
-def student_from(teacher: onnx.ModelProto, cfg: RSSMConfig, depth: int) -> Encoder:
-    """A fresh encoder at `depth`, the teacher's detector and output layer copied in, frozen."""
+def student_from(teacher: onnx.ModelProto, cfg: RSSMConfig, depth: int,
+                 prune: bool = True) -> Encoder:
+    """An encoder at `depth`, the teacher's detector and output layer copied in, frozen; with
+    `prune`, its CNN starts as the teacher's with the weakest channels removed (`_prune`),
+    else fresh."""
     w = {t.name: numpy_helper.to_array(t) for t in teacher.graph.initializer}
     missing = [k for k in (DETECTOR_WEIGHT, DETECTOR_BIAS, "m.encoder.out.0.weight",
                            "m.encoder.out.0.bias", "m.encoder.out.1.weight",
@@ -129,9 +135,36 @@ def student_from(teacher: onnx.ModelProto, cfg: RSSMConfig, depth: int) -> Encod
             layer = student.out[i]
             layer.weight.copy_(torch.from_numpy(w[f"m.encoder.out.{i}.weight"].copy()))
             layer.bias.copy_(torch.from_numpy(w[f"m.encoder.out.{i}.bias"].copy()))
+    if prune:
+        _prune(student, w)
     for p in (*student.centroids.parameters(), *student.out.parameters()):
         p.requires_grad_(False)
     return student
+
+
+def _prune(student: Encoder, w: dict[str, np.ndarray]) -> None:
+    """The teacher's CNN with, in each convolution, the output channels of largest weight norm
+    kept (as many as the student has) and its inputs cut to the channels kept before it; the
+    projection's inputs cut alike. A start close to the teacher, which the fit then corrects."""
+    convs = ("conv1", "conv2", "conv3")
+    if any(f"m.encoder.{c}.weight" not in w for c in convs) or "m.encoder.glob.weight" not in w:
+        raise ValueError("the teacher's encoder lacks its CNN's weights: use prune=False")
+    keep_in = np.arange(w["m.encoder.conv1.weight"].shape[1])
+    with torch.no_grad():
+        for c in convs:
+            tw, tb = w[f"m.encoder.{c}.weight"], w[f"m.encoder.{c}.bias"]
+            layer = getattr(student, c)
+            n_out = layer.weight.shape[0]
+            norms = np.linalg.norm(tw[:, keep_in].reshape(len(tw), -1), axis=1)
+            keep = np.sort(np.argsort(-norms, kind="stable")[:n_out])
+            layer.weight.copy_(torch.from_numpy(tw[keep][:, keep_in].copy()))
+            layer.bias.copy_(torch.from_numpy(tb[keep].copy()))
+            keep_in = keep
+        gw = w["m.encoder.glob.weight"]  # [64, C * h * w], flattened channel-major
+        cells = gw.shape[1] // w["m.encoder.conv3.weight"].shape[0]
+        cols = (keep_in[:, None] * cells + np.arange(cells)[None, :]).reshape(-1)
+        student.glob.weight.copy_(torch.from_numpy(gw[:, cols].copy()))
+        student.glob.bias.copy_(torch.from_numpy(w["m.encoder.glob.bias"].copy()))
 
 
 def franka_episodes(folders: tuple[Path, ...], names: list[str]) -> list[dict[str, np.ndarray]]:
@@ -240,7 +273,7 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
     names = [i.name for i in enc.inputs]
     cams, proprio = names[:-1], names[-1]
     train, held = _split(_episodes(cfg, names), cfg.held_out, cfg.seed)
-    student = student_from(onnx.load_from_string(before), rssm, cfg.depth)
+    student = student_from(onnx.load_from_string(before), rssm, cfg.depth, prune=cfg.prune)
     start = float(np.median(relative_errors(before, _export(student, names, train), held)))
     fit(student, train, _teacher_embed(before, train), cams, proprio, cfg)
     after = _export(student, names, train)
@@ -256,7 +289,7 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
     doc["description"] = (
         f"{manifest.name} {manifest.version} (manifest sha256 {source[:16]}) with its encoder "
         f"distilled to cnn_depth {cfg.depth} (was {rssm.cnn_depth}): the teacher's colour "
-        f"detector and output layer, a CNN fitted to its embedding on "
+        f"detector and output layer, its CNN pruned and fitted to its embedding on "
         f"{len(next(iter(train.values())))} recorded frames for {cfg.steps} steps; embedding "
         f"relative error p50 {np.median(err):.2g}, max {err.max():.2g} on {len(err)} held-out "
         f"frames. {manifest.description}")
@@ -303,6 +336,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--held-out", type=float, default=d.held_out)
     p.add_argument("--max-rel-error", type=float, default=d.max_rel_error)
     p.add_argument("--name", default=None, help="the new bundle's name (default: NAME_d<depth>)")
+    p.add_argument("--prune", action=argparse.BooleanOptionalAction, default=d.prune,
+                   help="start the CNN from the teacher's channels of largest weight norm "
+                        "(default: on)")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads")
     p.add_argument("--no-progress", action="store_true")
@@ -315,6 +351,7 @@ def main(argv: list[str] | None = None) -> int:
                         franka_data=tuple(a.franka_data),
                         depth=a.depth, steps=a.steps, batch=a.batch, lr=a.lr,
                         held_out=a.held_out, max_rel_error=a.max_rel_error, name=a.name,
+                        prune=a.prune,
                         seed=a.seed, threads=a.threads, progress=not a.no_progress)
     try:
         r = distill_bundle(cfg)
