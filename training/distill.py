@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import shutil
 import sys
 import tempfile
 from dataclasses import dataclass, fields
@@ -46,7 +45,7 @@ from onnx import numpy_helper
 from torch import Tensor, nn
 
 from service.bundle import MANIFEST_NAME, read_manifest
-from training.quantize import SIGNATURE_NAME, load_rows, relative_errors
+from training.quantize import load_rows, relative_errors, write_encoder_variant
 from training.rssm import Encoder, RSSMConfig
 
 DETECTOR_WEIGHT = "/encoder/centroids/detect/Conv_output_0/detect_weight"
@@ -293,22 +292,9 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
         f"{len(next(iter(train.values())))} recorded frames for {cfg.steps} steps; embedding "
         f"relative error p50 {np.median(err):.2g}, max {err.max():.2g} on {len(err)} held-out "
         f"frames. {manifest.description}")
-    doc["networks"]["encoder"]["sha256"] = hashlib.sha256(after).hexdigest()
     doc["training"]["metrics"]["rssm"] = {**doc["training"]["metrics"]["rssm"],
                                           "cnn_depth": cfg.depth}
-    tmp = Path(tempfile.mkdtemp(dir=cfg.out.parent if cfg.out.parent.exists() else None))
-    try:
-        for f in cfg.bundle.iterdir():
-            if f.is_file() and f.name not in (MANIFEST_NAME, SIGNATURE_NAME):
-                shutil.copy2(f, tmp / f.name)
-        (tmp / enc.file).write_bytes(after)
-        (tmp / MANIFEST_NAME).write_text(json.dumps(doc, indent=2) + "\n")
-        read_manifest(tmp)  # the schema still holds
-        cfg.out.parent.mkdir(parents=True, exist_ok=True)
-        shutil.move(tmp, cfg.out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    write_encoder_variant(cfg.bundle, cfg.out, doc, enc.file, after)
     return DistillReport(
         out=cfg.out, depth=cfg.depth, teacher_depth=rssm.cnn_depth,
         train_rows=len(next(iter(train.values()))), held_out_rows=len(err),

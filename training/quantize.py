@@ -185,6 +185,27 @@ def relative_errors(before: bytes, after: bytes, rows: dict[str, np.ndarray],
     return np.concatenate(out)
 
 
+def write_encoder_variant(source: Path, out: Path, doc: dict, encoder_file: str,
+                          encoder: bytes) -> None:
+    """`source`'s files with another encoder and manifest `doc` (its hash set here), written to
+    `out` whole or not at all (a temporary folder moved into place; the signature is not
+    copied: the manifest changed)."""
+    doc["networks"]["encoder"]["sha256"] = hashlib.sha256(encoder).hexdigest()
+    tmp = Path(tempfile.mkdtemp(dir=out.parent if out.parent.exists() else None))
+    try:
+        for f in source.iterdir():
+            if f.is_file() and f.name not in (MANIFEST_NAME, SIGNATURE_NAME):
+                shutil.copy2(f, tmp / f.name)
+        (tmp / encoder_file).write_bytes(encoder)
+        (tmp / MANIFEST_NAME).write_text(json.dumps(doc, indent=2) + "\n")
+        read_manifest(tmp)  # the schema still holds
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
 def quantize_bundle(cfg: QuantizeConfig) -> QuantizeReport:
     """Write the int8 variant of `cfg.bundle` to `cfg.out` (which must not exist yet)."""
     manifest = read_manifest(cfg.bundle)
@@ -215,20 +236,7 @@ def quantize_bundle(cfg: QuantizeConfig) -> QuantizeReport:
         f"activations calibrated on {len(next(iter(calib.values())))} recorded frames; "
         f"embedding relative error p50 {np.median(err):.2g}, max {err.max():.2g} on "
         f"{len(err)} held-out frames). {manifest.description}")
-    doc["networks"]["encoder"]["sha256"] = hashlib.sha256(after).hexdigest()
-    tmp = Path(tempfile.mkdtemp(dir=cfg.out.parent if cfg.out.parent.exists() else None))
-    try:
-        for f in cfg.bundle.iterdir():
-            if f.is_file() and f.name not in (MANIFEST_NAME, SIGNATURE_NAME):
-                shutil.copy2(f, tmp / f.name)
-        (tmp / enc.file).write_bytes(after)
-        (tmp / MANIFEST_NAME).write_text(json.dumps(doc, indent=2) + "\n")
-        read_manifest(tmp)  # the schema still holds
-        cfg.out.parent.mkdir(parents=True, exist_ok=True)
-        shutil.move(tmp, cfg.out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    write_encoder_variant(cfg.bundle, cfg.out, doc, enc.file, after)
     return QuantizeReport(
         out=cfg.out, quantized=tuple(nodes), calibration_rows=len(next(iter(calib.values()))),
         held_out_rows=len(err), rel_error_p50=float(np.median(err)),
