@@ -124,7 +124,7 @@ def test_the_command_line(franka_tiny_bundle: Path, tmp_path: Path,
                  "--threads", "1", "--no-progress"]) == 0
     assert "held-out frames" in capsys.readouterr().out and Bundle.load(out)
     assert main(["--bundle", str(franka_tiny_bundle), "--out", str(out), "--franka-data",
-                 *data, "--no-progress"]) == 2  # exists
+                 *data, "--no-progress"]) == 1  # exists
     for bad in (["--depth", "0"], ["--held-out", "1"], ["--lr", "0"]):
         with pytest.raises(SystemExit):
             main(["--bundle", str(franka_tiny_bundle), "--out", str(tmp_path / "x"), *bad])

@@ -45,7 +45,12 @@ from onnx import numpy_helper
 from torch import Tensor, nn
 
 from service.bundle import MANIFEST_NAME, read_manifest
-from training.quantize import load_rows, relative_errors, write_encoder_variant
+from training.quantize import (
+    load_rows,
+    relative_errors,
+    variant_arguments,
+    write_encoder_variant,
+)
 from training.rssm import Encoder, RSSMConfig
 
 DETECTOR_WEIGHT = "/encoder/centroids/detect/Conv_output_0/detect_weight"
@@ -306,12 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     d = DistillConfig(Path("."), Path("."))
     p = argparse.ArgumentParser(prog="python -m training.distill", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--bundle", type=Path, required=True, help="the teacher bundle")
-    p.add_argument("--out", type=Path, required=True, help="the new bundle's directory")
-    p.add_argument("--frames", type=Path, nargs="*", default=[],
-                   help="recorded frames (.npz, arrays named like the encoder's inputs)")
-    p.add_argument("--data", type=Path, nargs="*", default=[],
-                   help="ManiSkill trajectory files (.h5) with observations")
+    variant_arguments(p, "the teacher bundle")
     p.add_argument("--franka-data", type=Path, nargs="*", default=[],
                    help="folders written by python -m training.franka_data (their train split)")
     p.add_argument("--depth", type=int, default=d.depth,
@@ -343,11 +343,13 @@ def main(argv: list[str] | None = None) -> int:
         r = distill_bundle(cfg)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        return 1
     print(f"wrote {r.out}: cnn_depth {r.depth} (teacher {r.teacher_depth}), {r.train_rows} "
           f"training frames; embedding relative error on {r.held_out_rows} held-out frames: "
           f"p50 {r.rel_error_p50:.3g} (before fitting {r.rel_error_start:.3g}), p99 "
           f"{r.rel_error_p99:.3g}, max {r.rel_error_max:.3g}")
+    print("check its decisions (python -m benchmarks.bundle_agreement), quantize it "
+          "(python -m training.quantize) and sign it (python -m training sign)")
     return 0
 
 

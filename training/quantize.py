@@ -244,16 +244,22 @@ def quantize_bundle(cfg: QuantizeConfig) -> QuantizeReport:
         float_bytes=len(before), int8_bytes=len(after))
 
 
-def main(argv: list[str] | None = None) -> int:
-    d = QuantizeConfig(Path("."), Path("."))
-    p = argparse.ArgumentParser(prog="python -m training.quantize", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--bundle", type=Path, required=True, help="the float bundle")
+def variant_arguments(p: argparse.ArgumentParser, source: str) -> None:
+    """The options every encoder variant's job takes: its source bundle, where it goes, and the
+    recorded observations it is fitted or checked on."""
+    p.add_argument("--bundle", type=Path, required=True, help=source)
     p.add_argument("--out", type=Path, required=True, help="the new bundle's directory")
     p.add_argument("--frames", type=Path, nargs="*", default=[],
                    help="recorded frames (.npz, arrays named like the encoder's inputs)")
     p.add_argument("--data", type=Path, nargs="*", default=[],
                    help="ManiSkill trajectory files (.h5) with observations")
+
+
+def main(argv: list[str] | None = None) -> int:
+    d = QuantizeConfig(Path("."), Path("."))
+    p = argparse.ArgumentParser(prog="python -m training.quantize", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    variant_arguments(p, "the float bundle")
     p.add_argument("--name", default=None, help="the new bundle's name (default: NAME_int8)")
     p.add_argument("--min-channels", type=int, default=d.min_channels,
                    help="quantize convolutions with at least this many input channels "
