@@ -48,6 +48,7 @@ from service.bundle import MANIFEST_NAME, read_manifest
 from training.quantize import (
     load_rows,
     relative_errors,
+    split_episodes,
     variant_arguments,
     write_encoder_variant,
 )
@@ -195,20 +196,6 @@ def _episodes(cfg: DistillConfig, names: list[str]) -> list[dict[str, np.ndarray
     return found
 
 
-def _split(episodes: list[dict[str, np.ndarray]], held_out: float, seed: int
-           ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """Training and held-out rows, by whole episode (or file batch)."""
-    rng = np.random.default_rng(seed)
-    order = rng.permutation(len(episodes))
-    n_held = max(1, round(held_out * len(episodes))) if len(episodes) > 1 else 0
-
-    def cat(idx: np.ndarray) -> dict[str, np.ndarray]:
-        return {k: np.concatenate([episodes[i][k] for i in idx]) for k in episodes[0]}
-
-    train = cat(order[n_held:])
-    return train, (cat(order[:n_held]) if n_held else train)
-
-
 def _teacher_embed(model: bytes, rows: dict[str, np.ndarray], batch: int = 256) -> np.ndarray:
     import onnxruntime as ort
 
@@ -276,7 +263,8 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
     before = (cfg.bundle / enc.file).read_bytes()
     names = [i.name for i in enc.inputs]
     cams, proprio = names[:-1], names[-1]
-    train, held = _split(_episodes(cfg, names), cfg.held_out, cfg.seed)
+    train, held = split_episodes(_episodes(cfg, names), cfg.held_out,
+                                 np.random.default_rng(cfg.seed))
     student = student_from(onnx.load_from_string(before), rssm, cfg.depth, prune=cfg.prune)
     start = float(np.median(relative_errors(before, _export(student, names, train), held)))
     fit(student, train, _teacher_embed(before, train), cams, proprio, cfg)
@@ -293,7 +281,8 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
     doc["description"] = (
         f"{manifest.name} {manifest.version} (manifest sha256 {source[:16]}) with its encoder "
         f"distilled to cnn_depth {cfg.depth} (was {rssm.cnn_depth}): the teacher's colour "
-        f"detector and output layer, its CNN pruned and fitted to its embedding on "
+        f"detector and output layer, its CNN {'pruned and ' if cfg.prune else ''}fitted to its "
+        f"embedding on "
         f"{len(next(iter(train.values())))} recorded frames for {cfg.steps} steps; embedding "
         f"relative error p50 {np.median(err):.2g}, max {err.max():.2g} on {len(err)} held-out "
         f"frames. {manifest.description}")

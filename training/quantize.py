@@ -117,19 +117,27 @@ def load_rows(frames: tuple[Path, ...], data: tuple[Path, ...],
     return episodes
 
 
-def _split(episodes: list[dict[str, np.ndarray]], cfg: QuantizeConfig
-           ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """Calibration rows (at most `calibration_rows`, drawn from the first episodes) and held-out
-    rows (the remaining episodes: whole episodes, so neighbouring frames do not leak)."""
-    rng = np.random.default_rng(cfg.seed)
+def split_episodes(episodes: list[dict[str, np.ndarray]], held_out: float,
+                   rng: np.random.Generator
+                   ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Rows to fit on and held-out rows, by whole episode so that neighbouring frames do not
+    leak (one episode: both are its rows)."""
     order = rng.permutation(len(episodes))
-    n_held = max(1, round(cfg.held_out * len(episodes))) if len(episodes) > 1 else 0
+    n_held = max(1, round(held_out * len(episodes))) if len(episodes) > 1 else 0
 
     def cat(idx: np.ndarray) -> dict[str, np.ndarray]:
         return {k: np.concatenate([episodes[i][k] for i in idx]) for k in episodes[0]}
 
-    calib = cat(order[n_held:])
-    held = cat(order[:n_held]) if n_held else calib
+    fitted = cat(order[n_held:])
+    return fitted, (cat(order[:n_held]) if n_held else fitted)
+
+
+def _split(episodes: list[dict[str, np.ndarray]], cfg: QuantizeConfig
+           ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Calibration rows (at most `calibration_rows`, drawn from the first episodes) and held-out
+    rows (the remaining episodes)."""
+    rng = np.random.default_rng(cfg.seed)
+    calib, held = split_episodes(episodes, cfg.held_out, rng)
     n = len(next(iter(calib.values())))
     pick = np.sort(rng.choice(n, size=min(n, cfg.calibration_rows), replace=False))
     return {k: v[pick] for k, v in calib.items()}, held
