@@ -17,6 +17,7 @@ from service.latent import LatentModel
 from training.distill import (
     DistillConfig,
     distill_bundle,
+    draw_batch,
     franka_episodes,
     main,
     rssm_config,
@@ -100,6 +101,41 @@ def test_a_distilled_bundle_fits_its_teacher_and_serves(franka_tiny_bundle: Path
     assert np.isfinite(d.value)
 
 
+def test_blended_frames_are_fitted_to_the_teachers_embedding_of_the_blend(
+    franka_tiny_bundle: Path,
+) -> None:
+    """A batch's first n_mix frames are blends of two recorded frames, their targets the ONNX
+    teacher's embedding of the blend (the torch teacher reproduces it); the rest are recorded
+    frames with their recorded targets."""
+    import torch
+
+    from training.distill import _teacher_embed
+
+    doc = json.loads((franka_tiny_bundle / "manifest.json").read_text())
+    cfg = rssm_config(doc)
+    before = (franka_tiny_bundle / "encoder.onnx").read_bytes()
+    names = _names(franka_tiny_bundle)
+    cams, proprio = names[:-1], names[-1]
+    rows = _rows(franka_tiny_bundle)
+    target = torch.from_numpy(_teacher_embed(before, rows))
+    teacher = student_from(onnx.load_from_string(before), cfg, cfg.cnn_depth).eval()
+    image, prop, y = draw_batch(rows, target, cams, proprio, np.random.default_rng(3), 12,
+                                n_mix=5, teacher=teacher)
+    assert image.shape[0] == prop.shape[0] == y.shape[0] == 12
+    recorded = np.concatenate([rows[c] for c in cams], axis=-1).reshape(len(target), -1)
+    flat = image.numpy().reshape(12, -1)
+    is_recorded = [bool((recorded == f).all(axis=1).any()) for f in flat]
+    assert not any(is_recorded[:5]) and all(is_recorded[5:])
+    feed = {c: image.numpy()[..., 3 * i:3 * i + 3] for i, c in enumerate(cams)}
+    expect = _teacher_embed(before, {**feed, proprio: prop.numpy()})
+    np.testing.assert_allclose(y.numpy(), expect, atol=1e-4)
+    with pytest.raises(ValueError, match="teacher"):
+        draw_batch(rows, target, cams, proprio, np.random.default_rng(3), 4, n_mix=2)
+    r = np.random.default_rng(3)
+    _, _, plain = draw_batch(rows, target, cams, proprio, r, 4)
+    assert all(bool((target.numpy() == row).all(axis=1).any()) for row in plain.numpy())
+
+
 def test_refusals_leave_nothing_behind(franka_tiny_bundle: Path, tmp_path: Path) -> None:
     out = tmp_path / "refused"
     with pytest.raises(ValueError, match="differs by up to"):
@@ -121,10 +157,12 @@ def test_the_command_line(franka_tiny_bundle: Path, tmp_path: Path,
     data = [str(p) for p in _data(franka_tiny_bundle)]
     assert main(["--bundle", str(franka_tiny_bundle), "--out", str(out), "--franka-data",
                  *data, "--depth", "4", "--steps", "5", "--batch", "16", "--max-rel-error", "10",
-                 "--threads", "1", "--no-progress"]) == 0
+                 "--mix", "0.5", "--threads", "1", "--no-progress"]) == 0
     assert "held-out frames" in capsys.readouterr().out and Bundle.load(out)
+    assert "(0.5 of each batch blends of two)" in json.loads(
+        (out / "manifest.json").read_text())["description"]
     assert main(["--bundle", str(franka_tiny_bundle), "--out", str(out), "--franka-data",
                  *data, "--no-progress"]) == 1  # exists
-    for bad in (["--depth", "0"], ["--held-out", "1"], ["--lr", "0"]):
+    for bad in (["--depth", "0"], ["--held-out", "1"], ["--lr", "0"], ["--mix", "1.5"]):
         with pytest.raises(SystemExit):
             main(["--bundle", str(franka_tiny_bundle), "--out", str(tmp_path / "x"), *bad])

@@ -79,6 +79,9 @@ class DistillConfig:
     """The new bundle's name (default: the teacher's with `_d<depth>`)."""
     prune: bool = True
     """Start the CNN from the teacher's strongest channels (else fresh)."""
+    mix: float = 0.0
+    """The share of each batch that is a blend of two recorded frames, its target the teacher's
+    embedding of that blend (computed as the batch is drawn)."""
     seed: int = 0
     threads: int = 2
     progress: bool = True
@@ -212,9 +215,33 @@ def _image(rows: dict[str, np.ndarray], cams: list[str], idx: np.ndarray) -> Ten
     return x[0] if len(x) == 1 else torch.cat(x, dim=-1)
 
 
+def draw_batch(rows: dict[str, np.ndarray], target: Tensor, cams: list[str], proprio: str,
+               rng: np.random.Generator, size: int, n_mix: int = 0,
+               teacher: Encoder | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """`size` recorded frames (image, proprio, target), the first `n_mix` of them blended with
+    other frames by a uniform weight and their target the teacher's embedding of the blend."""
+    idx = rng.integers(0, len(target), size=size)
+    image, prop, y = _image(rows, cams, idx), torch.from_numpy(rows[proprio][idx]), target[idx]
+    if n_mix:
+        if teacher is None:
+            raise ValueError("blended frames need the teacher as a torch module")
+        other = _image(rows, cams, rng.integers(0, len(target), size=n_mix)).float()
+        lam = torch.from_numpy(rng.uniform(0.0, 1.0, (n_mix, 1, 1, 1)).astype(np.float32))
+        blend = (lam * image[:n_mix].float() + (1 - lam) * other).round().to(torch.uint8)
+        with torch.no_grad():
+            y_blend = teacher(blend, prop[:n_mix])
+        image, y = torch.cat([blend, image[n_mix:]]), torch.cat([y_blend, y[n_mix:]])
+    return image, prop, y
+
+
 def fit(student: Encoder, rows: dict[str, np.ndarray], target: np.ndarray, cams: list[str],
-        proprio: str, cfg: DistillConfig) -> None:
-    """Adam on the mean squared error to the teacher's embedding, cosine-decayed."""
+        proprio: str, cfg: DistillConfig, teacher: Encoder | None = None) -> None:
+    """Adam on the mean squared error to the teacher's embedding, cosine-decayed.
+
+    With `cfg.mix`, that share of each batch is a pixel-wise blend of two recorded frames with a
+    uniform weight, and its target is `teacher` (the teacher as a torch module) on the blend:
+    matching the teacher's function between frames, not only at them, is what narrows the gap
+    on rare held-out frames (a toppling vase) that the training frames alone leave open."""
     from tqdm import tqdm
 
     torch.manual_seed(cfg.seed)
@@ -226,10 +253,12 @@ def fit(student: Encoder, rows: dict[str, np.ndarray], target: np.ndarray, cams:
     y_all = torch.from_numpy(target)
     student.train()
     bar = tqdm(range(cfg.steps), desc="distil", disable=not cfg.progress, file=sys.stderr)
+    b = min(cfg.batch, n)
+    n_mix = round(cfg.mix * b) if teacher is not None else 0
     for _ in bar:
-        idx = rng.integers(0, n, size=min(cfg.batch, n))
-        pred = student(_image(rows, cams, idx), torch.from_numpy(rows[proprio][idx]))
-        loss = torch.mean((pred - y_all[idx]) ** 2)
+        image, prop, y = draw_batch(rows, y_all, cams, proprio, rng, b, n_mix, teacher)
+        pred = student(image, prop)
+        loss = torch.mean((pred - y) ** 2)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -255,6 +284,8 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
         raise ValueError(f"{cfg.out} exists; give a new directory")
     if cfg.depth < 1 or cfg.steps < 0 or cfg.batch < 1 or not cfg.lr > 0:
         raise ValueError("depth and batch must be >= 1, steps >= 0, lr > 0")
+    if not 0 <= cfg.mix <= 1:
+        raise ValueError(f"mix must be in [0, 1] (got {cfg.mix})")
     torch.set_num_threads(cfg.threads)
     manifest = read_manifest(cfg.bundle)
     doc = json.loads((cfg.bundle / MANIFEST_NAME).read_text())
@@ -265,9 +296,11 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
     cams, proprio = names[:-1], names[-1]
     train, held = split_episodes(_episodes(cfg, names), cfg.held_out,
                                  np.random.default_rng(cfg.seed))
-    student = student_from(onnx.load_from_string(before), rssm, cfg.depth, prune=cfg.prune)
+    graph = onnx.load_from_string(before)
+    student = student_from(graph, rssm, cfg.depth, prune=cfg.prune)
     start = float(np.median(relative_errors(before, _export(student, names, train), held)))
-    fit(student, train, _teacher_embed(before, train), cams, proprio, cfg)
+    teacher = student_from(graph, rssm, rssm.cnn_depth).eval() if cfg.mix > 0 else None
+    fit(student, train, _teacher_embed(before, train), cams, proprio, cfg, teacher)
     after = _export(student, names, train)
     err = relative_errors(before, after, held)
     if float(err.max()) > cfg.max_rel_error:
@@ -283,7 +316,9 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
         f"distilled to cnn_depth {cfg.depth} (was {rssm.cnn_depth}): the teacher's colour "
         f"detector and output layer, its CNN {'pruned and ' if cfg.prune else ''}fitted to its "
         f"embedding on "
-        f"{len(next(iter(train.values())))} recorded frames for {cfg.steps} steps; embedding "
+        f"{len(next(iter(train.values())))} recorded frames"
+        f"{f' ({cfg.mix:g} of each batch blends of two)' if cfg.mix else ''} for {cfg.steps} "
+        f"steps; embedding "
         f"relative error p50 {np.median(err):.2g}, max {err.max():.2g} on {len(err)} held-out "
         f"frames. {manifest.description}")
     doc["training"]["metrics"]["rssm"] = {**doc["training"]["metrics"]["rssm"],
@@ -314,19 +349,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--prune", action=argparse.BooleanOptionalAction, default=d.prune,
                    help="start the CNN from the teacher's channels of largest weight norm "
                         "(default: on)")
+    p.add_argument("--mix", type=float, default=d.mix,
+                   help="the share of each batch that blends two frames, fitted to the "
+                        "teacher's embedding of the blend (default: %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     if not 0 <= a.held_out < 1:
         p.error(f"--held-out must be in [0, 1) (got {a.held_out})")
+    if not 0 <= a.mix <= 1:
+        p.error(f"--mix must be in [0, 1] (got {a.mix})")
     if a.depth < 1 or a.batch < 1 or a.steps < 0 or not a.lr > 0 or a.threads < 1:
         p.error("--depth, --batch and --threads must be >= 1, --steps >= 0, --lr > 0")
     cfg = DistillConfig(bundle=a.bundle, out=a.out, frames=tuple(a.frames), data=tuple(a.data),
                         franka_data=tuple(a.franka_data),
                         depth=a.depth, steps=a.steps, batch=a.batch, lr=a.lr,
                         held_out=a.held_out, max_rel_error=a.max_rel_error, name=a.name,
-                        prune=a.prune,
+                        prune=a.prune, mix=a.mix,
                         seed=a.seed, threads=a.threads, progress=not a.no_progress)
     try:
         r = distill_bundle(cfg)
