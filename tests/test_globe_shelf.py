@@ -4,8 +4,12 @@ scripts/install_vulkan.sh); builds about four envs, so it takes a minute or so."
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import h5py
@@ -181,6 +185,46 @@ def test_collector_writes_maniskill_shards_that_load(tmp_path: Path) -> None:
     again = collect(config)
     assert shard.with_suffix(".h5").stat().st_mtime_ns == mtime
     assert again["train"]["episodes"] == 2
+
+
+def _children(pid: int) -> set[int]:
+    found: set[int] = set()
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        with contextlib.suppress(FileNotFoundError, ProcessLookupError):
+            found |= {int(c) for c in (task / "children").read_text().split()}
+    return found
+
+
+def _running(pid: int) -> bool:
+    try:
+        return "\nState:\tZ" not in Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_killed_collector_takes_its_workers_with_it(tmp_path: Path) -> None:
+    """Parallel collection: SIGKILL the collecting process (no cleanup runs) and every process
+    it started (two rendering workers, the queue's helper) is gone within seconds."""
+    parent = subprocess.Popen(
+        [sys.executable, "-m", "training.franka_data", "--out", str(tmp_path), "--train", "4",
+         "--calib", "0", "--shard-size", "1", "--workers", "2", "--max-steps", "300",
+         "--no-progress"], cwd=Path(__file__).resolve().parents[1],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not list((tmp_path / "train").glob("*.part.h5")):
+            time.sleep(0.2)  # the workers are past their start and recording
+        children = _children(parent.pid)
+        assert len(children) >= 2 and parent.poll() is None
+        parent.kill()
+        parent.wait(10)
+        deadline = time.monotonic() + 20
+        while any(_running(c) for c in children) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(_running(c) for c in children)
+    finally:
+        parent.kill()
 
 
 def test_override_while_carrying_raises_the_carry_only_when_asked() -> None:

@@ -27,6 +27,7 @@ import argparse
 import json
 import logging
 import multiprocessing as mp
+import os
 import re
 import time
 from collections.abc import Sequence
@@ -209,9 +210,10 @@ def collect(config: CollectConfig) -> dict[str, Any]:
             run_shard(job, _BarQueue(bar))
     elif todo:
         ctx = mp.get_context("spawn")
-        with ctx.Manager() as manager, ProcessPoolExecutor(config.workers, mp_context=ctx) as pool:
-            queue = manager.Queue()
-            pending = {pool.submit(run_shard, job, queue) for job in todo}
+        queue = ctx.Queue()
+        with ProcessPoolExecutor(config.workers, mp_context=ctx, initializer=_worker_init,
+                                 initargs=(queue, os.getpid())) as pool:
+            pending = {pool.submit(_pooled_shard, job) for job in todo}
             while pending:
                 finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
                 while not queue.empty():
@@ -225,6 +227,32 @@ def collect(config: CollectConfig) -> dict[str, Any]:
     (config.out / "summary.json").write_text(json.dumps(summary, indent=2))
     log.info("summary: %s", json.dumps(summary))
     return summary
+
+
+_PROGRESS: Any = None
+"""In a pool worker: the queue its episode counts go to (`_worker_init`)."""
+
+
+def _worker_init(progress: Any, parent: int) -> None:
+    """In each pool worker, first: ask Linux to SIGTERM it when the collecting process dies (a
+    killed collection used to leave its spawned workers rendering on both cores for minutes),
+    and exit at once if that process is already gone; keep the progress queue (a queue reaches a
+    worker by inheritance, not as a task argument)."""
+    global _PROGRESS
+    _PROGRESS = progress
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the pool's own shutdown is all there is
+        pass
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+def _pooled_shard(job: ShardJob) -> dict[str, Any]:
+    return run_shard(job, _PROGRESS)
 
 
 class _BarQueue:
