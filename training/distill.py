@@ -21,10 +21,14 @@ Data: a folder `python -m training.franka_data` wrote (`--franka-data DIR`: its 
 episode by episode), ManiSkill trajectory files whose observation datasets are named like the
 encoder's inputs (`--data`), or frame caches (`--frames`, .npz, as `training.quantize` reads).
 Whole episodes (or files) are held out (`--held-out`) and the embedding's relative error on them
-is reported; above `--max-rel-error` nothing is written. The new bundle has its own name (the
-networks' version is the teacher's), its manifest says what it was distilled from; quantize it
-(`training.quantize`) and sign it (`python -m training sign`) after. One job in one file, in
-the manner of CleanRL.
+is reported; above `--max-rel-error` nothing is written. `--mix` blends pairs of frames into part
+of each batch with the teacher's embedding of the blend as the target, the teacher evaluated as
+the batch is drawn (function matching, as in Beyer et al., "Knowledge distillation: a good
+teacher is patient and consistent"): the worst held-out frames are rare ones (a toppling vase)
+that matching the teacher only at the recorded frames leaves loose. The new bundle has its own
+name (the networks' version is the teacher's), its manifest says what it was distilled from;
+quantize it (`training.quantize`) and sign it (`python -m training sign`) after. One job in one
+file, in the manner of CleanRL.
 """
 
 from __future__ import annotations
