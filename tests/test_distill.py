@@ -136,6 +136,27 @@ def test_blended_frames_are_fitted_to_the_teachers_embedding_of_the_blend(
     assert all(bool((target.numpy() == row).all(axis=1).any()) for row in plain.numpy())
 
 
+def test_a_fit_continues_from_a_distilled_bundle(franka_tiny_bundle: Path,
+                                                 tmp_path: Path) -> None:
+    """--init starts the student from another distilled bundle's CNN: with no steps the new
+    encoder computes what that one does, not what the pruned teacher does."""
+    common = {"bundle": franka_tiny_bundle, "franka_data": _data(franka_tiny_bundle), "depth": 4,
+              "batch": 32, "max_rel_error": 10.0, "progress": False, "threads": 1}
+    first = tmp_path / "first"
+    distill_bundle(DistillConfig(out=first, steps=60, **common))  # type: ignore[arg-type]
+    again = tmp_path / "again"
+    distill_bundle(DistillConfig(out=again, steps=0, init=first, **common))  # type: ignore[arg-type]
+    pruned = tmp_path / "pruned"
+    distill_bundle(DistillConfig(out=pruned, steps=0, **common))  # type: ignore[arg-type]
+    rows = _rows(franka_tiny_bundle)
+    same = relative_errors((first / "encoder.onnx").read_bytes(),
+                           (again / "encoder.onnx").read_bytes(), rows)
+    other = relative_errors((first / "encoder.onnx").read_bytes(),
+                            (pruned / "encoder.onnx").read_bytes(), rows)
+    assert float(same.max()) < 1e-5 < float(np.median(other))
+    assert "started from first" in json.loads((again / "manifest.json").read_text())["description"]
+
+
 def test_refusals_leave_nothing_behind(franka_tiny_bundle: Path, tmp_path: Path) -> None:
     out = tmp_path / "refused"
     with pytest.raises(ValueError, match="differs by up to"):

@@ -83,6 +83,8 @@ class DistillConfig:
     """The new bundle's name (default: the teacher's with `_d<depth>`)."""
     prune: bool = True
     """Start the CNN from the teacher's strongest channels (else fresh)."""
+    init: Path | None = None
+    """A bundle whose encoder's CNN the student starts from (one this job wrote, to continue)."""
     mix: float = 0.0
     """The share of each batch that is a blend of two recorded frames, its target the teacher's
     embedding of that blend (computed as the batch is drawn)."""
@@ -302,6 +304,9 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
                                  np.random.default_rng(cfg.seed))
     graph = onnx.load_from_string(before)
     student = student_from(graph, rssm, cfg.depth, prune=cfg.prune)
+    if cfg.init is not None:
+        init = onnx.load(cfg.init / read_manifest(cfg.init).networks["encoder"].file)
+        _prune(student, {t.name: numpy_helper.to_array(t) for t in init.graph.initializer})
     start = float(np.median(relative_errors(before, _export(student, names, train), held)))
     teacher = student_from(graph, rssm, rssm.cnn_depth).eval() if cfg.mix > 0 else None
     fit(student, train, _teacher_embed(before, train), cams, proprio, cfg, teacher)
@@ -313,13 +318,15 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
                          f"{start:.3g} before fitting; limit {cfg.max_rel_error:g}); "
                          "nothing written")
     source = hashlib.sha256((cfg.bundle / MANIFEST_NAME).read_bytes()).hexdigest()
+    began = (f"started from {cfg.init.name} and " if cfg.init
+             else "pruned and " if cfg.prune else "")
     doc["name"] = cfg.name or f"{manifest.name}_d{cfg.depth}"
     doc["created"] = datetime.now(UTC).isoformat(timespec="seconds")
     doc["description"] = (
         f"{manifest.name} {manifest.version} (manifest sha256 {source[:16]}) with its encoder "
         f"distilled to cnn_depth {cfg.depth} (was {rssm.cnn_depth}): the teacher's colour "
-        f"detector and output layer, its CNN {'pruned and ' if cfg.prune else ''}fitted to its "
-        f"embedding on "
+        f"detector and output layer, its CNN "
+        f"{began}fitted to its embedding on "
         f"{len(next(iter(train.values())))} recorded frames"
         f"{f' ({cfg.mix:g} of each batch blends of two)' if cfg.mix else ''} for {cfg.steps} "
         f"steps; embedding "
@@ -353,6 +360,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--prune", action=argparse.BooleanOptionalAction, default=d.prune,
                    help="start the CNN from the teacher's channels of largest weight norm "
                         "(default: on)")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start the CNN from this bundle's encoder (a fit this job wrote, "
+                        "continued); default: from the teacher's")
     p.add_argument("--mix", type=float, default=d.mix,
                    help="the share of each batch that blends two frames, fitted to the "
                         "teacher's embedding of the blend (default: %(default)s)")
@@ -370,7 +380,7 @@ def main(argv: list[str] | None = None) -> int:
                         franka_data=tuple(a.franka_data),
                         depth=a.depth, steps=a.steps, batch=a.batch, lr=a.lr,
                         held_out=a.held_out, max_rel_error=a.max_rel_error, name=a.name,
-                        prune=a.prune, mix=a.mix,
+                        prune=a.prune, init=a.init, mix=a.mix,
                         seed=a.seed, threads=a.threads, progress=not a.no_progress)
     try:
         r = distill_bundle(cfg)
