@@ -157,9 +157,10 @@ def student_from(teacher: onnx.ModelProto, cfg: RSSMConfig, depth: int,
 
 
 def _prune(student: Encoder, w: dict[str, np.ndarray]) -> None:
-    """The teacher's CNN with, in each convolution, the output channels of largest weight norm
-    kept (as many as the student has) and its inputs cut to the channels kept before it; the
-    projection's inputs cut alike. A start close to the teacher, which the fit then corrects."""
+    """A CNN's weights `w` (the teacher's, or another student's to continue its fit) with, in
+    each convolution, the output channels of largest weight norm kept (as many as the student
+    has) and its inputs cut to the channels kept before it; the projection's inputs cut alike. A
+    start close to that CNN (the same, at its own width), which the fit then corrects."""
     convs = ("conv1", "conv2", "conv3")
     if any(f"m.encoder.{c}.weight" not in w for c in convs) or "m.encoder.glob.weight" not in w:
         raise ValueError("the teacher's encoder lacks its CNN's weights: use prune=False")
