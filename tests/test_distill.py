@@ -21,7 +21,6 @@ from training.distill import (
     franka_episodes,
     main,
     rssm_config,
-    student_errors,
     student_from,
 )
 from training.quantize import relative_errors
@@ -137,35 +136,6 @@ def test_blended_frames_are_fitted_to_the_teachers_embedding_of_the_blend(
     assert all(bool((target.numpy() == row).all(axis=1).any()) for row in plain.numpy())
 
 
-def test_hard_frames_are_drawn_by_the_students_error(franka_tiny_bundle: Path) -> None:
-    """student_errors is the ONNX-measured relative error of the student on each frame, and a
-    batch's last n_hard rows come from the frames the priority puts weight on, only those."""
-    import torch
-
-    from training.distill import _export, _teacher_embed
-
-    doc = json.loads((franka_tiny_bundle / "manifest.json").read_text())
-    cfg = rssm_config(doc)
-    before = (franka_tiny_bundle / "encoder.onnx").read_bytes()
-    names = _names(franka_tiny_bundle)
-    cams, proprio = names[:-1], names[-1]
-    rows = _rows(franka_tiny_bundle)
-    target = torch.from_numpy(_teacher_embed(before, rows))
-    student = student_from(onnx.load_from_string(before), cfg, 4)
-    err = student_errors(student, rows, target, cams, proprio, batch=7)
-    assert err.shape == (len(target),) and float(err.min()) > 1e-3
-    np.testing.assert_allclose(err, relative_errors(before, _export(student, names, rows), rows),
-                               rtol=1e-3, atol=1e-5)
-    priority = np.zeros(len(target))
-    priority[[2, 5]] = [1.0, 3.0]
-    _, _, y = draw_batch(rows, target, cams, proprio, np.random.default_rng(0), 40, n_hard=30,
-                         priority=priority)
-    hard = [int(np.flatnonzero((target.numpy() == row).all(axis=1))[0]) for row in y[10:].numpy()]
-    assert set(hard) == {2, 5} and hard.count(5) > hard.count(2)
-    with pytest.raises(ValueError, match="priority"):
-        draw_batch(rows, target, cams, proprio, np.random.default_rng(0), 4, n_hard=2)
-
-
 def test_a_fit_continues_from_a_distilled_bundle(franka_tiny_bundle: Path,
                                                  tmp_path: Path) -> None:
     """--init starts the student from another distilled bundle's CNN: with no steps the new
@@ -208,15 +178,12 @@ def test_the_command_line(franka_tiny_bundle: Path, tmp_path: Path,
     data = [str(p) for p in _data(franka_tiny_bundle)]
     assert main(["--bundle", str(franka_tiny_bundle), "--out", str(out), "--franka-data",
                  *data, "--depth", "4", "--steps", "5", "--batch", "16", "--max-rel-error", "10",
-                 "--mix", "0.5", "--hard", "0.25", "--hard-every", "2", "--threads", "1",
-                 "--no-progress"]) == 0
+                 "--mix", "0.5", "--threads", "1", "--no-progress"]) == 0
     assert "held-out frames" in capsys.readouterr().out and Bundle.load(out)
-    described = json.loads((out / "manifest.json").read_text())["description"]
-    assert "(0.5 of each batch blends of two)" in described
-    assert "(0.25 of each batch drawn by its error)" in described
+    assert "(0.5 of each batch blends of two)" in json.loads(
+        (out / "manifest.json").read_text())["description"]
     assert main(["--bundle", str(franka_tiny_bundle), "--out", str(out), "--franka-data",
                  *data, "--no-progress"]) == 1  # exists
-    for bad in (["--depth", "0"], ["--held-out", "1"], ["--lr", "0"], ["--mix", "1.5"],
-                ["--hard", "-0.1"], ["--hard-every", "0"]):
+    for bad in (["--depth", "0"], ["--held-out", "1"], ["--lr", "0"], ["--mix", "1.5"]):
         with pytest.raises(SystemExit):
             main(["--bundle", str(franka_tiny_bundle), "--out", str(tmp_path / "x"), *bad])

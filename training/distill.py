@@ -25,12 +25,10 @@ is reported; above `--max-rel-error` nothing is written. `--mix` blends pairs of
 of each batch with the teacher's embedding of the blend as the target, the teacher evaluated as
 the batch is drawn (function matching, as in Beyer et al., "Knowledge distillation: a good
 teacher is patient and consistent"): the worst held-out frames are rare ones (a toppling vase)
-that matching the teacher only at the recorded frames leaves loose. `--hard` draws part of each
-batch in proportion to each training frame's current error (prioritized sampling), since the
-bound is on the worst frame and uniform draws rarely visit the frames that set it. The new
-bundle has its own name (the networks' version is the teacher's), its manifest says what it was
-distilled from; quantize it (`training.quantize`) and sign it (`python -m training sign`) after.
-One job in one file, in the manner of CleanRL.
+that matching the teacher only at the recorded frames leaves loose. The new bundle has its own
+name (the networks' version is the teacher's), its manifest says what it was distilled from;
+quantize it (`training.quantize`) and sign it (`python -m training sign`) after. One job in one
+file, in the manner of CleanRL.
 """
 
 from __future__ import annotations
@@ -90,10 +88,6 @@ class DistillConfig:
     mix: float = 0.0
     """The share of each batch that is a blend of two recorded frames, its target the teacher's
     embedding of that blend (computed as the batch is drawn)."""
-    hard: float = 0.0
-    """The share of each batch drawn in proportion to each training frame's relative error under
-    the student (prioritized sampling), the errors recomputed every `hard_every` steps."""
-    hard_every: int = 2000
     seed: int = 0
     threads: int = 2
     progress: bool = True
@@ -230,16 +224,10 @@ def _image(rows: dict[str, np.ndarray], cams: list[str], idx: np.ndarray) -> Ten
 
 def draw_batch(rows: dict[str, np.ndarray], target: Tensor, cams: list[str], proprio: str,
                rng: np.random.Generator, size: int, n_mix: int = 0,
-               teacher: Encoder | None = None, n_hard: int = 0,
-               priority: np.ndarray | None = None) -> tuple[Tensor, Tensor, Tensor]:
+               teacher: Encoder | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """`size` recorded frames (image, proprio, target), the first `n_mix` of them blended with
-    other frames by a uniform weight and their target the teacher's embedding of the blend; the
-    last `n_hard` drawn with probability proportional to `priority` instead of uniformly."""
+    other frames by a uniform weight and their target the teacher's embedding of the blend."""
     idx = rng.integers(0, len(target), size=size)
-    if n_hard:
-        if priority is None or len(priority) != len(target):
-            raise ValueError("hard frames need a priority per training frame")
-        idx[size - n_hard:] = rng.choice(len(target), size=n_hard, p=priority / priority.sum())
     image, prop, y = _image(rows, cams, idx), torch.from_numpy(rows[proprio][idx]), target[idx]
     if n_mix:
         if teacher is None:
@@ -253,23 +241,6 @@ def draw_batch(rows: dict[str, np.ndarray], target: Tensor, cams: list[str], pro
     return image, prop, y
 
 
-def student_errors(student: Encoder, rows: dict[str, np.ndarray], target: Tensor,
-                   cams: list[str], proprio: str, batch: int = 256) -> np.ndarray:
-    """The student's relative error to the teacher's embedding on every training frame."""
-    out = []
-    was_training = student.training
-    student.eval()
-    with torch.no_grad():
-        for i in range(0, len(target), batch):
-            idx = np.arange(i, min(i + batch, len(target)))
-            pred = student(_image(rows, cams, idx), torch.from_numpy(rows[proprio][idx]))
-            y = target[idx]
-            out.append((torch.linalg.vector_norm(pred - y, dim=1)
-                        / torch.linalg.vector_norm(y, dim=1).clamp_min(1e-12)).numpy())
-    student.train(was_training)
-    return np.concatenate(out)
-
-
 def fit(student: Encoder, rows: dict[str, np.ndarray], target: np.ndarray, cams: list[str],
         proprio: str, cfg: DistillConfig, teacher: Encoder | None = None) -> None:
     """Adam on the mean squared error to the teacher's embedding, cosine-decayed.
@@ -277,12 +248,7 @@ def fit(student: Encoder, rows: dict[str, np.ndarray], target: np.ndarray, cams:
     With `cfg.mix`, that share of each batch is a pixel-wise blend of two recorded frames with a
     uniform weight, and its target is `teacher` (the teacher as a torch module) on the blend:
     matching the teacher's function between frames, not only at them, is what narrows the gap
-    on rare held-out frames (a toppling vase) that the training frames alone leave open.
-
-    With `cfg.hard`, that share of each batch (its last rows) is drawn in proportion to each
-    training frame's relative error under the student, recomputed every `cfg.hard_every` steps:
-    the bound is on the worst frame, and a mean loss over uniform draws spends little of its
-    gradient on the rare frames that set it."""
+    on rare held-out frames (a toppling vase) that the training frames alone leave open."""
     from tqdm import tqdm
 
     torch.manual_seed(cfg.seed)
@@ -296,15 +262,8 @@ def fit(student: Encoder, rows: dict[str, np.ndarray], target: np.ndarray, cams:
     bar = tqdm(range(cfg.steps), desc="distil", disable=not cfg.progress, file=sys.stderr)
     b = min(cfg.batch, n)
     n_mix = round(cfg.mix * b) if teacher is not None else 0
-    n_hard = round(cfg.hard * b)
-    priority = None
-    for step in bar:
-        if n_hard and step % max(cfg.hard_every, 1) == 0:
-            priority = student_errors(student, rows, y_all, cams, proprio)
-            bar.set_description(f"distil (worst training frame {priority.max():.3g})",
-                                refresh=False)
-        image, prop, y = draw_batch(rows, y_all, cams, proprio, rng, b, n_mix, teacher,
-                                    n_hard, priority)
+    for _ in bar:
+        image, prop, y = draw_batch(rows, y_all, cams, proprio, rng, b, n_mix, teacher)
         pred = student(image, prop)
         loss = torch.mean((pred - y) ** 2)
         opt.zero_grad(set_to_none=True)
@@ -332,10 +291,8 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
         raise ValueError(f"{cfg.out} exists; give a new directory")
     if cfg.depth < 1 or cfg.steps < 0 or cfg.batch < 1 or not cfg.lr > 0:
         raise ValueError("depth and batch must be >= 1, steps >= 0, lr > 0")
-    if not 0 <= cfg.mix <= 1 or not 0 <= cfg.hard <= 1:
-        raise ValueError(f"mix and hard must be in [0, 1] (got {cfg.mix}, {cfg.hard})")
-    if cfg.hard_every < 1:
-        raise ValueError(f"hard_every must be >= 1 (got {cfg.hard_every})")
+    if not 0 <= cfg.mix <= 1:
+        raise ValueError(f"mix must be in [0, 1] (got {cfg.mix})")
     torch.set_num_threads(cfg.threads)
     manifest = read_manifest(cfg.bundle)
     doc = json.loads((cfg.bundle / MANIFEST_NAME).read_text())
@@ -372,9 +329,8 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
         f"detector and output layer, its CNN "
         f"{began}fitted to its embedding on "
         f"{len(next(iter(train.values())))} recorded frames"
-        f"{f' ({cfg.mix:g} of each batch blends of two)' if cfg.mix else ''}"
-        f"{f' ({cfg.hard:g} of each batch drawn by its error)' if cfg.hard else ''}"
-        f" for {cfg.steps} steps; embedding "
+        f"{f' ({cfg.mix:g} of each batch blends of two)' if cfg.mix else ''} for {cfg.steps} "
+        f"steps; embedding "
         f"relative error p50 {np.median(err):.2g}, max {err.max():.2g} on {len(err)} held-out "
         f"frames. {manifest.description}")
     doc["training"]["metrics"]["rssm"] = {**doc["training"]["metrics"]["rssm"],
@@ -411,11 +367,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mix", type=float, default=d.mix,
                    help="the share of each batch that blends two frames, fitted to the "
                         "teacher's embedding of the blend (default: %(default)s)")
-    p.add_argument("--hard", type=float, default=d.hard,
-                   help="the share of each batch drawn in proportion to each training frame's "
-                        "current error under the student (default: %(default)s)")
-    p.add_argument("--hard-every", type=int, default=d.hard_every,
-                   help="steps between recomputing those errors (default: %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads")
     p.add_argument("--no-progress", action="store_true")
@@ -424,16 +375,13 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--held-out must be in [0, 1) (got {a.held_out})")
     if not 0 <= a.mix <= 1:
         p.error(f"--mix must be in [0, 1] (got {a.mix})")
-    if not 0 <= a.hard <= 1 or a.hard_every < 1:
-        p.error(f"--hard must be in [0, 1] and --hard-every >= 1 (got {a.hard}, {a.hard_every})")
     if a.depth < 1 or a.batch < 1 or a.steps < 0 or not a.lr > 0 or a.threads < 1:
         p.error("--depth, --batch and --threads must be >= 1, --steps >= 0, --lr > 0")
     cfg = DistillConfig(bundle=a.bundle, out=a.out, frames=tuple(a.frames), data=tuple(a.data),
                         franka_data=tuple(a.franka_data),
                         depth=a.depth, steps=a.steps, batch=a.batch, lr=a.lr,
                         held_out=a.held_out, max_rel_error=a.max_rel_error, name=a.name,
-                        prune=a.prune, init=a.init, mix=a.mix, hard=a.hard,
-                        hard_every=a.hard_every,
+                        prune=a.prune, init=a.init, mix=a.mix,
                         seed=a.seed, threads=a.threads, progress=not a.no_progress)
     try:
         r = distill_bundle(cfg)
