@@ -157,6 +157,22 @@ def test_a_fit_continues_from_a_distilled_bundle(franka_tiny_bundle: Path,
     assert "started from first" in json.loads((again / "manifest.json").read_text())["description"]
 
 
+def test_extra_data_is_fitted_on_and_never_held_out(franka_tiny_bundle: Path,
+                                                     tmp_path: Path) -> None:
+    """--extra-data adds every frame of its folders to the fitted rows and none to the held-out
+    ones, which stay those of --franka-data (so a continued fit is measured on the same frames)."""
+    data = _data(franka_tiny_bundle)
+    common = {"bundle": franka_tiny_bundle, "franka_data": data, "depth": 4, "steps": 0,
+              "max_rel_error": 10.0, "progress": False, "threads": 1}
+    plain = distill_bundle(DistillConfig(out=tmp_path / "plain", **common))  # type: ignore[arg-type]
+    more = distill_bundle(DistillConfig(out=tmp_path / "more", extra_data=data,  # type: ignore[arg-type]
+                                        **common))
+    recorded = sum(len(e["proprio"]) for e in franka_episodes(data, _names(franka_tiny_bundle)))
+    assert more.held_out_rows == plain.held_out_rows > 0
+    assert more.train_rows == plain.train_rows + recorded
+    assert more.rel_error_p50 == pytest.approx(plain.rel_error_p50)
+
+
 def test_refusals_leave_nothing_behind(franka_tiny_bundle: Path, tmp_path: Path) -> None:
     out = tmp_path / "refused"
     with pytest.raises(ValueError, match="differs by up to"):
@@ -178,7 +194,7 @@ def test_the_command_line(franka_tiny_bundle: Path, tmp_path: Path,
     data = [str(p) for p in _data(franka_tiny_bundle)]
     assert main(["--bundle", str(franka_tiny_bundle), "--out", str(out), "--franka-data",
                  *data, "--depth", "4", "--steps", "5", "--batch", "16", "--max-rel-error", "10",
-                 "--mix", "0.5", "--threads", "1", "--no-progress"]) == 0
+                 "--mix", "0.5", "--extra-data", *data, "--threads", "1", "--no-progress"]) == 0
     assert "held-out frames" in capsys.readouterr().out and Bundle.load(out)
     assert "(0.5 of each batch blends of two)" in json.loads(
         (out / "manifest.json").read_text())["description"]

@@ -21,7 +21,8 @@ Data: a folder `python -m training.franka_data` wrote (`--franka-data DIR`: its 
 episode by episode), ManiSkill trajectory files whose observation datasets are named like the
 encoder's inputs (`--data`), or frame caches (`--frames`, .npz, as `training.quantize` reads).
 Whole episodes (or files) are held out (`--held-out`) and the embedding's relative error on them
-is reported; above `--max-rel-error` nothing is written. `--mix` blends pairs of frames into part
+is reported; above `--max-rel-error` nothing is written (`--extra-data`: folders fitted on in
+full, the held-out episodes unchanged). `--mix` blends pairs of frames into part
 of each batch with the teacher's embedding of the blend as the target, the teacher evaluated as
 the batch is drawn (function matching, as in Beyer et al., "Knowledge distillation: a good
 teacher is patient and consistent"): the worst held-out frames are rare ones (a toppling vase)
@@ -72,6 +73,10 @@ class DistillConfig:
     data: tuple[Path, ...] = ()
     franka_data: tuple[Path, ...] = ()
     """Folders of `training.franka_data`: their train split."""
+    extra_data: tuple[Path, ...] = ()
+    """More such folders, every episode fitted on and none held out: more data with the held-out
+    frames unchanged, so that fits compare on the same frames and a continued fit (`init`) is
+    never measured on frames it was fitted to."""
     depth: int = 16
     """The student's cnn_depth (the teacher's is in its manifest)."""
     steps: int = 4000
@@ -303,6 +308,9 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
     cams, proprio = names[:-1], names[-1]
     train, held = split_episodes(_episodes(cfg, names), cfg.held_out,
                                  np.random.default_rng(cfg.seed))
+    if cfg.extra_data:
+        extra = franka_episodes(cfg.extra_data, names)
+        train = {k: np.concatenate([v, *(e[k] for e in extra)]) for k, v in train.items()}
     graph = onnx.load_from_string(before)
     student = student_from(graph, rssm, cfg.depth, prune=cfg.prune)
     if cfg.init is not None:
@@ -350,6 +358,9 @@ def main(argv: list[str] | None = None) -> int:
     variant_arguments(p, "the teacher bundle")
     p.add_argument("--franka-data", type=Path, nargs="*", default=[],
                    help="folders written by python -m training.franka_data (their train split)")
+    p.add_argument("--extra-data", type=Path, nargs="*", default=[],
+                   help="more such folders, all fitted on, none held out (the held-out frames "
+                        "stay those of --franka-data)")
     p.add_argument("--depth", type=int, default=d.depth,
                    help="the student's cnn_depth (default: %(default)s)")
     p.add_argument("--steps", type=int, default=d.steps)
@@ -378,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.depth < 1 or a.batch < 1 or a.steps < 0 or not a.lr > 0 or a.threads < 1:
         p.error("--depth, --batch and --threads must be >= 1, --steps >= 0, --lr > 0")
     cfg = DistillConfig(bundle=a.bundle, out=a.out, frames=tuple(a.frames), data=tuple(a.data),
-                        franka_data=tuple(a.franka_data),
+                        franka_data=tuple(a.franka_data), extra_data=tuple(a.extra_data),
                         depth=a.depth, steps=a.steps, batch=a.batch, lr=a.lr,
                         held_out=a.held_out, max_rel_error=a.max_rel_error, name=a.name,
                         prune=a.prune, init=a.init, mix=a.mix,
