@@ -22,6 +22,9 @@ from service.runtime import Runtime, ServiceConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 TOY = ROOT / "exported_models" / "toy"
+COMMITTED_BUNDLES = tuple(sorted(p.name for p in (ROOT / "exported_models").iterdir()
+                                 if (p / "manifest.json").is_file()))
+"""Every bundle under exported_models/ (each folder there is one), so a new one is checked too."""
 
 
 TRAINING_FIXTURES = frozenset({"dubins_tiny_bundle", "franka_tiny_bundle"})

@@ -14,7 +14,7 @@ import pytest
 
 from service.bundle import sha256_file
 from service.bundle_check import check, finite_difference_gradient
-from tests.conftest import ROOT, TOY
+from tests.conftest import COMMITTED_BUNDLES, ROOT, TOY
 
 KEY = ROOT / "keys" / "skeptic-bundles.pub"
 
@@ -28,8 +28,7 @@ def _failures(bundle: Path, key: Path | None = None) -> dict[str, str]:
     return {c.name: c.detail for c in check(bundle, key).checks if c.status == "FAIL"}
 
 
-@pytest.mark.parametrize("name", ["toy", "dubins", "franka", "stack_cube", "dubins_int8",
-                                  "franka_int8"])
+@pytest.mark.parametrize("name", COMMITTED_BUNDLES)
 def test_the_committed_bundles_pass_every_check(name: str) -> None:
     r = subprocess.run(
         [sys.executable, "-c",

@@ -20,6 +20,7 @@ from onnx import numpy_helper
 
 from service.bundle import Bundle, BundleError, bundle_digest
 from service.signature import SIGNATURE_NAME, key_id, load_public_key
+from tests.conftest import COMMITTED_BUNDLES
 from training.cli import main as training_main
 from training.export import copy_bundle
 from training.signing import generate_keypair, sign_bundle
@@ -195,8 +196,7 @@ def test_the_digest_changes_with_any_manifest_byte(tmp_path: Path) -> None:
     assert bundle_digest(b) == base == Bundle.load(b).digest
 
 
-@pytest.mark.parametrize("name", ["toy", "dubins", "franka", "stack_cube", "dubins_int8",
-                                  "franka_int8"])
+@pytest.mark.parametrize("name", COMMITTED_BUNDLES)
 def test_the_committed_bundles_verify_against_the_committed_key(name: str) -> None:
     b = Bundle.load(ROOT / "exported_models" / name, trusted_key=COMMITTED_KEY)
     assert b.verified and b.signer == key_id(load_public_key(COMMITTED_KEY))

@@ -13,6 +13,7 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from service.bundle import Bundle
+from tests.conftest import COMMITTED_BUNDLES
 from training.graph_passes import (
     _affine_chain,
     centroids_channels_last,
@@ -183,7 +184,9 @@ def _unfused_copy(tmp_path: Path) -> Path:
 
 
 def test_the_shipped_bundles_are_already_rewritten(tmp_path: Path) -> None:
-    for name in ("dubins", "franka", "toy", "dubins_int8", "franka_int8", "stack_cube"):
+    assert {"dubins", "franka", "toy", "dubins_int8", "franka_int8", "stack_cube"} <= set(
+        COMMITTED_BUNDLES)
+    for name in COMMITTED_BUNDLES:
         dst = tmp_path / name
         shutil.copytree(REPO / "exported_models" / name, dst)
         manifest = (dst / "manifest.json").read_bytes()
