@@ -22,6 +22,7 @@ from training.distill import (
     main,
     rssm_config,
     student_from,
+    translate,
 )
 from training.quantize import relative_errors
 
@@ -129,11 +130,28 @@ def test_blended_frames_are_fitted_to_the_teachers_embedding_of_the_blend(
     feed = {c: image.numpy()[..., 3 * i:3 * i + 3] for i, c in enumerate(cams)}
     expect = _teacher_embed(before, {**feed, proprio: prop.numpy()})
     np.testing.assert_allclose(y.numpy(), expect, atol=1e-4)
+    moved, _, y_moved = draw_batch(rows, target, cams, proprio, np.random.default_rng(3), 12,
+                                   n_mix=5, teacher=teacher, shift=3)
+    assert not torch.equal(moved[:5], image[:5]) and torch.equal(moved[5:], image[5:])
+    feed = {c: moved.numpy()[..., 3 * i:3 * i + 3] for i, c in enumerate(cams)}
+    np.testing.assert_allclose(y_moved.numpy(), _teacher_embed(before, {**feed, proprio:
+                                                                    prop.numpy()}), atol=1e-4)
     with pytest.raises(ValueError, match="teacher"):
         draw_batch(rows, target, cams, proprio, np.random.default_rng(3), 4, n_mix=2)
     r = np.random.default_rng(3)
     _, _, plain = draw_batch(rows, target, cams, proprio, r, 4)
     assert all(bool((target.numpy() == row).all(axis=1).any()) for row in plain.numpy())
+
+
+def test_translate_moves_each_image_by_its_own_offset() -> None:
+    import torch
+
+    x = torch.arange(2 * 5 * 6 * 2, dtype=torch.int64).reshape(2, 5, 6, 2).to(torch.uint8)
+    y = translate(x, np.array([[2, 0], [0, -1]]))
+    assert y.shape == x.shape and y.dtype == x.dtype
+    assert torch.equal(y[0, 2:], x[0, :-2]) and torch.equal(y[0, 0], x[0, 0])  # down 2, top kept
+    assert torch.equal(y[1, :, :-1], x[1, :, 1:]) and torch.equal(y[1, :, -1], x[1, :, -1])
+    assert torch.equal(translate(x, np.zeros((2, 2), dtype=int)), x)
 
 
 def test_a_fit_continues_from_a_distilled_bundle(franka_tiny_bundle: Path,
@@ -194,12 +212,14 @@ def test_the_command_line(franka_tiny_bundle: Path, tmp_path: Path,
     data = [str(p) for p in _data(franka_tiny_bundle)]
     assert main(["--bundle", str(franka_tiny_bundle), "--out", str(out), "--franka-data",
                  *data, "--depth", "4", "--steps", "5", "--batch", "16", "--max-rel-error", "10",
-                 "--mix", "0.5", "--extra-data", *data, "--threads", "1", "--no-progress"]) == 0
+                 "--mix", "0.5", "--shift", "2", "--extra-data", *data, "--threads", "1",
+                 "--no-progress"]) == 0
     assert "held-out frames" in capsys.readouterr().out and Bundle.load(out)
-    assert "(0.5 of each batch blends of two)" in json.loads(
+    assert "(0.5 of each batch blends of two), moved up to 2 px" in json.loads(
         (out / "manifest.json").read_text())["description"]
     assert main(["--bundle", str(franka_tiny_bundle), "--out", str(out), "--franka-data",
                  *data, "--no-progress"]) == 1  # exists
-    for bad in (["--depth", "0"], ["--held-out", "1"], ["--lr", "0"], ["--mix", "1.5"]):
+    for bad in (["--depth", "0"], ["--held-out", "1"], ["--lr", "0"], ["--mix", "1.5"],
+                ["--shift", "-1"]):
         with pytest.raises(SystemExit):
             main(["--bundle", str(franka_tiny_bundle), "--out", str(tmp_path / "x"), *bad])

@@ -93,6 +93,9 @@ class DistillConfig:
     mix: float = 0.0
     """The share of each batch that is a blend of two recorded frames, its target the teacher's
     embedding of that blend (computed as the batch is drawn)."""
+    shift: int = 0
+    """Those blends also translated by up to this many pixels (edges repeated): the same objects
+    at new places in the image, which rare frames (an object entering at an edge) need."""
     seed: int = 0
     threads: int = 2
     progress: bool = True
@@ -227,11 +230,24 @@ def _image(rows: dict[str, np.ndarray], cams: list[str], idx: np.ndarray) -> Ten
     return x[0] if len(x) == 1 else torch.cat(x, dim=-1)
 
 
+def translate(image: Tensor, by: np.ndarray) -> Tensor:
+    """Each channels-last image (N, H, W, C) moved by its (dy, dx) pixels, edges repeated."""
+    k = int(np.abs(by).max()) if len(by) else 0
+    if not k:
+        return image
+    h, w = image.shape[1:3]
+    padded = torch.nn.functional.pad(image.permute(0, 3, 1, 2).float(), (k, k, k, k),
+                                     mode="replicate").permute(0, 2, 3, 1).to(image.dtype)
+    return torch.stack([padded[i, k - dy:k - dy + h, k - dx:k - dx + w]
+                        for i, (dy, dx) in enumerate(by.tolist())])
+
+
 def draw_batch(rows: dict[str, np.ndarray], target: Tensor, cams: list[str], proprio: str,
                rng: np.random.Generator, size: int, n_mix: int = 0,
-               teacher: Encoder | None = None) -> tuple[Tensor, Tensor, Tensor]:
+               teacher: Encoder | None = None, shift: int = 0) -> tuple[Tensor, Tensor, Tensor]:
     """`size` recorded frames (image, proprio, target), the first `n_mix` of them blended with
-    other frames by a uniform weight and their target the teacher's embedding of the blend."""
+    other frames by a uniform weight (and translated by up to `shift` pixels) and their target
+    the teacher's embedding of the result."""
     idx = rng.integers(0, len(target), size=size)
     image, prop, y = _image(rows, cams, idx), torch.from_numpy(rows[proprio][idx]), target[idx]
     if n_mix:
@@ -240,6 +256,8 @@ def draw_batch(rows: dict[str, np.ndarray], target: Tensor, cams: list[str], pro
         other = _image(rows, cams, rng.integers(0, len(target), size=n_mix)).float()
         lam = torch.from_numpy(rng.uniform(0.0, 1.0, (n_mix, 1, 1, 1)).astype(np.float32))
         blend = (lam * image[:n_mix].float() + (1 - lam) * other).round().to(torch.uint8)
+        if shift:
+            blend = translate(blend, rng.integers(-shift, shift + 1, size=(n_mix, 2)))
         with torch.no_grad():
             y_blend = teacher(blend, prop[:n_mix])
         image, y = torch.cat([blend, image[n_mix:]]), torch.cat([y_blend, y[n_mix:]])
@@ -268,7 +286,8 @@ def fit(student: Encoder, rows: dict[str, np.ndarray], target: np.ndarray, cams:
     b = min(cfg.batch, n)
     n_mix = round(cfg.mix * b) if teacher is not None else 0
     for _ in bar:
-        image, prop, y = draw_batch(rows, y_all, cams, proprio, rng, b, n_mix, teacher)
+        image, prop, y = draw_batch(rows, y_all, cams, proprio, rng, b, n_mix, teacher,
+                                    cfg.shift)
         pred = student(image, prop)
         loss = torch.mean((pred - y) ** 2)
         opt.zero_grad(set_to_none=True)
@@ -298,6 +317,8 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
         raise ValueError("depth and batch must be >= 1, steps >= 0, lr > 0")
     if not 0 <= cfg.mix <= 1:
         raise ValueError(f"mix must be in [0, 1] (got {cfg.mix})")
+    if cfg.shift < 0 or (cfg.shift and not cfg.mix):
+        raise ValueError(f"shift must be >= 0, and it moves the blends of --mix (got {cfg.shift})")
     torch.set_num_threads(cfg.threads)
     manifest = read_manifest(cfg.bundle)
     doc = json.loads((cfg.bundle / MANIFEST_NAME).read_text())
@@ -337,7 +358,8 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
         f"detector and output layer, its CNN "
         f"{began}fitted to its embedding on "
         f"{len(next(iter(train.values())))} recorded frames"
-        f"{f' ({cfg.mix:g} of each batch blends of two)' if cfg.mix else ''} for {cfg.steps} "
+        f"{f' ({cfg.mix:g} of each batch blends of two)' if cfg.mix else ''}"
+        f"{f', moved up to {cfg.shift} px' if cfg.shift else ''} for {cfg.steps} "
         f"steps; embedding "
         f"relative error p50 {np.median(err):.2g}, max {err.max():.2g} on {len(err)} held-out "
         f"frames. {manifest.description}")
@@ -378,6 +400,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mix", type=float, default=d.mix,
                    help="the share of each batch that blends two frames, fitted to the "
                         "teacher's embedding of the blend (default: %(default)s)")
+    p.add_argument("--shift", type=int, default=d.shift,
+                   help="translate those blends by up to this many pixels (default: "
+                        "%(default)s)")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads")
     p.add_argument("--no-progress", action="store_true")
@@ -386,13 +411,15 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--held-out must be in [0, 1) (got {a.held_out})")
     if not 0 <= a.mix <= 1:
         p.error(f"--mix must be in [0, 1] (got {a.mix})")
+    if a.shift < 0 or (a.shift and not a.mix):
+        p.error(f"--shift must be >= 0 and moves the blends of --mix (got {a.shift})")
     if a.depth < 1 or a.batch < 1 or a.steps < 0 or not a.lr > 0 or a.threads < 1:
         p.error("--depth, --batch and --threads must be >= 1, --steps >= 0, --lr > 0")
     cfg = DistillConfig(bundle=a.bundle, out=a.out, frames=tuple(a.frames), data=tuple(a.data),
                         franka_data=tuple(a.franka_data), extra_data=tuple(a.extra_data),
                         depth=a.depth, steps=a.steps, batch=a.batch, lr=a.lr,
                         held_out=a.held_out, max_rel_error=a.max_rel_error, name=a.name,
-                        prune=a.prune, init=a.init, mix=a.mix,
+                        prune=a.prune, init=a.init, mix=a.mix, shift=a.shift,
                         seed=a.seed, threads=a.threads, progress=not a.no_progress)
     try:
         r = distill_bundle(cfg)
