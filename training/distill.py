@@ -26,10 +26,11 @@ full, the held-out episodes unchanged). `--mix` blends pairs of frames into part
 of each batch with the teacher's embedding of the blend as the target, the teacher evaluated as
 the batch is drawn (function matching, as in Beyer et al., "Knowledge distillation: a good
 teacher is patient and consistent"): the worst held-out frames are rare ones (a toppling vase)
-that matching the teacher only at the recorded frames leaves loose. The new bundle has its own
-name (the networks' version is the teacher's), its manifest says what it was distilled from;
-quantize it (`training.quantize`) and sign it (`python -m training sign`) after. One job in one
-file, in the manner of CleanRL.
+that matching the teacher only at the recorded frames leaves loose; `--shift K` also moves
+those blends by up to K pixels (edges repeated), since the last of them are objects at the
+camera's edge. The new bundle has its own name (the networks' version is the teacher's), its
+manifest says what it was distilled from; quantize it (`training.quantize`) and sign it
+(`python -m training sign`) after. One job in one file, in the manner of CleanRL.
 """
 
 from __future__ import annotations
