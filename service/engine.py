@@ -305,6 +305,11 @@ class StepEngine:
         """Steps arriving per second (exponentially forgotten over RATE_MEMORY seconds)."""
         self._seen: dict[str, float] = {}
         """Episode id -> its last admitted arrival, oldest first (ACTIVE_MEMORY)."""
+        self._overlap_at = -math.inf
+        """When a step last arrived while another was unanswered: clients that step
+        concurrently. Without it within ACTIVE_MEMORY a batch never lingers: a client that
+        steps its episodes one after another, each as soon as the last is answered, brings the
+        rate and the active episodes of a fleet but never a step into a waiting batch."""
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -416,6 +421,8 @@ class StepEngine:
                     retry_after=max(expected - now, 0.001))
             self._mark_unsaturated(now)
             self._arrived(now, eid)  # admitted steps only: refused ones join no batch
+            if self._queued:
+                self._overlap_at = now
             if waiting is None:
                 self._busy[eid] = collections.deque()
                 self._ready.append(job)
@@ -493,11 +500,13 @@ class StepEngine:
     def _linger(self, now: float) -> float:
         """Seconds the next batch should wait for more steps (under the lock; 0: start now).
         Only while another step is expected within the wait (the admitted rate, and no more
-        than the episodes that could send one), and never past what the batch's earliest
-        deadline leaves after its own predicted cost."""
+        than the episodes that could send one; steps seen overlapping lately), and never past
+        what the batch's earliest deadline leaves after its own predicted cost."""
         cfg = self.config
         ready = self._ready
         if cfg.linger_ms <= 0 or not ready or len(ready) >= cfg.max_batch or self._stopping:
+            return 0.0
+        if now - self._overlap_at > ACTIVE_MEMORY:
             return 0.0
         rate = self._rate * math.exp(-max(now - self._rate_at, 0.0) / RATE_MEMORY)
         until = ready[0].arrival + cfg.linger_ms / 1e3

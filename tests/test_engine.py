@@ -676,7 +676,9 @@ def test_a_lone_robot_never_waits_for_a_batch_to_gather() -> None:
         eng._rate = 200.0  # at a fleet's rate, but no other episode has stepped: nobody to wait for
         assert eng._linger(now) == 0.0
         eng._seen.update({f"robot{i}": now for i in range(20)})
-        # a fleet of 20: 10 expected in 50 ms, so the batch waits for them
+        assert eng._linger(now) == 0.0  # ...and no two steps were ever unanswered at once
+        eng._overlap_at = now
+        # a fleet of 20 stepping concurrently: 10 expected in 50 ms, so the batch waits for them
         assert eng._linger(now) == pytest.approx(0.050, abs=1e-6)
         eng.cost.fixed, eng.cost.per_row, eng.cost.memory = 0.030, 0.0, 1.0
         # never past the deadline: 66.7 ms - a 30 ms batch - 3 ms of slack leaves 33.7 ms
@@ -696,7 +698,8 @@ def test_a_lone_client_stepping_as_fast_as_it_is_answered_is_never_waited_for() 
             assert eng.submit(*_req("fast", t)).result(10).response["t"] == t
         assert eng._rate > 30  # a rate that alone would have asked for the linger...
         assert time.monotonic() - t0 < 30  # ...and 40 minute-long waits did not happen
-        eng._seen.update({"other": eng.clock()})  # another robot that could join: wait again
+        eng._seen.update({"other": eng.clock()})  # another robot that could join...
+        eng._overlap_at = eng.clock()  # ...and steps seen overlapping: wait again
         req, checked = _req("fast", 40)
         now = eng.clock()
         eng._ready.append(_Job(req, checked, now, "application/json", None,
@@ -705,6 +708,27 @@ def test_a_lone_client_stepping_as_fast_as_it_is_answered_is_never_waited_for() 
         assert eng._linger(now) > 1.0
         eng._ready.clear()
         eng._busy.clear()
+    finally:
+        eng.stop()
+
+
+def test_a_client_stepping_its_episodes_one_after_another_is_never_waited_for() -> None:
+    # a controller of several robots (or a benchmark) stepping each episode as soon as the last
+    # step was answered: a fleet's rate and active episodes, but no step ever joins a batch
+    eng = _engine(linger_ms=60_000.0)
+    try:
+        for t in range(8):
+            for i in range(4):
+                fut = eng.submit(*_req(f"arm{i}", t, deadline_ms=60_000.0))
+                assert fut.result(10).response["t"] == t  # a minute's linger would time out
+        assert eng._rate > 30 and eng._joinable(eng.clock()) == 4
+        assert eng._overlap_at == float("-inf")
+        # two steps unanswered at once (the worker held at its plan): batches may linger again
+        with eng.store.lock:
+            first = eng.submit(*_req("arm0", 8))
+            second = eng.submit(*_req("arm1", 8))
+            assert eng.clock() - eng._overlap_at < 1.0
+        assert first.result(10).response["t"] == second.result(10).response["t"] == 8
     finally:
         eng.stop()
 
@@ -722,6 +746,7 @@ def test_under_load_a_batch_waits_for_the_steps_about_to_arrive() -> None:
     try:
         eng._rate, eng._rate_at = 1000.0, eng.clock()  # a busy fleet
         eng._seen.update({f"fleet{i}": eng.clock() for i in range(6)})
+        eng._overlap_at = eng.clock()
         futs = []
         for i in range(6):
             futs.append(eng.submit(*_req(f"fleet{i}", 0, deadline_ms=60_000.0)))
