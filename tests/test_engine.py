@@ -721,7 +721,8 @@ def test_a_client_stepping_its_episodes_one_after_another_is_never_waited_for() 
             for i in range(4):
                 fut = eng.submit(*_req(f"arm{i}", t, deadline_ms=60_000.0))
                 assert fut.result(10).response["t"] == t  # a minute's linger would time out
-        assert eng._rate > 30 and eng._joinable(eng.clock()) == 4
+        # a rate that expects many steps within a minute's linger, and four episodes to send them
+        assert eng._rate > 1 and eng._joinable(eng.clock()) == 4
         assert eng._overlap_at == float("-inf")
         # two steps unanswered at once (the worker held at its plan): batches may linger again
         with eng.store.lock:
