@@ -34,6 +34,11 @@ it must cost little, and it must not let a slow service slow it down into flatte
   measures, and its wait was charged to the service (`read_lag_ms`: how long answers sat in
   the socket; `--no-kernel-timestamps`: time them at the read, as before). A late send is not
   excused: latency still runs from the tick, so the generator's lag sending is in the figure.
+- Ticks before reads. A batch's answers arrive together, and reading them all before a tick
+  came due (every ready socket first, so that the due robot would be free) held that tick up.
+  A due robot's own socket is read, and only that; a wait hands back when the next tick is due,
+  and the sockets it did not reach stay ready for the next one. Their answers keep their
+  kernel stamps.
 
 `--workers W` (W > 1, or 1 for the same layout with one worker) starts W service processes: for
 HTTP behind nginx (clients.proxy, docker/nginx/), routing by the episode header; for zenoh in one
@@ -407,6 +412,11 @@ class Driver(abc.ABC):
         """Deliver what has arrived, without blocking."""
         self.wait(0.0)
 
+    def collect_robot(self, robot: int) -> None:
+        """Deliver what has arrived for this robot, without blocking, before its tick (a robot
+        whose answer is in has to be free for it); by default everything that has arrived."""
+        self.collect()
+
     @abc.abstractmethod
     def wait(self, seconds: float) -> None:
         """Deliver answers to the ledger for up to `seconds`."""
@@ -495,28 +505,51 @@ class HttpDriver(Driver):
         self._drop(c)
         self._connect(c)
 
+    def collect(self) -> None:
+        """Every ready socket, however long it takes."""
+        self._handle(self.sel.select(0), math.inf)
+
+    def collect_robot(self, robot: int) -> None:
+        """Only the due robot's own socket: draining every answer that has arrived first (a
+        batch's worth at once) held each tick up behind them, and the lag sending a tick is
+        charged to the service."""
+        c = self.conns[robot]
+        if c.out is not None:
+            self._write_more(c)
+        if self.ledger.outstanding[robot] is not None and c.sock is not None:
+            self._read(c)
+
     def wait(self, seconds: float) -> None:
         """epoll rounds its timeout up to whole milliseconds, which would make every tick up to
-        1 ms late: wait with it to within a millisecond, and the rest with select(2)."""
+        1 ms late: wait with it to within a millisecond, and the rest with select(2). Ready
+        sockets are handled until `seconds` are up, no longer: the rest stay ready (the
+        selector is level-triggered) for the next wait, after the ticks that came due. Their
+        answers are timed by the kernel's receive stamp, so a later read does not move them."""
         end = _CLOCK() + seconds
         if seconds > 1e-3:
             events = self.sel.select(seconds - 1e-3)
-            for key, mask in events:
-                self._ready(key.data, mask & selectors.EVENT_READ, mask & selectors.EVENT_WRITE)
+            self._handle(events, end)
             if events:
                 return
         left = max(end - _CLOCK(), 0.0)
         if seconds <= 0.0:
-            for key, mask in self.sel.select(0):
-                self._ready(key.data, mask & selectors.EVENT_READ, mask & selectors.EVENT_WRITE)
+            self._handle(self.sel.select(0), end)
             return
         socks = [c.sock for c in self.conns if c.sock is not None]
         writers = [c.sock for c in self.conns if c.sock is not None and c.out is not None]
         r, w, _ = select.select(socks, writers, [], left)
         for s in w:
             self._ready(self.by_fd[s.fileno()], False, True)
-        for s in r:
+        for i, s in enumerate(r):
+            if i and _CLOCK() >= end:
+                return
             self._ready(self.by_fd[s.fileno()], True, False)
+
+    def _handle(self, events: list[tuple[selectors.SelectorKey, int]], end: float) -> None:
+        for i, (key, mask) in enumerate(events):
+            if i and _CLOCK() >= end:  # at least one, so that a wait always makes progress
+                return
+            self._ready(key.data, mask & selectors.EVENT_READ, mask & selectors.EVENT_WRITE)
 
     def _ready(self, c: _Conn, readable: int | bool, writable: int | bool) -> None:
         if writable and c.out is not None:
@@ -693,9 +726,9 @@ def drive(driver: Driver, ledger: Ledger, schedule: Iterator[tuple[float, int]],
         while pending and pending[0][0] <= now:
             pending.pop(0)[1]()
         if nxt is not None and nxt[0] <= now:
-            driver.collect()  # a robot whose answer is in has to be free for its tick
             while nxt is not None and nxt[0] <= now:
                 due, robot = nxt
+                driver.collect_robot(robot)  # its answer may be in: it has to be free for it
                 t = ledger.tick(robot, due, now)
                 if t is not None:
                     driver.send(robot, t)

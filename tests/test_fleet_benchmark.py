@@ -370,3 +370,65 @@ def test_the_overload_plot_counts_the_runs_that_meet_both_targets(tmp_path: Path
                        "--group", "b", str(paths[2]), "--out", str(fig)]) == 0
     with pytest.raises(SystemExit):
         fleet.main(["overload", "--robots", "128", "--group", "lonely", "--out", str(fig)])
+
+
+def _answered_at_once(robots: int) -> tuple[HttpDriver, Ledger, list[socket.socket], socket.socket]:
+    """`robots` steps over HttpDriver to bare sockets that have all answered before the
+    generator reads any of them (a batch's answers, arriving together)."""
+    srv = socket.create_server(("127.0.0.1", 0))
+    led = Ledger(robots=robots, period=1.0, window=(0.0, 1e12))
+    body = build_step_body(_request())
+    driver = HttpDriver(f"http://127.0.0.1:{srv.getsockname()[1]}", [body] * robots, led,
+                        [f"e{i}" for i in range(robots)], kernel_timestamps=False)
+    peers = [srv.accept()[0] for _ in range(robots)]
+    now = fleet._CLOCK()
+    for i in range(robots):
+        assert led.tick(i, now, now=now) == 0
+        driver.send(i, 0)
+    size = len(driver.conns[0].req.data)
+    by_port = {p.getpeername()[1]: p for p in peers}  # accept order need not be connect order
+    ordered = [by_port[c.sock.getsockname()[1]] for c in driver.conns]  # type: ignore[union-attr]
+    for p in ordered:
+        got = b""
+        while len(got) < size:
+            got += p.recv(1 << 16)
+        p.sendall(b"HTTP/1.1 200 OK\r\ncontent-length: 2\r\n\r\n{}")
+    time.sleep(0.1)  # every answer is in its socket
+    return driver, led, ordered, srv
+
+
+def test_a_due_robot_is_freed_by_its_own_answer_without_draining_the_others() -> None:
+    driver, led, peers, srv = _answered_at_once(3)
+    try:
+        driver.collect_robot(1)
+        assert led.outstanding[1] is None  # its answer was read: free for its tick
+        assert led.outstanding[0] is not None and led.outstanding[2] is not None
+        driver.collect()
+        assert all(o is None for o in led.outstanding)
+        assert led.summary(1.0)["answered"] == 3
+    finally:
+        driver.close()
+        for p in peers:
+            p.close()
+        srv.close()
+
+
+def test_a_wait_hands_back_at_its_deadline_and_the_rest_stay_ready(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    driver, led, peers, srv = _answered_at_once(6)
+    try:
+        clock = iter(range(10**6))
+        monkeypatch.setattr(fleet, "_CLOCK", lambda: float(next(clock)))  # 1 s a reading
+        driver.wait(0.0)  # the deadline passes after the first ready socket
+        assert sum(o is None for o in led.outstanding) == 1
+        driver.wait(0.0)
+        assert sum(o is None for o in led.outstanding) == 2
+        monkeypatch.undo()
+        driver.collect()  # the rest were still ready: nothing was lost
+        assert all(o is None for o in led.outstanding)
+        assert led.summary(1e6)["answered"] == 6
+    finally:
+        driver.close()
+        for p in peers:
+            p.close()
+        srv.close()
