@@ -4,12 +4,14 @@ service's own count of answered steps must equal the generator's. No timed asser
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import socket
 import struct
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -372,7 +374,8 @@ def test_the_overload_plot_counts_the_runs_that_meet_both_targets(tmp_path: Path
         fleet.main(["overload", "--robots", "128", "--group", "lonely", "--out", str(fig)])
 
 
-def _answered_at_once(robots: int) -> tuple[HttpDriver, Ledger, list[socket.socket], socket.socket]:
+@contextlib.contextmanager
+def _answered_at_once(robots: int) -> Iterator[tuple[HttpDriver, Ledger]]:
     """`robots` steps over HttpDriver to bare sockets that have all answered before the
     generator reads any of them (a batch's answers, arriving together)."""
     srv = socket.create_server(("127.0.0.1", 0))
@@ -381,31 +384,21 @@ def _answered_at_once(robots: int) -> tuple[HttpDriver, Ledger, list[socket.sock
     driver = HttpDriver(f"http://127.0.0.1:{srv.getsockname()[1]}", [body] * robots, led,
                         [f"e{i}" for i in range(robots)], kernel_timestamps=False)
     peers = [srv.accept()[0] for _ in range(robots)]
-    now = fleet._CLOCK()
-    for i in range(robots):
-        assert led.tick(i, now, now=now) == 0
-        driver.send(i, 0)
-    size = len(driver.conns[0].req.data)
-    by_port = {p.getpeername()[1]: p for p in peers}  # accept order need not be connect order
-    ordered = [by_port[c.sock.getsockname()[1]] for c in driver.conns]  # type: ignore[union-attr]
-    for p in ordered:
-        got = b""
-        while len(got) < size:
-            got += p.recv(1 << 16)
-        p.sendall(b"HTTP/1.1 200 OK\r\ncontent-length: 2\r\n\r\n{}")
-    time.sleep(0.1)  # every answer is in its socket
-    return driver, led, ordered, srv
-
-
-def test_a_due_robot_is_freed_by_its_own_answer_without_draining_the_others() -> None:
-    driver, led, peers, srv = _answered_at_once(3)
     try:
-        driver.collect_robot(1)
-        assert led.outstanding[1] is None  # its answer was read: free for its tick
-        assert led.outstanding[0] is not None and led.outstanding[2] is not None
-        driver.collect()
-        assert all(o is None for o in led.outstanding)
-        assert led.summary(1.0)["answered"] == 3
+        now = fleet._CLOCK()
+        for i in range(robots):
+            assert led.tick(i, now, now=now) == 0
+            driver.send(i, 0)
+        size = len(driver.conns[0].req.data)
+        by_port = {p.getpeername()[1]: p for p in peers}  # accept order need not be connect's
+        for c in driver.conns:
+            peer = by_port[c.sock.getsockname()[1]]  # type: ignore[union-attr]
+            got = b""
+            while len(got) < size:
+                got += peer.recv(1 << 16)
+            peer.sendall(b"HTTP/1.1 200 OK\r\ncontent-length: 2\r\n\r\n{}")
+        time.sleep(0.1)  # every answer is in its socket
+        yield driver, led
     finally:
         driver.close()
         for p in peers:
@@ -413,10 +406,19 @@ def test_a_due_robot_is_freed_by_its_own_answer_without_draining_the_others() ->
         srv.close()
 
 
+def test_a_due_robot_is_freed_by_its_own_answer_without_draining_the_others() -> None:
+    with _answered_at_once(3) as (driver, led):
+        driver.collect_robot(1)
+        assert led.outstanding[1] is None  # its answer was read: free for its tick
+        assert led.outstanding[0] is not None and led.outstanding[2] is not None
+        driver.collect()
+        assert all(o is None for o in led.outstanding)
+        assert led.summary(1.0)["answered"] == 3
+
+
 def test_a_wait_hands_back_at_its_deadline_and_the_rest_stay_ready(
         monkeypatch: pytest.MonkeyPatch) -> None:
-    driver, led, peers, srv = _answered_at_once(6)
-    try:
+    with _answered_at_once(6) as (driver, led):
         clock = iter(range(10**6))
         monkeypatch.setattr(fleet, "_CLOCK", lambda: float(next(clock)))  # 1 s a reading
         driver.wait(0.0)  # the deadline passes after the first ready socket
@@ -427,8 +429,3 @@ def test_a_wait_hands_back_at_its_deadline_and_the_rest_stay_ready(
         driver.collect()  # the rest were still ready: nothing was lost
         assert all(o is None for o in led.outstanding)
         assert led.summary(1e6)["answered"] == 6
-    finally:
-        driver.close()
-        for p in peers:
-            p.close()
-        srv.close()
