@@ -34,11 +34,11 @@ it must cost little, and it must not let a slow service slow it down into flatte
   measures, and its wait was charged to the service (`read_lag_ms`: how long answers sat in
   the socket; `--no-kernel-timestamps`: time them at the read, as before). A late send is not
   excused: latency still runs from the tick, so the generator's lag sending is in the figure.
-- Ticks before reads. A batch's answers arrive together, and reading them all before a tick
-  came due (every ready socket first, so that the due robot would be free) held that tick up.
-  A due robot's own socket is read, and only that; a wait hands back when the next tick is due,
-  and the sockets it did not reach stay ready for the next one. Their answers keep their
-  kernel stamps.
+- Ticks before reads. A batch's answers arrive together. The generator used to read every
+  ready socket before sending a tick that had come due (so that the due robot would be free),
+  and the tick waited behind them all. Now only the due robot's own socket is read first; a
+  wait hands back when the next tick is due, and the sockets it did not reach stay ready for
+  the next one. Their answers keep their kernel stamps.
 
 `--workers W` (W > 1, or 1 for the same layout with one worker) starts W service processes: for
 HTTP behind nginx (clients.proxy, docker/nginx/), routing by the episode header; for zenoh in one
