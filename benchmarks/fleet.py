@@ -540,10 +540,7 @@ class HttpDriver(Driver):
         r, w, _ = select.select(socks, writers, [], left)
         for s in w:
             self._ready(self.by_fd[s.fileno()], False, True)
-        for i, s in enumerate(r):
-            if i and _CLOCK() >= end:
-                return
-            self._ready(self.by_fd[s.fileno()], True, False)
+        self._handle([(self.sel.get_key(s), selectors.EVENT_READ) for s in r], end)
 
     def _handle(self, events: list[tuple[selectors.SelectorKey, int]], end: float) -> None:
         for i, (key, mask) in enumerate(events):
