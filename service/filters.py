@@ -141,6 +141,9 @@ class FilterState:
     warm_offset: np.ndarray | None = None
     imagined: np.ndarray | None = None
     """feat' of the last step: the nominal imagination V was evaluated at."""
+    imagined_action: np.ndarray | None = None
+    """The action `imagined` was rolled with, when it was rolled from (h, s) itself (no pending
+    actions): the next step's prior is then `imagined` whenever that action is the one executed."""
     worst: np.ndarray | None = None
     """The point of the ball where PGD found V_bar (pessimistic only): the worst imagination."""
     acofi: AdaptiveConformal | None = None
@@ -503,8 +506,18 @@ class SafetyFilter:
                 h[i], s[i] = inp.state.h, inp.state.s
                 a_prev[i] = p.actions[-1]
         # to the observed step: one dynamics call per step of the longest roll, every row
-        # that still has an action to apply in it (with no delay: one call, as the design says)
-        h, s = _roll(m, h, s, [None if p is None else p.actions[:p.split] for p in plan])
+        # that still has an action to apply in it (with no delay: one call, as the design says),
+        # but a row whose last step already imagined this very transition takes that prior
+        todo: list[np.ndarray | None] = []
+        for i, (inp, p) in enumerate(zip(inputs, plan, strict=True)):
+            if p is None:
+                todo.append(None)
+            elif (split := _imagined_prior(inp, p, m.deter_size)) is not None:
+                h[i], s[i] = split
+                todo.append(None)
+            else:
+                todo.append(p.actions[:p.split])
+        h, s = _roll(m, h, s, todo)
         fresh = [i for i, p in enumerate(plan) if p is None or p.split > 0]
         cont = [i for i in fresh if plan[i] is not None]
         prior = s[cont].copy()
@@ -605,6 +618,7 @@ class SafetyFilter:
                             pending=obs.pending[i] if obs.pending else None,
                             belief=obs.feat_t[i].copy() if rolled else None,
                             warm_offset=v.offset, imagined=obs.feat_pred[i].copy(),
+                            imagined_action=None if rolled else obs.nominal[i].copy(),
                             worst=v.worst, acofi=v.acofi, margin=v.margin,
                             past=obs.past[i] if obs.past else ())
         return decision, state
@@ -632,6 +646,20 @@ def _belief_plan(inp: StepInput) -> _BeliefPlan | None:
     acts = (last[None] if st.pending is None
             else np.concatenate([st.pending, last[None]]).astype(np.float32, copy=False))
     return _BeliefPlan(acts, max(len(acts) - inp.age, 0))
+
+
+def _imagined_prior(inp: StepInput, p: _BeliefPlan, deter: int
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
+    """(h, prior s) of this step from the last step's nominal imagination, when that is the
+    transition to roll: one action from the stored posterior, the very action imagined with (the
+    nominal one, executed as answered). The dynamics call would give the same rows; a step
+    without an intervention, the common case, skips it. None: roll."""
+    st = inp.state
+    if (st is None or st.pending is not None or st.imagined is None
+            or st.imagined_action is None or p.split != 1 or len(p.actions) != 1
+            or not np.array_equal(p.actions[0], st.imagined_action)):
+        return None
+    return st.imagined[:deter], st.imagined[deter:]
 
 
 def _k_back(inp: StepInput, p: _BeliefPlan | None, k: int

@@ -94,13 +94,85 @@ def test_batched_answers_equal_single_answers_on_a_trained_bundle(
     assert _compare_batched_with_single(safety, episodes=9, steps=8, seed=1) == 72
 
 
-def test_a_non_finite_row_fails_alone() -> None:
+def test_the_imagined_prior_equals_the_rolled_one() -> None:
+    """A step whose last step imagined the transition executed takes that prior instead of a
+    dynamics call: every decision and value is the one a rolled prior gives, and the rows that
+    executed the nominal action (not those the filter overrode, nor those that say they executed
+    something else) skip the call."""
+    safety = _filter(TOY, warm_start=True)
+    b = safety.model.bundle
+    modes = list(safety.available())
+    rng = np.random.default_rng(3)
+    episodes, steps = 10, 10
+    plan = [[(random_observation(b.manifest, rng), random_action(b.manifest, rng))
+             for _ in range(steps)] for _ in range(episodes)]
+    rows: list[int] = []
+    dynamics = safety.model.dynamics
+
+    def counted(h: np.ndarray, s: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        rows.append(len(h))
+        return dynamics(h, s, a)
+
+    safety.model.dynamics = counted  # type: ignore[method-assign]
+    cached: list[Any] = [None] * episodes
+    rolled: list[Any] = [None] * episodes
+    skipped = overridden = 0
+    last: list[Any] = []  # the decisions of the step before, with the cache
+    for t in range(steps):
+        executed = [plan[i][t - 1][1] * 0.5 if t and i == 5 else None for i in range(episodes)]
+        rows.clear()
+        out_c = safety.step_batch([StepInput(cached[i], *plan[i][t], modes[i % len(modes)],
+                                             anchor=t == 0, executed=executed[i])
+                                   for i in range(episodes)])
+        with_cache = sum(rows)
+        rows.clear()
+        out_r = safety.step_batch([StepInput(
+            None if rolled[i] is None else rolled[i].__class__(
+                **{**rolled[i].__dict__, "imagined_action": None}),
+            *plan[i][t], modes[i % len(modes)], anchor=t == 0, executed=executed[i])
+            for i in range(episodes)])
+        without = sum(rows)
+        hits = 0
+        for i, (rc, rr) in enumerate(zip(out_c, out_r, strict=True)):
+            assert not isinstance(rc, NonFiniteOutputError)
+            assert not isinstance(rr, NonFiniteOutputError)
+            (dc, cached[i]), (dr, rolled[i]) = rc, rr
+            assert dc.intervened == dr.intervened, (i, t)
+            np.testing.assert_allclose(dc.action, dr.action, atol=1e-5)
+            for key in ("value", "pessimistic_value", "radius", "prediction_error",
+                        "acofi_score", "ood_score"):
+                x, y = getattr(dc, key), getattr(dr, key)
+                assert (x is None) == (y is None), key
+                if x is not None:
+                    assert x == pytest.approx(y, abs=1e-5), (key, i, t)
+            np.testing.assert_allclose(cached[i].h, rolled[i].h, atol=1e-5)
+            if t:
+                prev = last[i]
+                hits += int(not prev.intervened and executed[i] is None)
+                overridden += int(prev.intervened)
+        assert without - with_cache == hits, t  # one dynamics row less per row that hit
+        skipped += hits
+        last = [r[0] for r in out_c]  # type: ignore[index]
+    assert skipped >= steps  # the cache is taken, not merely harmless
+    assert overridden > 0 and skipped < (steps - 1) * episodes  # the others rolled
+
+
+@pytest.mark.parametrize("imagined", [True, False])
+def test_a_non_finite_row_fails_alone(imagined: bool) -> None:
+    """A NaN posterior fails its own row, whether its prior is rolled or taken from the last
+    step's imagination of the same transition (NaN too, since it was rolled from it)."""
     safety = _filter(TOY)
     obs = {"state": np.array([-2.0, 0.1], dtype=np.float32)}
     a = np.array([1.0, 0.0], dtype=np.float32)
     _, st = safety.step(None, obs, a, "pessimistic", anchor=True)
-    bad = StepInput(st.__class__(**{**st.__dict__, "h": st.h, "s": np.array(
-        [np.nan, 0.0], dtype=np.float32)}), obs, a, "pessimistic", anchor=False)
+    assert st.imagined_action is not None  # not intervened: the next prior is the imagined one
+    broken: dict[str, np.ndarray | None] = {"s": np.array([np.nan, 0.0], dtype=np.float32)}
+    if imagined:
+        broken["imagined"] = np.full_like(st.imagined, np.nan)
+    else:
+        broken["imagined_action"] = None
+    bad = StepInput(st.__class__(**{**st.__dict__, **broken}), obs, a, "pessimistic",
+                    anchor=False)
     good = StepInput(st, obs, a, "pessimistic", anchor=False)
     out = safety.step_batch([good, bad, good])
     assert isinstance(out[1], NonFiniteOutputError)
