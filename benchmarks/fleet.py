@@ -3,6 +3,9 @@ r"""`python -m benchmarks.fleet`: a fleet of robots stepping one service at a fi
     python -m benchmarks.fleet --bundle exported_models/dubins --robots 8 16 32 64 128 \
         --rate 15 --transport http --seconds 20 --filter pessimistic --json dubins_http.json
     python -m benchmarks.fleet plot dubins_http.json dubins_zenoh.json --out fleet.png
+    python -m benchmarks.fleet table RUN.json [...]
+    python -m benchmarks.fleet overload --robots 128 --group LABEL RUN.json [...] --out o.png
+    python -m benchmarks.fleet host --robots 64 --group LABEL RUN.json [...] --out h.png
 
 Each robot is its own episode and sends one step per tick at `--rate` Hz; a level runs N robots
 for `--warmup` seconds (not counted) and then `--seconds` (counted), and the levels run one
@@ -992,6 +995,7 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
         else None,
         "service_rss_mb": {"start": s0[1] if s0 else None, "end": s1[1] if s1 else None},
         "generator_cpu_cores": (g1 - g0) / wall,
+        "generator_us_per_tick": 1e6 * (g1 - g0) / max(row["ticks"], 1),
         "loadavg": {"start": list(l0), "end": list(l1)},
         "cpu_pressure_some_avg10": {"start": p0, "end": p1},
         "steal_pct": (100.0 * (st1[0] - st0[0]) / max(st1[1] - st0[1], 1)
@@ -1061,7 +1065,9 @@ def format_row(r: dict[str, Any]) -> str:
             + (f" (main {r['service_main_thread_cores']:.2f})"
                if r.get("service_main_thread_cores") is not None else "") + " "
             f"RSS {ms(rss['start'])}->{ms(rss['end'])} MB  "
-            f"generator {r['generator_cpu_cores']:.2f} cores  "
+            f"generator {r['generator_cpu_cores']:.2f} cores"
+            + (f" ({us:.0f} us a tick)" if (us := generator_us_per_tick(r)) is not None else "")
+            + "  "
             f"load {r['loadavg']['end'][0]:.2f}"
             + (f"  steal {r['steal_pct']:.1f}%" if r.get("steal_pct") is not None else "")
             + (f"  probe {r['probe_ms']:.1f} ms" if r.get("probe_ms") is not None else "")
@@ -1369,6 +1375,88 @@ def overload_plot(groups: Sequence[tuple[str, Sequence[dict[str, Any]]]], robots
     return met
 
 
+def generator_us_per_tick(level: dict[str, Any]) -> float | None:
+    """The generator's CPU a tick in the window, in microseconds: the host's speed during the
+    level itself. Its work a tick is fixed (one pre-built request sent, one answer read), so on a
+    shared host that slows from one minute to the next this rises when the machine does; the
+    speed probe is taken once, before the level. (A slower service, if anything, lowers it: its
+    answers come in larger bursts and its ticks missed while outstanding send nothing.) Read
+    from older results too, from their generator cores, window and ticks."""
+    if level.get("generator_us_per_tick") is not None:
+        return float(level["generator_us_per_tick"])
+    cores, wall, ticks = (level.get(k) for k in ("generator_cpu_cores", "window_s", "ticks"))
+    if cores is None or wall is None or not ticks:
+        return None
+    return 1e6 * float(cores) * float(wall) / float(ticks)
+
+
+def host_points(results: Sequence[dict[str, Any]], robots: int
+                ) -> list[tuple[float, float, bool]]:
+    """(generator us a tick, missed %, held) of every run's level at `robots`."""
+    pts = []
+    for res in results:
+        period = float(res.get("deadline_ms") or 1000.0 / 15)
+        for lv in res["levels"]:
+            us = generator_us_per_tick(lv)
+            if lv["robots"] == robots and us is not None and lv["missed"]["pct"] is not None:
+                pts.append((us, float(lv["missed"]["pct"]), held(lv, period)))
+    return pts
+
+
+def host_bins(pts: Sequence[tuple[float, float, bool]], width: float = 15.0
+              ) -> list[tuple[float, int, int]]:
+    """(bin start, runs held, runs) per `width` us of generator CPU a tick, slowest host last."""
+    bins: dict[float, list[int]] = {}
+    for us, _, ok in pts:
+        b = bins.setdefault(math.floor(us / width) * width, [0, 0])
+        b[0] += int(ok)
+        b[1] += 1
+    return [(k, v[0], v[1]) for k, v in sorted(bins.items())]
+
+
+def host_plot(groups: Sequence[tuple[str, Sequence[dict[str, Any]]]], robots: int, out: Path,
+              title: str | None = None) -> dict[str, list[tuple[float, int, int]]]:
+    """Missed deadlines at `robots` against the host's speed during the level (the generator's
+    CPU a tick), a point per run, one colour per group, the held line drawn in; returns each
+    group's `host_bins`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    binned: dict[str, list[tuple[float, int, int]]] = {}
+    for label, results in groups:
+        pts = host_points(results, robots)
+        binned[label] = host_bins(pts)
+        if pts:
+            ok = sum(p[2] for p in pts)
+            ax.scatter([p[0] for p in pts], [max(p[1], 0.005) for p in pts], s=26, alpha=0.75,
+                       label=f"{label}: held in {ok} of {len(pts)}")
+    ax.axhline(HOLD_MISS_PCT, color="grey", ls="--", lw=1,
+               label=f"held: at most {HOLD_MISS_PCT:g} % missed")
+    ax.set_yscale("log")
+    ax.set_xlabel("generator CPU a tick in the level (us; higher = a slower host)")
+    ax.set_ylabel("missed deadlines (%; 0 drawn at 0.005)")
+    ax.grid(True, alpha=0.3, which="both")
+    ax.legend(fontsize=7, loc="upper left")
+    ax.set_title(title or f"{robots} robots: one point per run", fontsize=10)
+    _save(fig, out)
+    return binned
+
+
+def build_host_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.fleet host",
+                                description="Missed deadlines at one level against the host's "
+                                            "speed during it, a point per run.")
+    p.add_argument("--robots", type=int, required=True, help="the level to read")
+    p.add_argument("--group", nargs="+", action="append", required=True,
+                   metavar=("LABEL", "RESULT"), help="a label, then its runs' --json files")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--title", default=None)
+    return p
+
+
 def build_overload_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m benchmarks.fleet overload",
                                 description="Refusal p99 against admitted p99 at one level, "
@@ -1472,6 +1560,17 @@ def main(argv: list[str] | None = None) -> int:
         for label, (ok, n) in met.items():
             print(f"{label}: both targets met in {ok} of {n} runs at {oa.robots} robots")
         print(f"wrote {oa.out}")
+        return 0
+    if argv[:1] == ["host"]:
+        h = build_host_parser()
+        ha = h.parse_args(argv[1:])
+        if any(len(g) < 2 for g in ha.group):
+            h.error("each --group needs a label and at least one result")
+        hgroups = [(g[0], [json.loads(Path(f).read_text()) for f in g[1:]]) for g in ha.group]
+        for label, rows in host_plot(hgroups, ha.robots, ha.out, title=ha.title).items():
+            cells = ", ".join(f"{lo:.0f}-{lo + 15:.0f} us: {ok} of {n}" for lo, ok, n in rows)
+            print(f"{label}: held at {ha.robots} robots by generator CPU a tick: {cells}")
+        print(f"wrote {ha.out}")
         return 0
     if argv[:1] == ["plot"]:
         a = build_plot_parser().parse_args(argv[1:])

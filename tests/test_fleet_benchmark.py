@@ -271,6 +271,7 @@ def test_live_http_run_started_by_the_generator(tmp_path: Path) -> None:
     assert r["admission"] and r["admission"][0]["margin_ms"] >= 0  # read from /metrics
     assert r["admission"][0]["batch_spread"] >= 1
     assert r["probe_ms"] > 0  # the machine's speed before the level, and its steal during it
+    assert r["generator_us_per_tick"] > 0  # and its speed during it
     assert r["steal_pct"] is None or 0.0 <= r["steal_pct"] <= 100.0
     assert res["command"].startswith("python -m benchmarks.fleet --bundle")
     fig = tmp_path / "fig.png"
@@ -429,3 +430,37 @@ def test_a_wait_hands_back_at_its_deadline_and_the_rest_stay_ready(
         driver.collect()  # the rest were still ready: nothing was lost
         assert all(o is None for o in led.outstanding)
         assert led.summary(1e6)["answered"] == 6
+
+
+def test_the_host_plot_bins_the_runs_by_the_generators_cpu_a_tick(tmp_path: Path) -> None:
+    """The host's speed in a level is the generator's CPU a tick, recorded or, in older results,
+    derived from its cores, window and ticks; runs are counted held per 15 us bin."""
+    def run(us: float | None, pct: float, p99: float = 40.0, stored: bool = True) -> dict:
+        lv: dict = {"robots": 64, "latency_ms": {"p50": 20.0, "p99": p99, "max": 60.0},
+                    "missed": {"pct": pct}, "ticks": 9600, "window_s": 10.0}
+        if us is not None and stored:
+            lv["generator_us_per_tick"] = us
+        elif us is not None:
+            lv["generator_cpu_cores"] = us * 9600 / 10.0 / 1e6
+        other = {**lv, "robots": 128, "generator_us_per_tick": 1.0}
+        return {"deadline_ms": 1000 / 15, "levels": [lv, other]}
+
+    assert fleet.generator_us_per_tick(run(130.0, 0, stored=False)["levels"][0]) == \
+        pytest.approx(130.0)
+    assert fleet.generator_us_per_tick({"robots": 64}) is None
+    runs = [run(110.0, 0.0), run(125.0, 0.05, stored=False), run(131.0, 0.3),
+            run(152.0, 2.0), run(158.0, 0.0, p99=70.0), run(None, 0.0)]
+    pts = fleet.host_points(runs, 64)
+    assert [(round(u), ok) for u, _, ok in pts] == [(110, True), (125, True), (131, False),
+                                                    (152, False), (158, False)]
+    assert fleet.host_bins(pts) == [(105.0, 1, 1), (120.0, 1, 2), (150.0, 0, 2)]
+    paths = []
+    for i, r in enumerate(runs):
+        paths.append(tmp_path / f"r{i}.json")
+        paths[-1].write_text(json.dumps(r))
+    fig = tmp_path / "host.png"
+    assert fleet.main(["host", "--robots", "64", "--group", "a", *map(str, paths[:3]),
+                       "--group", "b", *map(str, paths[3:]), "--out", str(fig)]) == 0
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(SystemExit):
+        fleet.main(["host", "--robots", "64", "--group", "lonely", "--out", str(fig)])
