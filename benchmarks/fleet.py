@@ -1445,10 +1445,10 @@ def host_plot(groups: Sequence[tuple[str, Sequence[dict[str, Any]]]], robots: in
     return binned
 
 
-def build_host_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.fleet host",
-                                description="Missed deadlines at one level against the host's "
-                                            "speed during it, a point per run.")
+def build_groups_parser(command: str, description: str) -> argparse.ArgumentParser:
+    """The parser of a figure of one level, a point per run, groups side by side."""
+    p = argparse.ArgumentParser(prog=f"python -m benchmarks.fleet {command}",
+                                description=description)
     p.add_argument("--robots", type=int, required=True, help="the level to read")
     p.add_argument("--group", nargs="+", action="append", required=True,
                    metavar=("LABEL", "RESULT"), help="a label, then its runs' --json files")
@@ -1457,16 +1457,14 @@ def build_host_parser() -> argparse.ArgumentParser:
     return p
 
 
-def build_overload_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.fleet overload",
-                                description="Refusal p99 against admitted p99 at one level, "
-                                            "a point per run, groups side by side.")
-    p.add_argument("--robots", type=int, required=True, help="the level to read")
-    p.add_argument("--group", nargs="+", action="append", required=True,
-                   metavar=("LABEL", "RESULT"), help="a label, then its runs' --json files")
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--title", default=None)
-    return p
+def parse_groups(command: str, description: str, argv: list[str]
+                 ) -> tuple[argparse.Namespace, list[tuple[str, list[dict[str, Any]]]]]:
+    """The arguments and each --group's label and loaded runs."""
+    p = build_groups_parser(command, description)
+    a = p.parse_args(argv)
+    if any(len(g) < 2 for g in a.group):
+        p.error("each --group needs a label and at least one result")
+    return a, [(g[0], [json.loads(Path(f).read_text()) for f in g[1:]]) for g in a.group]
 
 
 def build_plot_parser() -> argparse.ArgumentParser:
@@ -1551,23 +1549,17 @@ def main(argv: list[str] | None = None) -> int:
         print(table([json.loads(f.read_text()) for f in files]))
         return 0
     if argv[:1] == ["overload"]:
-        o = build_overload_parser()
-        oa = o.parse_args(argv[1:])
-        if any(len(g) < 2 for g in oa.group):
-            o.error("each --group needs a label and at least one result")
-        groups = [(g[0], [json.loads(Path(f).read_text()) for f in g[1:]]) for g in oa.group]
+        oa, groups = parse_groups("overload", "Refusal p99 against admitted p99 at one level, "
+                                  "a point per run, groups side by side.", argv[1:])
         met = overload_plot(groups, oa.robots, oa.out, title=oa.title)
         for label, (ok, n) in met.items():
             print(f"{label}: both targets met in {ok} of {n} runs at {oa.robots} robots")
         print(f"wrote {oa.out}")
         return 0
     if argv[:1] == ["host"]:
-        h = build_host_parser()
-        ha = h.parse_args(argv[1:])
-        if any(len(g) < 2 for g in ha.group):
-            h.error("each --group needs a label and at least one result")
-        hgroups = [(g[0], [json.loads(Path(f).read_text()) for f in g[1:]]) for g in ha.group]
-        for label, rows in host_plot(hgroups, ha.robots, ha.out, title=ha.title).items():
+        ha, groups = parse_groups("host", "Missed deadlines at one level against the host's "
+                                  "speed during it, a point per run.", argv[1:])
+        for label, rows in host_plot(groups, ha.robots, ha.out, title=ha.title).items():
             cells = ", ".join(f"{lo:.0f}-{lo + 15:.0f} us: {ok} of {n}" for lo, ok, n in rows)
             print(f"{label}: held at {ha.robots} robots by generator CPU a tick: {cells}")
         print(f"wrote {ha.out}")
