@@ -995,7 +995,6 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
         else None,
         "service_rss_mb": {"start": s0[1] if s0 else None, "end": s1[1] if s1 else None},
         "generator_cpu_cores": (g1 - g0) / wall,
-        "generator_us_per_tick": 1e6 * (g1 - g0) / max(row["ticks"], 1),
         "loadavg": {"start": list(l0), "end": list(l1)},
         "cpu_pressure_some_avg10": {"start": p0, "end": p1},
         "steal_pct": (100.0 * (st1[0] - st0[0]) / max(st1[1] - st0[1], 1)
@@ -1003,6 +1002,7 @@ def run_level(config: FleetConfig, manifest: Manifest, service: Service, n: int,
         "probe_ms": probe_ms,
         "unmatched_answers": getattr(driver, "unmatched", 0),
     })
+    row["generator_us_per_tick"] = generator_us_per_tick(row)
     counted = 0
     for e in ids:
         for base in service.control_urls or [service.url]:
@@ -1376,12 +1376,12 @@ def overload_plot(groups: Sequence[tuple[str, Sequence[dict[str, Any]]]], robots
 
 
 def generator_us_per_tick(level: dict[str, Any]) -> float | None:
-    """The generator's CPU a tick in the window, in microseconds: the host's speed during the
-    level itself. Its work a tick is fixed (one pre-built request sent, one answer read), so on a
-    shared host that slows from one minute to the next this rises when the machine does; the
-    speed probe is taken once, before the level. (A slower service, if anything, lowers it: its
-    answers come in larger bursts and its ticks missed while outstanding send nothing.) Read
-    from older results too, from their generator cores, window and ticks."""
+    """The generator's CPU a tick in the window, in microseconds (its cores over the window, by
+    its ticks): the host's speed during the level itself. Its work a tick is fixed (one
+    pre-built request sent, one answer read), so on a shared host that slows from one minute to
+    the next this rises when the machine does; the speed probe is taken once, before the level.
+    (A slower service, if anything, lowers it: its answers come in larger bursts and its ticks
+    missed while outstanding send nothing.) Stored in each level; derived for older results."""
     if level.get("generator_us_per_tick") is not None:
         return float(level["generator_us_per_tick"])
     cores, wall, ticks = (level.get(k) for k in ("generator_cpu_cores", "window_s", "ticks"))
@@ -1403,7 +1403,11 @@ def host_points(results: Sequence[dict[str, Any]], robots: int
     return pts
 
 
-def host_bins(pts: Sequence[tuple[float, float, bool]], width: float = 15.0
+HOST_BIN_US = 15.0
+"""The width of `host_bins`, in generator microseconds a tick."""
+
+
+def host_bins(pts: Sequence[tuple[float, float, bool]], width: float = HOST_BIN_US
               ) -> list[tuple[float, int, int]]:
     """(bin start, runs held, runs) per `width` us of generator CPU a tick, slowest host last."""
     bins: dict[float, list[int]] = {}
@@ -1560,7 +1564,8 @@ def main(argv: list[str] | None = None) -> int:
         ha, groups = parse_groups("host", "Missed deadlines at one level against the host's "
                                   "speed during it, a point per run.", argv[1:])
         for label, rows in host_plot(groups, ha.robots, ha.out, title=ha.title).items():
-            cells = ", ".join(f"{lo:.0f}-{lo + 15:.0f} us: {ok} of {n}" for lo, ok, n in rows)
+            cells = ", ".join(f"{lo:.0f}-{lo + HOST_BIN_US:.0f} us: {ok} of {n}"
+                              for lo, ok, n in rows)
             print(f"{label}: held at {ha.robots} robots by generator CPU a tick: {cells}")
         print(f"wrote {ha.out}")
         return 0
