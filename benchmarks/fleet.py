@@ -524,10 +524,18 @@ class HttpDriver(Driver):
 
     def wait(self, seconds: float) -> None:
         """epoll rounds its timeout up to whole milliseconds, which would make every tick up to
-        1 ms late: wait with it to within a millisecond, and the rest with select(2). Ready
-        sockets are handled until `seconds` are up, no longer: the rest stay ready (the
-        selector is level-triggered) for the next wait, after the ticks that came due. Their
-        answers are timed by the kernel's receive stamp, so a later read does not move them."""
+        1 ms late: wait with it to within a millisecond, and sleep the rest (select(2) when
+        answers are timed at the read). Ready sockets are handled until `seconds` are up, no
+        longer: the rest stay ready (the selector is level-triggered) for the next wait, after
+        the ticks that came due. Their answers are timed by the kernel's receive stamp, so a
+        later read does not move them.
+
+        Why a sleep: at 64 robots and more the ticks are under a millisecond apart, so nearly
+        every wait ended in that remainder, and select(2) over every robot's socket (the lists
+        built, each socket's fileno read) was 39 % of the generator's time: its CPU a tick fell
+        from 149 to 164 us to 117 to 122 at 64 robots, and from 0.33 to 0.35 cores to 0.18 to
+        0.20 at 128, where it had been taking that much from the service it measures
+        (`GENERATOR_REVISION`)."""
         end = _CLOCK() + seconds
         if seconds > 1e-3:
             events = self.sel.select(seconds - 1e-3)
@@ -536,6 +544,10 @@ class HttpDriver(Driver):
                 return
         left = max(end - _CLOCK(), 0.0)
         if seconds <= 0.0:
+            self._handle(self.sel.select(0), end)
+            return
+        if self.kernel_timestamps:
+            time.sleep(left)
             self._handle(self.sel.select(0), end)
             return
         socks = [c.sock for c in self.conns if c.sock is not None]
@@ -1195,6 +1207,7 @@ def run_fleet(config: FleetConfig, command: str | None = None) -> dict[str, Any]
                     "fleet": service.fleet},
         "machine": machine | {"loadavg_end": list(os.getloadavg())},
         "deadline_ms": 1e3 * config.period,
+        "generator_revision": GENERATOR_REVISION,
         "levels": levels,
     }
 
@@ -1373,6 +1386,17 @@ def overload_plot(groups: Sequence[tuple[str, Sequence[dict[str, Any]]]], robots
     ax.set_title(title or f"{robots} robots: one point per run", fontsize=10)
     _save(fig, out)
     return met
+
+
+GENERATOR_REVISION = 2
+"""Stored in every result: the generator's CPU a tick measures the host's speed only against
+runs of the same revision. 1: a wait's sub-millisecond remainder was select(2) over every
+socket; 2 (2026-12-24): it sleeps (`HttpDriver.wait`), about a quarter less CPU a tick."""
+
+
+def generator_revision(result: dict[str, Any]) -> int:
+    """The generator revision a result was measured with (1 before it was recorded)."""
+    return int(result.get("generator_revision", 1))
 
 
 def generator_us_per_tick(level: dict[str, Any]) -> float | None:
@@ -1563,6 +1587,12 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["host"]:
         ha, groups = parse_groups("host", "Missed deadlines at one level against the host's "
                                   "speed during it, a point per run.", argv[1:])
+        revisions = {generator_revision(r) for _, rs in groups for r in rs}
+        if len(revisions) > 1:
+            print(f"error: these runs were measured by generator revisions "
+                  f"{', '.join(map(str, sorted(revisions)))}, whose CPU a tick is not one scale "
+                  "of the host's speed: plot each revision apart", file=sys.stderr)
+            return 2
         for label, rows in host_plot(groups, ha.robots, ha.out, title=ha.title).items():
             cells = ", ".join(f"{lo:.0f}-{lo + HOST_BIN_US:.0f} us: {ok} of {n}"
                               for lo, ok, n in rows)

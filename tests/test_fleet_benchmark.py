@@ -376,14 +376,15 @@ def test_the_overload_plot_counts_the_runs_that_meet_both_targets(tmp_path: Path
 
 
 @contextlib.contextmanager
-def _answered_at_once(robots: int) -> Iterator[tuple[HttpDriver, Ledger]]:
+def _answered_at_once(robots: int, kernel_timestamps: bool = False
+                      ) -> Iterator[tuple[HttpDriver, Ledger]]:
     """`robots` steps over HttpDriver to bare sockets that have all answered before the
     generator reads any of them (a batch's answers, arriving together)."""
     srv = socket.create_server(("127.0.0.1", 0))
     led = Ledger(robots=robots, period=1.0, window=(0.0, 1e12))
     body = build_step_body(_request())
     driver = HttpDriver(f"http://127.0.0.1:{srv.getsockname()[1]}", [body] * robots, led,
-                        [f"e{i}" for i in range(robots)], kernel_timestamps=False)
+                        [f"e{i}" for i in range(robots)], kernel_timestamps=kernel_timestamps)
     peers = [srv.accept()[0] for _ in range(robots)]
     try:
         now = fleet._CLOCK()
@@ -432,6 +433,28 @@ def test_a_wait_hands_back_at_its_deadline_and_the_rest_stay_ready(
         assert led.summary(1e6)["answered"] == 6
 
 
+@pytest.mark.parametrize("stamped", [True, False])
+def test_a_wait_under_a_millisecond_sleeps_when_the_kernel_stamps_the_answers(
+        monkeypatch: pytest.MonkeyPatch, stamped: bool) -> None:
+    """The remainder of a wait under 1 ms is a sleep (the answers' times are the kernel's, so a
+    later read does not move them), not select(2) over every socket, which cost the generator
+    a quarter of its CPU; answers timed at the read still wait in select(2)."""
+    with _answered_at_once(4, kernel_timestamps=stamped) as (driver, led):
+        assert driver.kernel_timestamps == stamped  # Linux stamps every socket
+        calls: list[str] = []
+        real_sleep, real_select = time.sleep, fleet.select.select
+        monkeypatch.setattr(fleet.time, "sleep",
+                            lambda s: (calls.append("sleep"), real_sleep(s))[1])
+        monkeypatch.setattr(fleet.select, "select",
+                            lambda *a: (calls.append("select"), real_select(*a))[1])
+        driver.wait(0.0005)
+        assert calls == (["sleep"] if stamped else ["select"])
+        assert sum(o is None for o in led.outstanding) >= 1  # what was ready was read
+        monkeypatch.undo()
+        driver.collect()
+        assert led.summary(1e6)["answered"] == 4
+
+
 def test_the_host_plot_bins_the_runs_by_the_generators_cpu_a_tick(tmp_path: Path) -> None:
     """The host's speed in a level is the generator's CPU a tick, recorded or, in older results,
     derived from its cores, window and ticks; runs are counted held per 15 us bin."""
@@ -464,3 +487,8 @@ def test_the_host_plot_bins_the_runs_by_the_generators_cpu_a_tick(tmp_path: Path
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(SystemExit):
         fleet.main(["host", "--robots", "64", "--group", "lonely", "--out", str(fig)])
+    newer = tmp_path / "newer.json"  # another generator's CPU a tick: another scale
+    newer.write_text(json.dumps({**runs[0], "generator_revision": fleet.GENERATOR_REVISION}))
+    assert fleet.generator_revision(runs[0]) == 1
+    assert fleet.main(["host", "--robots", "64", "--group", "a", str(paths[0]),
+                       "--group", "b", str(newer), "--out", str(fig)]) == 2
