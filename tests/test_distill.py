@@ -73,6 +73,42 @@ def test_the_teachers_own_weights_at_its_own_depth_give_its_embedding(
     assert float(np.median(error(cfg.cnn_depth // 2, prune=True))) < fresh
 
 
+def test_a_pooled_cnn_keeps_the_centroids_and_starts_from_the_projections_block_sums(
+    franka_tiny_bundle: Path,
+) -> None:
+    """`cnn_pool`: the CNN reads the image pooled, the centroids the full image (the
+    teacher's, unchanged), and the projection of each coarser cell starts as the sum of the
+    teacher's weights over the block of cells it stands for."""
+    import torch
+
+    from training.distill import _export
+
+    doc = json.loads((franka_tiny_bundle / "manifest.json").read_text())
+    cfg = rssm_config(doc)
+    before = (franka_tiny_bundle / "encoder.onnx").read_bytes()
+    teacher_graph = onnx.load_from_string(before)
+    same = student_from(teacher_graph, cfg, cfg.cnn_depth)  # the teacher itself
+    pooled = student_from(teacher_graph, cfg, cfg.cnn_depth, cnn_pool=2)
+    assert same.pool == 1 and pooled.pool == 2
+    rows = _rows(franka_tiny_bundle)
+    cams = _names(franka_tiny_bundle)[:-1]
+    image = torch.from_numpy(np.concatenate([rows[c][:4] for c in cams], axis=-1))
+    x = image.float().permute(0, 3, 1, 2) / 255.0 - 0.5
+    with torch.no_grad():
+        assert torch.equal(same.centroids(x), pooled.centroids(x))
+    gw = same.glob.weight.detach().numpy()
+    channels, side = same.conv3.out_channels, cfg.image_size // 8
+    blocks = gw.reshape(len(gw), channels, side // 2, 2, side // 2, 2).sum(axis=(3, 5))
+    np.testing.assert_allclose(pooled.glob.weight.detach().numpy(),
+                               blocks.reshape(len(gw), -1), rtol=1e-6, atol=1e-7)
+    exported = _export(pooled, _names(franka_tiny_bundle), rows)
+    assert "AveragePool" in {n.op_type for n in onnx.load_from_string(exported).graph.node}
+    err = relative_errors(before, exported, rows)
+    assert np.isfinite(err).all() and float(np.median(err)) < 1.0  # a start, not a copy
+    with pytest.raises(ValueError, match="cnn_pool"):
+        student_from(teacher_graph, cfg, cfg.cnn_depth, cnn_pool=3)
+
+
 def test_a_distilled_bundle_fits_its_teacher_and_serves(franka_tiny_bundle: Path,
                                                          tmp_path: Path) -> None:
     out = tmp_path / "small"
@@ -217,9 +253,18 @@ def test_the_command_line(franka_tiny_bundle: Path, tmp_path: Path,
     assert "held-out frames" in capsys.readouterr().out and Bundle.load(out)
     assert "(0.5 of each batch blends of two), moved up to 2 px" in json.loads(
         (out / "manifest.json").read_text())["description"]
+    coarse = tmp_path / "coarse"
+    assert main(["--bundle", str(franka_tiny_bundle), "--out", str(coarse), "--franka-data",
+                 *data, "--depth", "4", "--cnn-pool", "2", "--steps", "5", "--batch", "16",
+                 "--max-rel-error", "10", "--threads", "1", "--no-progress"]) == 0
+    doc = json.loads((coarse / "manifest.json").read_text())
+    teacher_name = Bundle.load(franka_tiny_bundle).manifest.name
+    assert Bundle.load(coarse).manifest.name == f"{teacher_name}_d4p2"
+    assert doc["training"]["metrics"]["rssm"]["cnn_pool"] == 2
+    assert "its CNN on the image pooled 2x2" in doc["description"]
     assert main(["--bundle", str(franka_tiny_bundle), "--out", str(out), "--franka-data",
                  *data, "--no-progress"]) == 1  # exists
     for bad in (["--depth", "0"], ["--held-out", "1"], ["--lr", "0"], ["--mix", "1.5"],
-                ["--shift", "-1"]):
+                ["--shift", "-1"], ["--cnn-pool", "0"]):
         with pytest.raises(SystemExit):
             main(["--bundle", str(franka_tiny_bundle), "--out", str(tmp_path / "x"), *bad])

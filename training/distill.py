@@ -15,7 +15,13 @@ is the only interface, so a student within a few percent of it decides as the te
 variants.
 
     python -m training.distill --bundle exported_models/franka --franka-data DATA \
-        --out exported_models/franka_small [--depth 16] [--steps 4000] [--seed 0]
+        --out exported_models/franka_small [--depth 16] [--cnn-pool 2] [--steps 4000] [--seed 0]
+
+`--cnn-pool 2` also gives the student's CNN the image average-pooled 2x2, its convolutions a
+quarter of the work (the Franka encoder about 37 % cheaper a row at depth 16), while the
+centroids keep the full image: computed on pooled pixels they moved the Franka embedding by up
+to 62 %, since objects a few pixels wide lose their mass. The projection of each coarser cell
+starts as the sum of the source's weights over the block of cells it stands for.
 
 Data: a folder `python -m training.franka_data` wrote (`--franka-data DIR`: its train split,
 episode by episode), ManiSkill trajectory files whose observation datasets are named like the
@@ -38,6 +44,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import sys
 import tempfile
 from dataclasses import dataclass, fields
@@ -80,6 +87,9 @@ class DistillConfig:
     never measured on frames it was fitted to."""
     depth: int = 16
     """The student's cnn_depth (the teacher's is in its manifest)."""
+    cnn_pool: int = 1
+    """The student's CNN sees the image average-pooled by this factor (`RSSMConfig.cnn_pool`;
+    the centroids stay at full resolution)."""
     steps: int = 4000
     batch: int = 128
     lr: float = 1e-3
@@ -135,10 +145,10 @@ class _Holder(nn.Module):
 
 
 def student_from(teacher: onnx.ModelProto, cfg: RSSMConfig, depth: int,
-                 prune: bool = True) -> Encoder:
-    """An encoder at `depth`, the teacher's detector and output layer copied in, frozen; with
-    `prune`, its CNN starts as the teacher's with the weakest channels removed (`_prune`),
-    else fresh."""
+                 prune: bool = True, cnn_pool: int | None = None) -> Encoder:
+    """An encoder at `depth` (its CNN on the image pooled by `cnn_pool`, default the
+    teacher's), the teacher's detector and output layer copied in, frozen; with `prune`, its
+    CNN starts as the teacher's with the weakest channels removed (`_prune`), else fresh."""
     w = {t.name: numpy_helper.to_array(t) for t in teacher.graph.initializer}
     missing = [k for k in (DETECTOR_WEIGHT, DETECTOR_BIAS, "m.encoder.out.0.weight",
                            "m.encoder.out.0.bias", "m.encoder.out.1.weight",
@@ -146,7 +156,8 @@ def student_from(teacher: onnx.ModelProto, cfg: RSSMConfig, depth: int,
     if missing:
         raise ValueError(f"the teacher's encoder lacks {', '.join(missing)}: not an export of "
                          "training.rssm.Encoder")
-    student = Encoder(RSSMConfig(**{**cfg.__dict__, "cnn_depth": depth}))
+    pool = cfg.cnn_pool if cnn_pool is None else cnn_pool
+    student = Encoder(RSSMConfig(**{**cfg.__dict__, "cnn_depth": depth, "cnn_pool": pool}))
     folded, folded_b = w[DETECTOR_WEIGHT].astype(np.float64), w[DETECTOR_BIAS].astype(np.float64)
     weight = 255.0 * folded.T  # [K, C]: undo x / 255
     bias = folded_b + 0.5 * weight.sum(axis=1)  # undo - 0.5
@@ -169,7 +180,11 @@ def _prune(student: Encoder, w: dict[str, np.ndarray]) -> None:
     """A CNN's weights `w` (the teacher's, or another student's to continue its fit) with, in
     each convolution, the output channels of largest weight norm kept (as many as the student
     has) and its inputs cut to the channels kept before it; the projection's inputs cut alike. A
-    start close to that CNN (the same, at its own width), which the fit then corrects."""
+    start close to that CNN (the same, at its own width), which the fit then corrects.
+
+    A student whose CNN sees a coarser image (`cnn_pool`) has fewer cells in its last feature
+    map: each of its cells stands for a block of the source's, and its projection weight is
+    the block's sum (what the source's projection gives a map constant over each block)."""
     convs = ("conv1", "conv2", "conv3")
     if any(f"m.encoder.{c}.weight" not in w for c in convs) or "m.encoder.glob.weight" not in w:
         raise ValueError("the teacher's encoder lacks its CNN's weights: use prune=False")
@@ -185,9 +200,15 @@ def _prune(student: Encoder, w: dict[str, np.ndarray]) -> None:
             layer.bias.copy_(torch.from_numpy(tb[keep].copy()))
             keep_in = keep
         gw = w["m.encoder.glob.weight"]  # [64, C * h * w], flattened channel-major
-        cells = gw.shape[1] // w["m.encoder.conv3.weight"].shape[0]
-        cols = (keep_in[:, None] * cells + np.arange(cells)[None, :]).reshape(-1)
-        student.glob.weight.copy_(torch.from_numpy(gw[:, cols].copy()))
+        channels = w["m.encoder.conv3.weight"].shape[0]
+        side = math.isqrt(gw.shape[1] // channels)
+        mine = math.isqrt(student.glob.weight.shape[1] // len(keep_in))
+        if side % mine or mine * mine * len(keep_in) != student.glob.weight.shape[1]:
+            raise ValueError(f"a {side}x{side} feature map does not pool to {mine}x{mine}")
+        f = side // mine
+        maps = gw.reshape(len(gw), channels, mine, f, mine, f)[:, keep_in]
+        student.glob.weight.copy_(torch.from_numpy(
+            maps.sum(axis=(3, 5)).reshape(len(gw), -1).astype(np.float32)))
         student.glob.bias.copy_(torch.from_numpy(w["m.encoder.glob.bias"].copy()))
 
 
@@ -314,8 +335,8 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
     """Write the distilled bundle to `cfg.out` (which must not exist yet)."""
     if cfg.out.exists():
         raise ValueError(f"{cfg.out} exists; give a new directory")
-    if cfg.depth < 1 or cfg.steps < 0 or cfg.batch < 1 or not cfg.lr > 0:
-        raise ValueError("depth and batch must be >= 1, steps >= 0, lr > 0")
+    if cfg.depth < 1 or cfg.steps < 0 or cfg.batch < 1 or not cfg.lr > 0 or cfg.cnn_pool < 1:
+        raise ValueError("depth, batch and cnn_pool must be >= 1, steps >= 0, lr > 0")
     if not 0 <= cfg.mix <= 1:
         raise ValueError(f"mix must be in [0, 1] (got {cfg.mix})")
     if cfg.shift < 0 or (cfg.shift and not cfg.mix):
@@ -334,7 +355,7 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
         extra = franka_episodes(cfg.extra_data, names)
         train = {k: np.concatenate([v, *(e[k] for e in extra)]) for k, v in train.items()}
     graph = onnx.load_from_string(before)
-    student = student_from(graph, rssm, cfg.depth, prune=cfg.prune)
+    student = student_from(graph, rssm, cfg.depth, prune=cfg.prune, cnn_pool=cfg.cnn_pool)
     if cfg.init is not None:
         init = onnx.load(cfg.init / read_manifest(cfg.init).networks["encoder"].file)
         _prune(student, {t.name: numpy_helper.to_array(t) for t in init.graph.initializer})
@@ -351,11 +372,14 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
     source = hashlib.sha256((cfg.bundle / MANIFEST_NAME).read_bytes()).hexdigest()
     began = (f"started from {cfg.init.name} and " if cfg.init
              else "pruned and " if cfg.prune else "")
-    doc["name"] = cfg.name or f"{manifest.name}_d{cfg.depth}"
+    pooled = f"p{cfg.cnn_pool}" if cfg.cnn_pool > 1 else ""
+    doc["name"] = cfg.name or f"{manifest.name}_d{cfg.depth}{pooled}"
     doc["created"] = datetime.now(UTC).isoformat(timespec="seconds")
     doc["description"] = (
         f"{manifest.name} {manifest.version} (manifest sha256 {source[:16]}) with its encoder "
-        f"distilled to cnn_depth {cfg.depth} (was {rssm.cnn_depth}): the teacher's colour "
+        f"distilled to cnn_depth {cfg.depth} (was {rssm.cnn_depth})"
+        f"{f', its CNN on the image pooled {cfg.cnn_pool}x{cfg.cnn_pool}' if pooled else ''}"
+        f": the teacher's colour "
         f"detector and output layer, its CNN "
         f"{began}fitted to its embedding on "
         f"{len(next(iter(train.values())))} recorded frames"
@@ -365,7 +389,7 @@ def distill_bundle(cfg: DistillConfig) -> DistillReport:
         f"relative error p50 {np.median(err):.2g}, max {err.max():.2g} on {len(err)} held-out "
         f"frames. {manifest.description}")
     doc["training"]["metrics"]["rssm"] = {**doc["training"]["metrics"]["rssm"],
-                                          "cnn_depth": cfg.depth}
+                                          "cnn_depth": cfg.depth, "cnn_pool": cfg.cnn_pool}
     write_encoder_variant(cfg.bundle, cfg.out, doc, enc.file, after)
     return DistillReport(
         out=cfg.out, depth=cfg.depth, teacher_depth=rssm.cnn_depth,
@@ -386,6 +410,9 @@ def main(argv: list[str] | None = None) -> int:
                         "stay those of --franka-data)")
     p.add_argument("--depth", type=int, default=d.depth,
                    help="the student's cnn_depth (default: %(default)s)")
+    p.add_argument("--cnn-pool", type=int, default=d.cnn_pool,
+                   help="the student's CNN sees the image average-pooled by this factor, the "
+                        "centroids the full image (default: %(default)s)")
     p.add_argument("--steps", type=int, default=d.steps)
     p.add_argument("--batch", type=int, default=d.batch)
     p.add_argument("--lr", type=float, default=d.lr)
@@ -414,11 +441,14 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--mix must be in [0, 1] (got {a.mix})")
     if a.shift < 0 or (a.shift and not a.mix):
         p.error(f"--shift must be >= 0 and moves the blends of --mix (got {a.shift})")
-    if a.depth < 1 or a.batch < 1 or a.steps < 0 or not a.lr > 0 or a.threads < 1:
-        p.error("--depth, --batch and --threads must be >= 1, --steps >= 0, --lr > 0")
+    if (a.depth < 1 or a.batch < 1 or a.steps < 0 or not a.lr > 0 or a.threads < 1
+            or a.cnn_pool < 1):
+        p.error("--depth, --batch, --threads and --cnn-pool must be >= 1, --steps >= 0, "
+                "--lr > 0")
     cfg = DistillConfig(bundle=a.bundle, out=a.out, frames=tuple(a.frames), data=tuple(a.data),
                         franka_data=tuple(a.franka_data), extra_data=tuple(a.extra_data),
-                        depth=a.depth, steps=a.steps, batch=a.batch, lr=a.lr,
+                        depth=a.depth, cnn_pool=a.cnn_pool, steps=a.steps, batch=a.batch,
+                        lr=a.lr,
                         held_out=a.held_out, max_rel_error=a.max_rel_error, name=a.name,
                         prune=a.prune, init=a.init, mix=a.mix, shift=a.shift,
                         seed=a.seed, threads=a.threads, progress=not a.no_progress)

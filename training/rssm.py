@@ -44,6 +44,9 @@ class RSSMConfig:
     hidden: int = 256
     embed: int = 128
     cnn_depth: int = 32
+    cnn_pool: int = 1
+    """The CNN branch sees the image average-pooled by this factor (the centroids keep the full
+    resolution): a 2 makes its convolutions a quarter of the work (`training.distill`)."""
     keypoints: int = 8
     min_std: float = 0.05
     decoder_depth: int = 32
@@ -84,12 +87,15 @@ class Encoder(nn.Module):
 
     def __init__(self, cfg: RSSMConfig) -> None:
         super().__init__()
-        d, k, s = cfg.cnn_depth, cfg.keypoints, cfg.image_size
+        d, k, s, pool = cfg.cnn_depth, cfg.keypoints, cfg.image_size, cfg.cnn_pool
+        if pool < 1 or s % (8 * pool):
+            raise ValueError(f"cnn_pool {pool} must be >= 1 and divide image_size / 8 ({s})")
         self.centroids = SpatialCentroid(cfg.image_channels, k, s, s)
+        self.pool = pool
         self.conv1 = nn.Conv2d(cfg.image_channels, d, 4, stride=2, padding=1)  # s/2
         self.conv2 = nn.Conv2d(d, 2 * d, 4, stride=2, padding=1)  # s/4
         self.conv3 = nn.Conv2d(2 * d, 2 * d, 4, stride=2, padding=1)  # s/8
-        self.glob = nn.Linear(2 * d * (s // 8) ** 2, 64)
+        self.glob = nn.Linear(2 * d * (s // (8 * pool)) ** 2, 64)
         self.out = nn.Sequential(
             nn.Linear(3 * k + 64 + cfg.proprio_size, cfg.embed), nn.LayerNorm(cfg.embed), nn.SiLU()
         )
@@ -98,6 +104,8 @@ class Encoder(nn.Module):
     def forward(self, image: Tensor, proprio: Tensor) -> Tensor:
         x = image.to(torch.float32).permute(0, 3, 1, 2) / 255.0 - 0.5
         kp = self.centroids(x)
+        if self.pool > 1:
+            x = F.avg_pool2d(x, self.pool)
         with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.bf16):
             g = F.silu(self.conv3(F.silu(self.conv2(F.silu(self.conv1(x))))))
             g = F.silu(self.glob(g.flatten(1)))
