@@ -47,6 +47,7 @@ __all__ = [
     "TARGETS",
     "InProcessLane",
     "Lane",
+    "cpu_info",
     "load_filter",
     "machine_info",
     "main",
@@ -405,21 +406,44 @@ def predicted_steps(profile: dict[str, dict[str, float]], manifest: Manifest,
 # The whole benchmark
 
 
+SIMD_LEVELS = (("amx_tile", "amx"), ("avx512f", "avx512"), ("avx2", "avx2"), ("sse4_2", "sse4.2"))
+"""cpuinfo flag -> the name a result gives the widest vector unit: the same model name
+("AMD EPYC") covers hosts whose encoders differ twofold in speed."""
+
+
+def cpu_info(cpuinfo: str) -> dict[str, Any]:
+    """The first processor's model name, family and model numbers and SIMD level, from the
+    text of /proc/cpuinfo (fields absent: "unknown" / None)."""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            if fields:
+                break  # the first processor's block is enough
+            continue
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    flags = set(fields.get("flags", "").split())
+    simd = next((name for flag, name in SIMD_LEVELS if flag in flags), None)
+
+    def number(key: str) -> int | None:
+        value = fields.get(key, "")
+        return int(value) if value.isdigit() else None
+
+    return {"cpu": fields.get("model name", "unknown"), "cpu_family": number("cpu family"),
+            "cpu_model": number("model"), "simd": simd}
+
+
 def machine_info() -> dict[str, Any]:
     import onnxruntime
 
-    cpu = "unknown"
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+        cpu = cpu_info(Path("/proc/cpuinfo").read_text())
     except OSError:
-        pass
+        cpu = cpu_info("")
     return {
         "nproc": os.cpu_count(),
         "affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "cpu": cpu,
+        **cpu,
         "python": platform.python_version(),
         "onnxruntime": onnxruntime.__version__,
         "numpy": np.__version__,

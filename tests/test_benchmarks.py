@@ -15,7 +15,13 @@ from benchmarks.pgd_gap import (
     render_markdown,
     run_pgd_gap,
 )
-from benchmarks.step_latency import MODES, measure_in_process, random_action, random_observation
+from benchmarks.step_latency import (
+    MODES,
+    cpu_info,
+    measure_in_process,
+    random_action,
+    random_observation,
+)
 from service.bundle import Bundle
 from service.validation import check_step
 from tests.conftest import ROOT
@@ -161,3 +167,16 @@ def test_step_latency_report_covers_every_filter_of_the_toy_bundle(tmp_path: Pat
     assert set(res["filters"]) == {"none", "latentsafe", "pessimistic", "acofi", "unisafe"}
     for mode in res["filters"]:
         assert f"| {mode} |" in r.stdout
+
+
+def test_cpu_info_tells_hosts_with_one_model_name_apart_by_family_and_vector_unit() -> None:
+    """Two "AMD EPYC" hosts an encoder runs twofold apart on: the result must say which."""
+    zen3 = ("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n"
+            "model name\t: AMD EPYC\nflags\t\t: fpu sse4_2 avx avx2 fma\n\n"
+            "processor\t: 1\ncpu family\t: 99\nflags\t\t: avx512f\n")
+    zen5 = zen3.replace("25", "26", 1).replace("avx2 fma", "avx2 fma avx512f avx512_bf16", 1)
+    assert cpu_info(zen3) == {"cpu": "AMD EPYC", "cpu_family": 25, "cpu_model": 1, "simd": "avx2"}
+    assert cpu_info(zen5) == {"cpu": "AMD EPYC", "cpu_family": 26, "cpu_model": 1,
+                              "simd": "avx512"}
+    assert cpu_info("flags : sse4_2 amx_tile avx512f\n")["simd"] == "amx"
+    assert cpu_info("") == {"cpu": "unknown", "cpu_family": None, "cpu_model": None, "simd": None}
