@@ -699,8 +699,10 @@ class ZenohDriver(Driver):
         if self.path == "pubsub":
             self.publishers[robot].put(payload)
             return
+        # direct: zenoh-python's default (indirect) callback starts a Python thread per get
         handler = self._zenoh.handlers.Callback(partial(self._on_reply, robot, t),
-                                                partial(self._on_final, robot, t))
+                                                partial(self._on_final, robot, t),
+                                                indirect=False)
         self.session.get(self.keys[robot].step, handler, payload=payload,
                          encoding=MSGPACK_TYPE, timeout=self.timeout, express=True)
 
@@ -1388,10 +1390,12 @@ def overload_plot(groups: Sequence[tuple[str, Sequence[dict[str, Any]]]], robots
     return met
 
 
-GENERATOR_REVISION = 2
+GENERATOR_REVISION = 3
 """Stored in every result: the generator's CPU a tick measures the host's speed only against
 runs of the same revision. 1: a wait's sub-millisecond remainder was select(2) over every
-socket; 2 (2026-12-24): it sleeps (`HttpDriver.wait`), about a quarter less CPU a tick."""
+socket; 2 (2026-12-24): it sleeps (`HttpDriver.wait`), about a quarter less CPU a tick; 3
+(2026-12-24): over zenoh each get's reply callback runs on zenoh's network thread instead of a
+Python thread started for that get (`ZenohDriver.send`), half the generator's CPU over zenoh."""
 
 
 def generator_revision(result: dict[str, Any]) -> int:

@@ -280,10 +280,23 @@ def test_live_http_run_started_by_the_generator(tmp_path: Path) -> None:
 
 
 @pytest.mark.timeout(180)
-def test_live_zenoh_runs_match_the_services_metrics(tmp_path: Path) -> None:
+def test_live_zenoh_runs_match_the_services_metrics(tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """... and the generator starts no Python thread per get (zenoh-python's default callback
+    does: that was half its CPU over zenoh)."""
+    import threading
+
+    starts: list[str] = []
+    start = threading.Thread.start
+
+    def counting_start(self: threading.Thread) -> None:
+        starts.append(self.name)
+        start(self)
+
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with ServiceProcess(TOY, extra_args=["--zenoh-listen", endpoint]) as svc:
         assert _steps_in_metrics(svc.url) == 0
+        monkeypatch.setattr(threading.Thread, "start", counting_start)
         totals = 0
         for path in ("query", "pubsub"):
             out = tmp_path / f"{path}.json"
@@ -295,6 +308,7 @@ def test_live_zenoh_runs_match_the_services_metrics(tmp_path: Path) -> None:
             res = json.loads(out.read_text())
             _check_levels(res)
             totals += res["levels"][0]["answered_total"]
+        assert totals > 60 and len(starts) <= 4, starts  # the pub/sub path's subscriber: one
         assert _steps_in_metrics(svc.url) == totals
         assert httpx.get(svc.url + "/health/ready").json()["episodes"] == 0  # all were ended
 

@@ -136,6 +136,27 @@ def test_step_answers_with_the_schema(served: Served, path: str, binary: bool) -
     assert d.pessimistic_value == pytest.approx(np.hypot(-1.9, 0.15) - 1.5, abs=1e-5)
 
 
+def test_query_steps_start_no_python_thread_per_step(query: ZenohTransport,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """zenoh-python's default callback starts a Python thread for each get: at 15 Hz a
+    thread a step, which took half a fleet generator's CPU. Each step's reply must run on
+    zenoh's own thread instead."""
+    import threading
+
+    starts: list[str] = []
+    start = threading.Thread.start
+
+    def counting_start(self: threading.Thread) -> None:
+        starts.append(self.name)
+        start(self)
+
+    monkeypatch.setattr(threading.Thread, "start", counting_start)
+    for t in range(20):
+        r = query.step(req("no-thread-per-step", t))
+        assert r["t"] == t
+    assert starts == []
+
+
 def test_encoding_is_sniffed_when_unset(raw: Raw) -> None:
     body = req("sniff-1", 0)
     ok, payload, enc = raw.get("skeptic/robot/step", msgpack.packb(body))

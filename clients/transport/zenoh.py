@@ -188,7 +188,10 @@ class ZenohTransport(Transport):
             kw.update(payload=payload, encoding=self.content_type)
         if self.attachment is not None:
             kw["attachment"] = self.attachment
-        self.session.get(key, zenoh.handlers.Callback(on_reply, on_final), **kw)
+        # indirect=False: the callbacks run on zenoh's network thread; zenoh-python's default
+        # starts a Python thread for every get, one a step (a fleet generator spent half its
+        # CPU on it); these only decode an answer and complete the Pending
+        self.session.get(key, zenoh.handlers.Callback(on_reply, on_final, indirect=False), **kw)
         return pending
 
     def _query(self, key: str, payload: bytes | None = None,
