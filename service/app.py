@@ -38,6 +38,7 @@ from service.protocol import (
     EpisodeSummary,
     ProtocolError,
     StepResponse,
+    default_deadline,
 )
 from service.runtime import Runtime
 from service.wire import (
@@ -125,11 +126,6 @@ class TokenGuard:
         await self.app(scope, receive, send)
 
 
-def _default_deadline(body: bytes) -> bool:
-    """A step that names no deadline of its own: admission can decide it before the parse."""
-    return b"deadline_ms" not in body
-
-
 def _is_step(scope: Scope) -> bool:
     return scope["type"] == "http" and scope["path"] == ROUTE_STEP and scope["method"] == "POST"
 
@@ -195,7 +191,7 @@ class StepRoute:
         own only when the precheck refuses: a 25 KB search costs 8 us."""
         engine = self.runtime.engine
         refusal = engine.precheck(count=False)
-        if refusal is None or not _default_deadline(body):
+        if refusal is None or not default_deadline(body):
             return None
         self.runtime.metrics.refused("deadline")
         return refusal
@@ -265,7 +261,7 @@ class StepRoute:
             return self._failed(e)
         if refusal is None:  # its place held (given back if it names a deadline of its own)
             return lambda: self._admit(headers, body, arrival, client, True)
-        if not _default_deadline(body):  # its own deadline decides, after the parse
+        if not default_deadline(body):  # its own deadline decides, after the parse
             return lambda: self._admit(headers, body, arrival, client, False)
         rt.metrics.refused("deadline")
         return self._failed(refusal)  # not raised: no traceback, no cycle

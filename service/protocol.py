@@ -539,6 +539,13 @@ _SNIFFED = ("", "zenoh/bytes", "zenoh/string", "text/plain", "application/octet-
 _MSGPACK_MAPS = frozenset([*range(0x80, 0x90), 0xDE, 0xDF])
 
 
+def default_deadline(body: bytes) -> bool:
+    """A step body that names no deadline of its own, so admission can decide it on the
+    default deadline before the parse (a false "no" only costs a parse: the bytes may be
+    anywhere, an image's included)."""
+    return b"deadline_ms" not in body
+
+
 def content_type_of(encoding: str | None, payload: bytes) -> str:
     """JSON or msgpack for a transport without content types (zenoh): the encoding if it names
     one, else the payload's first byte (a msgpack map marker means msgpack, anything else JSON,

@@ -30,14 +30,18 @@ encoding; errors are always the JSON error body of HTTP, `{"error": {"code", "me
 for the pub/sub path (with `episode_id` and `t` when the request let them be read), so that a
 client never waits for an answer that will not come.
 
-Zenoh runs its callbacks on its own threads; they only enqueue. One worker thread takes requests
-in the order they were enqueued, runs the filter and replies or publishes, so that a slow step
-never stalls zenoh's network threads. Order holds per key (each declaration's callbacks run on
-one thread, in arrival order); between keys, say a pub/sub request and a query sent right after
-it, the two callback threads may enqueue in either order, so a client ends an episode only after
-its steps were answered (clients.transport.loop does). A Query object stays valid after its
-callback returns: the worker replies and then drops it, which finalises the query for the
-querier (a query dropped without a reply ends with no answer, never with a hang).
+Zenoh runs its callbacks on its own threads; they stamp a step's arrival, screen it and enqueue.
+The screen is the HTTP front's: a default-deadline step that admission would refuse now is
+refused there and then, before it is queued or parsed, so that a refusal does not wait behind
+the answers the worker is sending (refusal p99 13 to 29 ms at 192 Franka robots when it did).
+One worker thread takes requests in the order they were enqueued, runs the filter and replies or
+publishes, so that a slow step never stalls zenoh's network threads. Order holds per key (each
+declaration's callbacks run on one thread, in arrival order); between keys, say a pub/sub request
+and a query sent right after it, the two callback threads may enqueue in either order, so a
+client ends an episode only after its steps were answered (clients.transport.loop does). A Query
+object stays valid after its callback returns: the worker replies and then drops it, which
+finalises the query for the querier (a query dropped without a reply ends with no answer, never
+with a hang).
 """
 
 from __future__ import annotations
@@ -53,7 +57,7 @@ import threading
 import time
 import weakref
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import zenoh
 
@@ -67,6 +71,7 @@ from service.protocol import (
     ProtocolError,
     content_type_of,
     decode_body,
+    default_deadline,
     encode_body,
 )
 from service.runtime import Runtime
@@ -152,6 +157,17 @@ def _peek_ids(payload: bytes) -> dict[str, Any]:
     eid, t = data.get("episode_id"), data.get("t")
     return {"episode_id": eid if isinstance(eid, str) else None,
             "t": t if isinstance(t, int) and not isinstance(t, bool) else None}
+
+
+class _Step(NamedTuple):
+    """A step query or request sample as the callback screened it."""
+
+    origin: Any
+    """The zenoh.Query or zenoh.Sample."""
+    arrival: float
+    """When the callback saw it (time.perf_counter): its deadline runs from here."""
+    held: bool
+    """It holds a place from `engine.precheck(hold=True)`, given up at submit or release."""
 
 
 def _bytes(x: zenoh.ZBytes | None) -> bytes:
@@ -324,8 +340,43 @@ class ZenohEndpoint:
         limit = self.settings.max_pending * (1 if kind in ("step", "request") else 2)
         if waiting >= limit:
             self.runtime.metrics.refused("zenoh_queue")
-            kind = "overloaded_request" if kind == "request" else "overloaded_query"
+            if kind in ("step", "request"):  # refused from here, not queued behind the rest
+                self._refuse_here(kind, obj, self._overloaded())
+                return
+            kind = "overloaded_query"
+        elif kind in ("step", "request"):
+            obj = self._screen(kind, obj)
+            if obj is None:
+                return
         self._inbox.put((kind, obj))
+
+    def _screen(self, kind: str, obj: Any) -> _Step | None:
+        """A step's arrival, and admission's verdict on the default deadline before the queue:
+        None when it was refused here (the refusal sent). Only an authorised step of a shard
+        served here is screened; the worker answers the others as before."""
+        arrival = time.perf_counter()
+        if not self._authorized(obj.attachment) or self._not_owner(str(obj.key_expr)):
+            return _Step(obj, arrival, False)
+        engine = self.runtime.engine
+        refusal = engine.precheck(hold=True, count=False)
+        if refusal is None:
+            return _Step(obj, arrival, True)
+        payload = _bytes(obj.payload)
+        if not default_deadline(payload):  # its own deadline decides, after the parse
+            return _Step(obj, arrival, False)
+        self.runtime.metrics.refused("deadline")
+        self._refuse_here(kind, obj, refusal)
+        return None
+
+    def _refuse_here(self, kind: str, obj: Any, e: ProtocolError) -> None:
+        """A step refused on the callback's thread: the error reply, or on `action`."""
+        if kind == "step":
+            try:
+                self._reply_err(obj, e)
+            finally:
+                obj.drop()
+        else:
+            self._publish_error(e, _bytes(obj.payload), base_of(str(obj.key_expr)))
 
     # -- the worker ----------------------------------------------------------------------------
 
@@ -337,7 +388,6 @@ class ZenohEndpoint:
                     "model": self._model_query, "health": self._health_query,
                     "episode": self._episode_query, "answer": self._deliver,
                     "overloaded_query": self._overloaded_query,
-                    "overloaded_request": self._overloaded_sample,
                     "fleet": self._fleet_item, "join": self._join_item,
                     "unserve": lambda _: self.fleet.stop()}
         stopping = False
@@ -358,8 +408,9 @@ class ZenohEndpoint:
             except Exception:  # the worker never dies on a request
                 self._log(kind, "zenoh %s handler failed", kind, exc_info=True)
             finally:
-                if isinstance(obj, zenoh.Query) and not deferred:
-                    obj.drop()  # finalise now: the querier stops waiting for more replies
+                query = obj.origin if isinstance(obj, _Step) else obj
+                if isinstance(query, zenoh.Query) and not deferred:
+                    query.drop()  # finalise now: the querier stops waiting for more replies
 
     def _count_error(self, e: ProtocolError) -> None:
         self.runtime.metrics.error(e.code)
@@ -382,16 +433,17 @@ class ZenohEndpoint:
         query.reply(key, encode_body(data, ctype), encoding=ctype, express=True)
 
     def _submit(self, origin: Any, key: str, payload: bytes, encoding: str | None,
-                attachment: zenoh.ZBytes | None) -> bool:
+                attachment: zenoh.ZBytes | None, arrival: float, held: bool) -> bool:
         """Hand one step to the engine; its answer comes back to this thread as an "answer"
         item. Returns False when it was refused at once (the refusal is already sent)."""
-        arrival = time.perf_counter()
         try:
             if not self._authorized(attachment):
+                if held:
+                    self.runtime.engine.release()
                 raise self._unauthorized()
             ctype = content_type_of(encoding, payload)
             fut = self.runtime.submit(payload, ctype, arrival=arrival, reply_type=ctype,
-                                      client=self._client(attachment))
+                                      client=self._client(attachment), screened=held)
         except ProtocolError as e:
             self._refuse(origin, e, payload)
             return False
@@ -455,23 +507,29 @@ class ZenohEndpoint:
             assert self._session is not None
             self._session.put(key, body, encoding=encoding, express=True)
 
-    def _step_query(self, query: zenoh.Query) -> bool:
+    def _step_query(self, step: _Step) -> bool:
+        query = step.origin
         key = str(query.key_expr)
         moved = self._not_owner(key)
-        if moved is not None:
+        if moved is not None:  # the shard left since the screen
+            if step.held:
+                self.runtime.engine.release()
             self._reply_err(query, moved)
             return False
         return self._submit(query, key, _bytes(query.payload), _encoding(query.encoding),
-                            query.attachment)
+                            query.attachment, step.arrival, step.held)
 
-    def _request_sample(self, sample: zenoh.Sample) -> bool:
+    def _request_sample(self, step: _Step) -> bool:
+        sample = step.origin
         key = str(sample.key_expr)
         moved = self._not_owner(key)
         if moved is not None:
+            if step.held:
+                self.runtime.engine.release()
             self._publish_error(moved, _bytes(sample.payload), base_of(key))
             return False
         self._submit(base_of(key), key, _bytes(sample.payload), _encoding(sample.encoding),
-                     sample.attachment)
+                     sample.attachment, step.arrival, step.held)
         return False
 
     def _publish_error(self, e: ProtocolError, payload: bytes, base: str) -> None:
@@ -492,10 +550,6 @@ class ZenohEndpoint:
 
     def _overloaded_query(self, query: zenoh.Query) -> None:
         self._reply_err(query, self._overloaded())
-
-    def _overloaded_sample(self, sample: zenoh.Sample) -> None:
-        self._publish_error(self._overloaded(), _bytes(sample.payload),
-                            base_of(str(sample.key_expr)))
 
     def _model_query(self, query: zenoh.Query) -> None:
         if not self._authorized(query.attachment):

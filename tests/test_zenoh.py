@@ -672,3 +672,98 @@ def test_zenoh_answers_the_http_battery_with_the_same_codes(served: Served) -> N
             assert h.get("/episodes/battery").json() == before
     finally:
         raw.session.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# the screen on zenoh's callback thread (in process)
+
+
+class _Blocker:
+    """A query-like item that holds the endpoint's worker thread inside its reply."""
+
+    key_expr = "skeptic/robot/model"
+    attachment = None
+
+    def __init__(self) -> None:
+        import threading
+
+        self.entered = threading.Event()
+        self.gate = threading.Event()
+
+    def reply(self, *_: Any, **__: Any) -> None:
+        self.entered.set()
+        self.gate.wait(10)
+
+
+@pytest.fixture
+def in_process() -> Iterator[tuple[Any, Any, zenoh.Session]]:
+    from service.runtime import Runtime, ServiceConfig
+    from service.zenoh_endpoint import ZenohEndpoint, ZenohSettings
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    rt = Runtime(ServiceConfig(bundle=TOY))
+    rt.warm_up()
+    ep = ZenohEndpoint(rt, ZenohSettings(listen=(endpoint,))).start()
+    session = zenoh.open(client_config([endpoint], mode="peer"))
+    try:
+        yield rt, ep, session
+    finally:
+        session.close()
+        ep.stop()
+        rt.close()
+
+
+def _get(session: zenoh.Session, payload: bytes, timeout: float = 5.0) -> tuple[bool, bytes]:
+    replies: queue.Queue[tuple[bool, bytes]] = queue.Queue()
+
+    def on_reply(r: zenoh.Reply) -> None:
+        ok = r.ok is not None
+        replies.put((ok, (r.ok if ok else r.err).payload.to_bytes()))
+
+    session.get("skeptic/robot/step", zenoh.handlers.Callback(on_reply, indirect=False),
+                payload=payload, encoding=MSGPACK_TYPE, timeout=timeout)
+    return replies.get(timeout=timeout + 1)
+
+
+def test_an_overloaded_zenoh_step_is_refused_before_the_busy_worker(
+        in_process: tuple[Any, Any, zenoh.Session], monkeypatch: pytest.MonkeyPatch) -> None:
+    """The refusal comes from the callback's screen while the worker is still held: it does not
+    wait behind the answers the worker is sending. Nothing was queued, no place is held."""
+    from service.engine import OverloadedError
+
+    rt, ep, session = in_process
+    blocker = _Blocker()
+    ep._inbox.put(("model", blocker))
+    assert blocker.entered.wait(5)
+    monkeypatch.setattr(rt.engine, "precheck", lambda hold=False, count=True: OverloadedError(
+        "at capacity (test)", retry_after=0.1))
+    try:
+        ok, raw = _get(session, msgpack.packb(req("screened-out", 0)))
+        assert not ok and not blocker.gate.is_set()
+        body = json.loads(raw)
+        assert body["status"] == 503 and body["error"]["code"] == "overloaded"
+        assert ep._inbox.qsize() == 0 and rt.engine._screened == 0
+        # a step naming a deadline of its own is not refused on the default one: it is queued
+        ep_queue_before = ep._inbox.qsize()
+        replies: queue.Queue[bool] = queue.Queue()
+        session.get("skeptic/robot/step", zenoh.handlers.Callback(
+            lambda r: replies.put(r.ok is not None), indirect=False),
+            payload=msgpack.packb(req("own-deadline", 0, deadline_ms=500.0)),
+            encoding=MSGPACK_TYPE, timeout=5.0)
+        deadline = time.monotonic() + 5
+        while ep._inbox.qsize() == ep_queue_before and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert ep._inbox.qsize() == ep_queue_before + 1
+    finally:
+        blocker.gate.set()
+    monkeypatch.undo()
+    assert replies.get(timeout=5) is True  # answered once the worker was free
+
+
+def test_a_screened_zenoh_step_gives_its_place_back_once_answered(
+        in_process: tuple[Any, Any, zenoh.Session]) -> None:
+    rt, _, session = in_process
+    for t in range(3):
+        ok, raw = _get(session, msgpack.packb(req("held-place", t)))
+        assert ok and msgpack.unpackb(raw)["t"] == t
+    assert rt.engine._screened == 0 and rt.engine.queue_depth() == 0
