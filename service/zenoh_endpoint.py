@@ -31,9 +31,10 @@ for the pub/sub path (with `episode_id` and `t` when the request let them be rea
 client never waits for an answer that will not come.
 
 Zenoh runs its callbacks on its own threads; they stamp a step's arrival, screen it and enqueue.
-The screen is the HTTP front's: a default-deadline step that admission would refuse now is
-refused there and then, before it is queued or parsed, so that a refusal does not wait behind
-the answers the worker is sending (refusal p99 13 to 29 ms at 192 Franka robots when it did).
+The screen is the HTTP front's: a default-deadline step that admission would refuse now, or one
+that finds the inbox full, is refused there and then, before it is queued or parsed, so that a
+refusal does not wait behind the answers the worker is sending (refusal p99 at 192 Franka robots
+8 to 9 ms, against 19 to 23 ms when refusals were queued).
 One worker thread takes requests in the order they were enqueued, runs the filter and replies or
 publishes, so that a slow step never stalls zenoh's network threads. Order holds per key (each
 declaration's callbacks run on one thread, in arrival order); between keys, say a pub/sub request
@@ -437,11 +438,14 @@ class ZenohEndpoint:
         """Hand one step to the engine; its answer comes back to this thread as an "answer"
         item. Returns False when it was refused at once (the refusal is already sent)."""
         try:
-            if not self._authorized(attachment):
-                if held:
+            try:
+                if not self._authorized(attachment):
+                    raise self._unauthorized()
+                ctype = content_type_of(encoding, payload)
+            except BaseException:
+                if held:  # from here on runtime.submit gives the place back, whatever happens
                     self.runtime.engine.release()
-                raise self._unauthorized()
-            ctype = content_type_of(encoding, payload)
+                raise
             fut = self.runtime.submit(payload, ctype, arrival=arrival, reply_type=ctype,
                                       client=self._client(attachment), screened=held)
         except ProtocolError as e:

@@ -767,3 +767,10 @@ def test_a_screened_zenoh_step_gives_its_place_back_once_answered(
         ok, raw = _get(session, msgpack.packb(req("held-place", t)))
         assert ok and msgpack.unpackb(raw)["t"] == t
     assert rt.engine._screened == 0 and rt.engine.queue_depth() == 0
+    # refused before it reached the engine (an encoding neither JSON nor msgpack): given back too
+    replies: queue.Queue[bytes] = queue.Queue()
+    session.get("skeptic/robot/step", zenoh.handlers.Callback(
+        lambda r: replies.put(r.err.payload.to_bytes()), indirect=False),
+        payload=msgpack.packb(req("held-place", 3)), encoding="text/csv", timeout=5.0)
+    assert json.loads(replies.get(timeout=6))["error"]["code"] == "unsupported_media_type"
+    assert rt.engine._screened == 0
