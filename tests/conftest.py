@@ -88,6 +88,22 @@ def client(make_client: Callable[..., TestClient]) -> TestClient:
     return make_client()
 
 
+def count_thread_starts(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """From now on, the name of every Python thread started in this process (zenoh-python's
+    default callbacks start one each: a thread a step, if a get is given one)."""
+    import threading
+
+    starts: list[str] = []
+    start = threading.Thread.start
+
+    def counting_start(self: threading.Thread) -> None:
+        starts.append(self.name)
+        start(self)
+
+    monkeypatch.setattr(threading.Thread, "start", counting_start)
+    return starts
+
+
 def step_body(
     episode: str = "ep-1",
     t: int = 0,

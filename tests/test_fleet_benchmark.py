@@ -33,7 +33,7 @@ from clients.launch import ServiceProcess, free_port
 from service.bundle import read_manifest
 from service.protocol import MSGPACK_TYPE, parse_step_request
 from service.validation import check_step
-from tests.conftest import TOY
+from tests.conftest import TOY, count_thread_starts
 
 T_VALUES = (0, 1, 127, 128, 255, 65535, 65536, 123456789, 2**32 - 1)
 
@@ -284,19 +284,10 @@ def test_live_zenoh_runs_match_the_services_metrics(tmp_path: Path,
                                                     monkeypatch: pytest.MonkeyPatch) -> None:
     """... and the generator starts no Python thread per get (zenoh-python's default callback
     does: that was half its CPU over zenoh)."""
-    import threading
-
-    starts: list[str] = []
-    start = threading.Thread.start
-
-    def counting_start(self: threading.Thread) -> None:
-        starts.append(self.name)
-        start(self)
-
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with ServiceProcess(TOY, extra_args=["--zenoh-listen", endpoint]) as svc:
         assert _steps_in_metrics(svc.url) == 0
-        monkeypatch.setattr(threading.Thread, "start", counting_start)
+        starts = count_thread_starts(monkeypatch)
         totals = 0
         for path in ("query", "pubsub"):
             out = tmp_path / f"{path}.json"

@@ -32,7 +32,7 @@ from clients.transport.zenoh import content_type_of as client_content_type
 from service import __main__ as service_cli
 from service.protocol import JSON_TYPE, MSGPACK_TYPE, Diagnostics, StepResponse
 from service.zenoh_endpoint import content_type_of
-from tests.conftest import ROOT, TOY, step_body
+from tests.conftest import ROOT, TOY, count_thread_starts, step_body
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -141,16 +141,7 @@ def test_query_steps_start_no_python_thread_per_step(query: ZenohTransport,
     """zenoh-python's default callback starts a Python thread for each get: at 15 Hz a
     thread a step, which took half a fleet generator's CPU. Each step's reply must run on
     zenoh's own thread instead."""
-    import threading
-
-    starts: list[str] = []
-    start = threading.Thread.start
-
-    def counting_start(self: threading.Thread) -> None:
-        starts.append(self.name)
-        start(self)
-
-    monkeypatch.setattr(threading.Thread, "start", counting_start)
+    starts = count_thread_starts(monkeypatch)
     for t in range(20):
         r = query.step(req("no-thread-per-step", t))
         assert r["t"] == t
