@@ -56,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refuse a bundle whose manifest.sig does not verify against this "
                         "ed25519 public key (committed bundles: "
                         "keys/skeptic-bundles.pub)")
+    p.add_argument("--allow-weak-bundle", action="store_true",
+                   help="serve a bundle whose held-out quality verdict is weak (refused "
+                        "otherwise); answers, GET /model and /metrics then say it is weak")
     p.add_argument("--host", default=d.host, help="bind address (default: loopback only)")
     p.add_argument("--port", type=int, default=d.port)
     p.add_argument("--log-dir", type=Path, default=None, help="audit logs, one JSONL per episode")
@@ -241,7 +244,8 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
                 "not --zenoh-listen")
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
     return ServiceConfig(
-        bundle=a.bundle, trusted_key=a.trusted_key, host=a.host, port=a.port, log_dir=a.log_dir,
+        bundle=a.bundle, trusted_key=a.trusted_key, allow_weak_bundle=a.allow_weak_bundle,
+        host=a.host, port=a.port, log_dir=a.log_dir,
         filter=a.filter,
         token_file=a.token_file, ttl_seconds=a.ttl, max_episodes=a.max_episodes,
         max_episodes_per_client=a.max_episodes_per_client, delta=a.delta,

@@ -44,6 +44,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from service.aci import ACIConfig
+from service.bundle_quality import QualityRecord, Verdict, verdict_of
 from service.signature import (
     MANIFEST_NAME,
     SignatureError,
@@ -240,6 +241,12 @@ class Manifest(_Model):
     filter: FilterDefaults
     calibration: CalibrationRecord = Field(default_factory=CalibrationRecord)
     training: TrainingRecord = Field(default_factory=TrainingRecord)
+    quality: QualityRecord | None = None
+    """Held-out quality and its verdict (service/bundle_quality.py); None: unknown."""
+
+    @property
+    def quality_verdict(self) -> Verdict:
+        return verdict_of(self.quality)
 
     @field_validator("format_version")
     @classmethod

@@ -2,7 +2,7 @@
 with? For bundles exported by training/ and, above all, by world models trained elsewhere
 (docs/bundle.md is the contract).
 
-Checks, each printed PASS, FAIL or SKIP with what was found, exit code 1 on any FAIL:
+Checks, each printed PASS, FAIL, WARN or SKIP with what was found, exit code 1 on any FAIL:
 
 - manifest: manifest.json parses against the schema (service/bundle.py);
 - signature: manifest.sig verifies over the manifest's digest with --key (service/signature.py);
@@ -16,7 +16,11 @@ Checks, each printed PASS, FAIL or SKIP with what was found, exit code 1 on any 
   the layout, and the compared and perturbed coordinates are where the layout says;
 - gradient: the value graphs' dV/dfeat agrees with central finite differences of V, and V is
   finite over the ball of radius q_max on the perturbed coordinates;
-- policy: safety actions are finite and inside the action bounds.
+- policy: safety actions are finite and inside the action bounds;
+- quality: the manifest's held-out quality verdict (service/bundle_quality.py). A weak bundle
+  FAILs, naming each metric, its value and its threshold; a bundle without the block is WARN
+  (unknown: never judged, so not taken as good). `--allow-weak` turns a weak verdict into WARN,
+  for an operator who serves it knowingly.
 
 No torch: numpy and onnxruntime, like the service.
 """
@@ -32,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from service.bundle import Bundle, BundleError, Manifest, _read_manifest_bytes, read_manifest
+from service.bundle_quality import explain
 from service.signature import SIGNATURE_NAME, SignatureError, load_public_key, manifest_digest
 from service.signature import verify as verify_signature
 
@@ -45,7 +50,7 @@ V is mostly rounding)."""
 @dataclass
 class Check:
     name: str
-    status: str  # PASS, FAIL, SKIP
+    status: str  # PASS, FAIL, WARN, SKIP
     detail: str
 
     def line(self) -> str:
@@ -59,6 +64,9 @@ class Report:
     def add(self, name: str, ok: bool | None, detail: str) -> None:
         self.checks.append(Check(name, "SKIP" if ok is None else "PASS" if ok else "FAIL",
                                  detail))
+
+    def warn(self, name: str, detail: str) -> None:
+        self.checks.append(Check(name, "WARN", detail))
 
     @property
     def ok(self) -> bool:
@@ -232,7 +240,21 @@ def check_policy(b: Bundle, feat: np.ndarray | None, rng: np.random.Generator,
              f"{a.max(0).tolist()}"))
 
 
-def check(bundle_dir: Path, key: Path | None = None, seed: int = 0) -> Report:
+def check_quality(m: Manifest, r: Report, allow_weak: bool = False) -> None:
+    """The held-out verdict: weak fails (or warns when allowed), unknown warns."""
+    words = explain(m.name, m.quality)
+    if m.quality is None:
+        r.warn("quality", words)
+    elif m.quality.verdict == "usable":
+        r.add("quality", True, words)
+    elif allow_weak:
+        r.warn("quality", words + "; allowed by --allow-weak")
+    else:
+        r.add("quality", False, words)
+
+
+def check(bundle_dir: Path, key: Path | None = None, seed: int = 0,
+          allow_weak: bool = False) -> Report:
     r = Report()
     root = Path(bundle_dir)
     try:
@@ -242,6 +264,7 @@ def check(bundle_dir: Path, key: Path | None = None, seed: int = 0) -> Report:
         return r
     r.add("manifest", True, f"{manifest.name} {manifest.version}: {len(manifest.networks)} "
           f"networks ({', '.join(manifest.networks)})")
+    check_quality(manifest, r, allow_weak)
     _, raw = _read_manifest_bytes(root)
     digest = manifest_digest(raw)
     if key is not None:
@@ -293,14 +316,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     c.add_argument("--key", type=Path, default=None, metavar="PUB",
                    help="trusted public key (PEM): the signature must verify with it")
     c.add_argument("--seed", type=int, default=0, help="seed of the random test inputs")
+    c.add_argument("--allow-weak", action="store_true",
+                   help="report a weak quality verdict as WARN instead of FAIL")
     args = ap.parse_args(argv)
     if not args.bundle.is_dir():
         ap.error(f"{args.bundle} is not a folder")
-    report = check(args.bundle, args.key, args.seed)
+    report = check(args.bundle, args.key, args.seed, args.allow_weak)
     for ch in report.checks:
         print(ch.line())
     failed = sum(ch.status == "FAIL" for ch in report.checks)
-    print(f"{args.bundle}: " + ("PASS" if report.ok else f"FAIL ({failed} check(s) failed)"))
+    warned = sum(ch.status == "WARN" for ch in report.checks)
+    tail = f", {warned} warning(s)" if warned else ""
+    print(f"{args.bundle}: " + ("PASS" + tail if report.ok else
+                                f"FAIL ({failed} check(s) failed{tail})"))
     return 0 if report.ok else 1
 
 

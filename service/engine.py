@@ -263,6 +263,7 @@ class StepEngine:
         bundle_name: str,
         bundle_version: str,
         bundle_digest: str = "",
+        bundle_quality: str = "unknown",
         config: EngineConfig | None = None,
         audit: AuditLog | None = None,
         metrics: Metrics | None = None,
@@ -273,6 +274,8 @@ class StepEngine:
         self.bundle_name = bundle_name
         self.bundle_version = bundle_version
         self.bundle_digest = bundle_digest
+        self.bundle_quality = bundle_quality
+        """Every answer's diagnostics carry it, so a weak bundle is visible on the robot."""
         self.config = config or EngineConfig()
         self.audit = audit
         self.metrics = metrics or Metrics()
@@ -623,13 +626,15 @@ class StepEngine:
                                             "observation")
                 continue
             decision, state = res
+            diagnostics = decision.diagnostics()
+            diagnostics["bundle_quality"] = self.bundle_quality
             response = {
                 "episode_id": job.req.episode_id,
                 "t": job.req.t,
                 "action": [float(x) for x in decision.action.reshape(-1)],
                 "intervened": decision.intervened,
                 "source": "safety" if decision.intervened else "nominal",
-                "diagnostics": decision.diagnostics(),
+                "diagnostics": diagnostics,
                 "restarted": p.restarted,
                 "gap": p.gap,
                 "latency_ms": (self.clock() - job.arrival) * 1e3,

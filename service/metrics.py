@@ -100,6 +100,15 @@ class Metrics:
             "skeptic_fleet_shard_moves_total", "Shards this worker started (in) or stopped "
             "(out) serving", ["direction"], registry=r)
 
+    def bundle(self, name: str, version: str, quality: str) -> None:
+        """The loaded bundle and its held-out quality verdict (usable, weak or unknown), as an
+        info-style gauge: a dashboard shows a weak bundle in red without parsing /model."""
+        Gauge("skeptic_bundle_info", "The bundle served (value 1) and its quality verdict",
+              ["name", "version", "quality"], registry=self.registry).labels(
+                  name, version, quality).set(1)
+        Gauge("skeptic_bundle_weak", "1 when the served bundle's quality verdict is weak",
+              registry=self.registry).set(1.0 if quality == "weak" else 0.0)
+
     def filter_children(self, name: str) -> _FilterChildren:
         """A filter's labelled histograms, looked up once (a `labels()` call per step was a
         measurable share of a batch's Python)."""

@@ -119,6 +119,8 @@ class Diagnostics(_Model):
     """ACoFi: max(Q(z_{t-1}, a_{t-1}) - R_{t-1}, 0), the critic's Bellman residual."""
     ood_score: float | None = None
     """UNISafe: the Jensen-Renyi divergence of the dynamics ensemble for (z_t, a_nom)."""
+    bundle_quality: Literal["usable", "weak", "unknown"] = "unknown"
+    """The served bundle's held-out quality verdict (weak only with --allow-weak-bundle)."""
 
 
 class StepResponse(_Model):

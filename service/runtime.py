@@ -19,6 +19,7 @@ import numpy as np
 from service.audit import DEFAULT_SEGMENT_BYTES, AuditLog
 from service.auth import Tokens
 from service.bundle import Bundle, BundleError, Manifest, SessionOptions
+from service.bundle_quality import explain
 from service.collector import YOUNG_THRESHOLD
 from service.engine import Answer, EngineConfig, StepEngine
 from service.episodes import EpisodeStore, StoreConfig
@@ -46,6 +47,9 @@ class ServiceConfig:
     bundle: Path = Path("exported_models/toy")
     trusted_key: Path | None = None
     """Public key (PEM) the bundle's signature must verify against; None loads it unverified."""
+    allow_weak_bundle: bool = False
+    """Serve a bundle whose held-out quality verdict is weak (refused otherwise); every answer,
+    GET /model and /metrics then say that it is weak."""
     host: str = "127.0.0.1"
     port: int = 8000
     log_dir: Path | None = None
@@ -149,6 +153,15 @@ class Runtime:
             trusted_key=config.trusted_key,
         )
         m = self.bundle.manifest
+        self.quality = m.quality_verdict
+        if self.quality == "weak" and not config.allow_weak_bundle:
+            raise BundleError(explain(m.name, m.quality) + ". Refit it (python -m training fit "
+                              "prints what fell short), or start the service with "
+                              "--allow-weak-bundle to serve it knowingly")
+        if self.quality != "usable":
+            log.warning("%s%s", explain(m.name, m.quality),
+                        "; served because of --allow-weak-bundle" if self.quality == "weak"
+                        else "")
         if not self.bundle.verified:
             log.warning("bundle %s %s (digest %s) is unverified: no --trusted-key", m.name,
                         m.version, self.bundle.digest[:16])
@@ -174,6 +187,7 @@ class Runtime:
         self.quick = QuickStep(m)
         """The common msgpack step in one pass; None sends a body the general way."""
         self.metrics = Metrics()
+        self.metrics.bundle(m.name, m.version, self.quality)
         self.audit = (AuditLog(config.log_dir, fsync=config.fsync,
                                segment_bytes=config.audit_segment_bytes)
                       if config.log_dir else None)
@@ -191,7 +205,7 @@ class Runtime:
         )
         self.engine = StepEngine(
             self.filter, self.store, bundle_name=m.name, bundle_version=m.version,
-            bundle_digest=self.bundle.digest,
+            bundle_digest=self.bundle.digest, bundle_quality=self.quality,
             config=EngineConfig(max_batch=config.max_batch, deadline_ms=config.deadline_ms,
                                 linger_ms=config.linger_ms, slack_ms=config.slack_ms,
                                 cost_quantile=config.cost_quantile,
@@ -286,6 +300,9 @@ class Runtime:
             "digest": self.bundle.digest,
             "verified": self.bundle.verified,
             "signer": self.bundle.signer,
+            "quality": {"verdict": self.quality, "summary": explain(m.name, m.quality),
+                        "record": None if m.quality is None
+                        else m.quality.model_dump(mode="json")},
             "observation": {
                 o.name: {"shape": o.shape, "dtype": o.dtype, "low": o.low, "high": o.high}
                 for o in m.observation

@@ -38,7 +38,9 @@ def test_the_committed_bundles_pass_every_check(name: str) -> None:
         capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     lines = r.stdout.splitlines()
-    assert lines[-1].endswith(": PASS")
+    assert lines[-1].split(": ", 1)[1].startswith("PASS")
+    quality = [line for line in lines if "  quality" in line]
+    assert len(quality) == 1 and not quality[0].startswith("FAIL")
     for part in ("manifest", "signature", "files", "signatures", "latent", "run", "gradient",
                  "policy"):
         assert any(line.startswith("PASS") and f"  {part}" in line for line in lines), part
@@ -55,7 +57,7 @@ def test_a_tampered_network_fails_with_the_file_named(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "service.bundle", "check", str(b)],
                        capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 1
-    assert "FAIL  files" in r.stdout and "FAIL (1 check(s) failed)" in r.stdout
+    assert "FAIL  files" in r.stdout and "FAIL (1 check(s) failed" in r.stdout
 
 
 def test_an_edited_manifest_fails_the_signature(tmp_path: Path) -> None:
