@@ -19,6 +19,7 @@ import logging
 import math
 import re
 import signal
+import socket
 import sys
 import threading
 from pathlib import Path
@@ -30,6 +31,7 @@ from service.collector import settle
 from service.filters import MAX_ERROR_STEPS
 from service.protocol import FILTERS, MAX_OBS_AGE
 from service.runtime import DEFAULT_ACI_WINDOW, Runtime, ServiceConfig
+from service.watchdog import Watchdog, WatchdogSettings, engine_probe
 from service.wire import ANY_ROBOT, ROBOT_PATTERN
 
 _ENDPOINT = re.compile(r"^(?P<proto>[a-z][a-z0-9+-]*)/(?P<addr>\S+)$")
@@ -174,6 +176,22 @@ def build_parser() -> argparse.ArgumentParser:
     z.add_argument("--fleet", default=None, metavar="NAME",
                    help="join fleet NAME: serve the shards of skeptic/fleet/NAME/shard/<k>/... "
                         "this worker owns among the live workers (instead of --robot)")
+    z.add_argument("--zenoh-lease-ms", type=int, default=d.zenoh_lease_ms, metavar="MS",
+                   help="zenoh lease: the router drops a session silent this long (a dead "
+                        "host, dropped packets, a stopped process) and its fleet tokens, so "
+                        "its shards move (default: %(default)s; zenoh's own is 10000)")
+    z.add_argument("--fleet-settle", type=float, default=d.fleet_settle, metavar="S",
+                   help="seconds a fresh shard claim must stand unchallenged before it is "
+                        "served; above how long liveliness news takes to reach every worker "
+                        "(default: %(default)s)")
+    p.add_argument("--stall-timeout", type=float, default=d.stall_timeout, metavar="S",
+                   help="a watchdog thread withdraws this worker (zenoh tokens and shards; "
+                        "/health/ready answers 503) when its inference or zenoh loop made no "
+                        "progress this long with work waiting, or the process was stopped "
+                        "(default: %(default)s)")
+    p.add_argument("--rejoin-after", type=float, default=d.rejoin_after, metavar="S",
+                   help="seconds of progress after such a stall before the worker serves "
+                        "again (default: %(default)s)")
     z.add_argument("--fleet-worker", default=None, metavar="NAME",
                    help="this worker's name in the fleet, unique in it (default: its zenoh "
                         "session id; a pod or host name reads better in logs)")
@@ -233,10 +251,15 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
             p.error(f"--fleet {a.fleet!r} is not 1 to 64 of [A-Za-z0-9_.-]")
         if not zenoh_on:
             p.error("--fleet needs a zenoh endpoint (--zenoh-connect to the fleet's router)")
-        if a.fleet_worker is not None and not re.fullmatch(ROBOT_PATTERN, a.fleet_worker):
-            p.error(f"--fleet-worker {a.fleet_worker!r} is not 1 to 64 of [A-Za-z0-9_.-]")
         if a.robot != ServiceConfig().robot:
             p.error("--fleet and --robot exclude each other: a fleet worker serves shards")
+    if a.fleet_worker is not None and not re.fullmatch(ROBOT_PATTERN, a.fleet_worker):
+        p.error(f"--fleet-worker {a.fleet_worker!r} is not 1 to 64 of [A-Za-z0-9_.-]")
+    if not 10 <= a.zenoh_lease_ms <= 3_600_000:
+        p.error(f"--zenoh-lease-ms must be in [10, 3600000] (got {a.zenoh_lease_ms})")
+    for name in ("fleet_settle", "stall_timeout", "rejoin_after"):
+        if not getattr(a, name) > 0:
+            p.error(f"--{name.replace('_', '-')} must be > 0")
     if not a.http and not zenoh_on:
         p.error("--no-http needs a zenoh endpoint (--zenoh-listen or --zenoh-connect)")
     if a.zenoh_mode == "client" and (a.zenoh_listen or not a.zenoh_connect):
@@ -265,7 +288,8 @@ def parse_args(argv: list[str] | None = None) -> ServiceConfig:
         max_connections=a.max_connections or a.max_episodes + 64, http=a.http,
         zenoh_listen=tuple(a.zenoh_listen), zenoh_connect=tuple(a.zenoh_connect),
         zenoh_mode=a.zenoh_mode, zenoh_multicast=a.zenoh_multicast, robot=a.robot,
-        fleet=a.fleet, fleet_worker=a.fleet_worker,
+        fleet=a.fleet, fleet_worker=a.fleet_worker, zenoh_lease_ms=a.zenoh_lease_ms,
+        fleet_settle=a.fleet_settle, stall_timeout=a.stall_timeout, rejoin_after=a.rejoin_after,
     )
 
 
@@ -299,17 +323,29 @@ def main(argv: list[str] | None = None) -> int:
         settings = ZenohSettings(listen=config.zenoh_listen, connect=config.zenoh_connect,
                                  robot=config.robot, mode=config.zenoh_mode,
                                  multicast=config.zenoh_multicast, fleet=config.fleet,
-                                 fleet_worker=config.fleet_worker)
+                                 fleet_worker=config.fleet_worker,
+                                 fleet_settle=config.fleet_settle,
+                                 lease_ms=config.zenoh_lease_ms)
         try:
             endpoint = ZenohEndpoint(runtime, settings).start()
         except Exception as e:  # zenoh.ZError (port taken, router unreachable), ValueError
             print(f"error: zenoh: {e}", file=sys.stderr)
             return 2
         print(f"skeptic: {endpoint.describe()}", flush=True)
+    runtime.engine.worker = (endpoint.worker_id if endpoint is not None and endpoint.worker_id
+                             else config.fleet_worker or f"{socket.gethostname()}:{config.port}")
+    watchdog = Watchdog({"the inference worker": engine_probe(runtime.engine)},
+                        WatchdogSettings(stall=config.stall_timeout,
+                                         rejoin_after=config.rejoin_after),
+                        on_stall=endpoint.withdraw if endpoint is not None else None,
+                        on_recover=endpoint.rejoin if endpoint is not None else None)
+    if endpoint is not None:
+        watchdog.add("the zenoh worker", endpoint.inbox_probe)
+    watchdog.start()
     # uvicorn restores the handlers it found and re-raises the signal after its shutdown, so
     # SIGTERM reaches this handler either way and the finally below closes zenoh
     signal.signal(signal.SIGTERM, _on_signal)
-    app = create_app(runtime) if config.http else None
+    app = create_app(runtime, watchdog=watchdog) if config.http else None
     # what start-up built (the app included) is frozen before the first request
     settle(runtime.metrics.gc_pause, freeze=config.gc_freeze,
            young_threshold=config.gc_young_threshold)
@@ -337,6 +373,7 @@ def main(argv: list[str] | None = None) -> int:
     except (_TerminatedError, KeyboardInterrupt):
         pass
     finally:
+        watchdog.stop()
         if endpoint is not None:
             endpoint.stop()
         runtime.close()

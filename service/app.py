@@ -41,7 +41,9 @@ from service.protocol import (
     default_deadline,
 )
 from service.runtime import Runtime
+from service.watchdog import Watchdog
 from service.wire import (
+    EPISODE_HEADER,
     EPISODE_ID_PATTERN,
     HEALTH_PREFIX,
     JSON_TYPE,
@@ -68,6 +70,10 @@ ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 INLINE_PARSE_BYTES = 64 * 1024
 """Bodies up to this size are parsed on the event loop (a Franka msgpack step is ~25 KB and
 parses in tens of microseconds); larger ones on a worker thread."""
+
+
+EPISODE_HEADER_KEY = EPISODE_HEADER.lower().encode()
+"""How the header's name appears in ASGI's (lower-cased) headers."""
 
 
 def _headers(scope: Scope) -> dict[bytes, bytes]:
@@ -202,8 +208,11 @@ class StepRoute:
         ctype = headers.get(b"content-type", b"").decode("latin-1") or None
         accept = headers.get(b"accept", b"").decode("latin-1")
         reply = MSGPACK_TYPE if MSGPACK_TYPE in accept else JSON_TYPE
+        header = headers.get(EPISODE_HEADER_KEY)
         return self.runtime.submit(body, ctype, arrival=arrival, reply_type=reply, client=client,
-                                   screened=screened)
+                                   screened=screened,
+                                   episode_header=None if header is None
+                                   else header.decode("latin-1"))
 
     def start(self, headers: dict[bytes, bytes], body: bytes, arrival: float,
               client: str | None) -> Future[Answer]:
@@ -340,7 +349,9 @@ def _error(status: int, code: str, message: str, field: str | None = None) -> JS
                         headers={"Retry-After": "1"} if status == 503 else None)
 
 
-def create_app(runtime: Runtime) -> FastAPI:
+def create_app(runtime: Runtime, watchdog: Watchdog | None = None) -> FastAPI:
+    """`watchdog`: while it sees this worker stalled, /health/ready answers 503, so an HTTP
+    proxy's active health check takes the worker out of its ring (docker/haproxy)."""
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         if not runtime.ready:
@@ -417,6 +428,8 @@ def create_app(runtime: Runtime) -> FastAPI:
         """Ready or not; the bundle and the live episode count only to an authorised caller
         (anyone, when the service has no token)."""
         ok, why = runtime.health()
+        if ok and watchdog is not None and watchdog.stalled:
+            ok, why = False, f"stalled ({watchdog.reason}): withdrawn until it progresses again"
         if not ok:
             return _error(503, "not_ready", why)
         if runtime.tokens is not None and _client(request) is None:

@@ -277,6 +277,9 @@ class StepEngine:
         self.bundle_quality = bundle_quality
         """Every answer's diagnostics carry it, so a weak bundle is visible on the robot."""
         self.config = config or EngineConfig()
+        self.worker: str | None = None
+        """This worker's name in answers and audit lines (`owner`), beside each episode's
+        epoch: so that of two workers' records of one step, the audit says which counts."""
         self.audit = audit
         self.metrics = metrics or Metrics()
         self.clock = clock
@@ -298,6 +301,8 @@ class StepEngine:
         """Seconds a request waits in front of the engine before it is submitted (the HTTP
         event loop's lag, measured by the app): admission counts it too."""
         self._worker: threading.Thread | None = None
+        self.progressed_at = clock()
+        """When the worker last finished a batch or found nothing to do (service.watchdog)."""
         self._stopping = False
         self._idle = False
         """The worker waits for work (only then does a submit need to wake it)."""
@@ -539,6 +544,7 @@ class StepEngine:
                     if batch or (self._stopping and not self._ready):
                         break
                     self._idle = True
+                    self.progressed_at = self.clock()
                     self._cv.wait()
                     self._idle = False
                 if not batch:
@@ -571,6 +577,7 @@ class StepEngine:
                         else:
                             self._busy.pop(eid, None)
                     self._queued -= len(batch)
+                    self.progressed_at = self.clock()
                     self._batch_end = 0.0
                     self.metrics.queue_depth.set(self._queued)
             # answered only once the batch has left the queue: a robot that steps as soon as it
@@ -641,6 +648,8 @@ class StepEngine:
                 "bundle": self.bundle_name,
                 "bundle_version": self.bundle_version,
                 "bundle_digest": self.bundle_digest,
+                "owner": self.worker,
+                "epoch": p.episode.epoch,
             }
             try:
                 answers[i] = self._encode(response, job.reply_type, job.deadline)
@@ -649,8 +658,12 @@ class StepEngine:
                 continue
             c = job.checked
             if self.audit is not None:  # the audit line, only when there is a log to write
+                fence = job.req.fence
                 records.append((job.req.episode_id, {
                     "t": job.req.t,
+                    "owner": self.worker,
+                    "epoch": p.episode.epoch,
+                    "fence": None if fence is None else [fence.owner, fence.epoch],
                     "nominal_action": [float(x) for x in c.nominal.reshape(-1)],
                     "executed_action": None if c.executed is None
                     else [float(x) for x in c.executed.reshape(-1)],

@@ -26,7 +26,7 @@ import numpy as np
 
 from service.filters import FilterState, SafetyFilter
 from service.metrics import Metrics
-from service.protocol import ProtocolError, StepRequest, encode_array
+from service.protocol import Fence, ProtocolError, StepRequest, encode_array
 
 
 @dataclass
@@ -46,6 +46,8 @@ class Episode:
     """sha256 of the episode secret its first step carried (None: anyone may step it)."""
     owner: str | None = None
     """The token's client that started it (None without tokens)."""
+    epoch: int = 0
+    """This worker's ownership epoch of the episode (`new_epoch`), in every answer."""
 
     def check_owner(self, client: str | None) -> None:
         if self.owner is not None and client != self.owner:
@@ -99,6 +101,19 @@ class Plan:
     starts from the observation, since the actions before it are unknown."""
 
 
+def new_epoch(fence: Fence | None) -> int:
+    """The epoch of an episode (re)started here: above the robot's fence, so the robot accepts
+    this worker's answers and no longer any older owner's, and otherwise the wall clock in
+    microseconds, so that two owners the robot never heard of (a step written by a worker
+    whose answer never left, then retried elsewhere) are ordered by when they started it."""
+    return max(time.time_ns() // 1000, 0 if fence is None else fence.epoch + 1)
+
+
+def _stale(ep: Episode, fence: Fence | None) -> bool:
+    """The robot accepted an answer of a later owner than this state's: it moved past it."""
+    return fence is not None and fence.epoch > ep.epoch
+
+
 def _digest(secret: str) -> bytes:
     return hashlib.sha256(secret.encode()).digest()
 
@@ -133,7 +148,7 @@ class EpisodeStore:
         answer being committed at that moment, is queued and answered from the store by the
         engine's plan, as every retry of a step in flight is."""
         ep = self.episodes.get(req.episode_id)
-        if ep is None or ep.last_t != req.t:
+        if ep is None or ep.last_t != req.t or _stale(ep, req.fence):
             return None
         with self.lock:
             ep = self.episodes.get(req.episode_id)
@@ -160,6 +175,14 @@ class EpisodeStore:
             raise ProtocolError(422, "obs_too_old", f"obs_age {age} exceeds this service's "
                                 f"maximum of {limit} steps", "obs_age")
         ep = self.episodes.get(req.episode_id)
+        if ep is not None and _stale(ep, req.fence):
+            # another worker owned the episode since this state was kept (a move, and a move
+            # back): start afresh like an unknown episode rather than resume a state the robot
+            # moved past
+            ep.check_owner(client)
+            ep.check_secret(req.episode_secret)
+            self._drop(ep)
+            ep = None
         if ep is None:
             live = len(self.episodes) + pending_new
             if live >= self.config.max_episodes:
@@ -183,7 +206,8 @@ class EpisodeStore:
                 )
             ep = Episode(id=req.episode_id, filter=mode, created=now, last_seen=now,
                          secret=None if req.episode_secret is None
-                         else _digest(req.episode_secret), owner=client)
+                         else _digest(req.episode_secret), owner=client,
+                         epoch=new_epoch(req.fence))
             return Plan(ep, is_new=True, anchor=True, restarted=req.t > 0)
         assert ep.last_t is not None
         ep.check_owner(client)

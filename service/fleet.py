@@ -73,6 +73,9 @@ class Membership:
         self._subscribers: list[Any] = []
         self._gone: set[str] = set()
         """Tokens the subscribers saw deleted: an older snapshot must not bring them back."""
+        self._tok_lock = threading.Lock()
+        """Tokens are declared on the endpoint's thread and withdrawn on the watchdog's."""
+        self.withdrawn = False
 
     def start(self, timeout: float = 2.0) -> Membership:
         """Subscribe, then ask for the present tokens and wait for the answer: a worker that
@@ -92,19 +95,49 @@ class Membership:
 
     def join(self) -> None:
         """Announce this worker (once it can answer)."""
-        if self._member_token is None:
-            self._member_token = self.session.liveliness().declare_token(
-                f"{self._member_key}/{self.me}")
+        with self._tok_lock:
+            if self.withdrawn:
+                return
+            if self._member_token is None:
+                self._member_token = self.session.liveliness().declare_token(
+                    f"{self._member_key}/{self.me}")
         with self._lock:
             self._members.add(self.me)
 
+    def withdraw(self) -> None:
+        """Drop the member and every claim token at once, from any thread (service.watchdog):
+        the others see this worker gone and take its shards; nothing is declared again until
+        `rejoin`."""
+        with self._tok_lock:
+            self.withdrawn = True
+            tokens = [*self._tokens.values(), self._member_token]
+            self._tokens.clear()
+            self._member_token = None
+        for token in tokens:
+            if token is not None:
+                with contextlib.suppress(Exception):
+                    token.undeclare()
+        with self._lock:
+            self._members.discard(self.me)
+            for ws in self._claims.values():
+                ws.discard(self.me)
+
+    def rejoin(self) -> None:
+        with self._tok_lock:
+            self.withdrawn = False
+        self.join()
+
     def claim(self, shard: int) -> None:
-        if shard not in self._tokens:
-            self._tokens[shard] = self.session.liveliness().declare_token(
-                f"{self._claim_key}/{shard}/{self.me}")
+        with self._tok_lock:
+            if self.withdrawn:
+                return
+            if shard not in self._tokens:
+                self._tokens[shard] = self.session.liveliness().declare_token(
+                    f"{self._claim_key}/{shard}/{self.me}")
 
     def unclaim(self, shard: int) -> None:
-        token = self._tokens.pop(shard, None)
+        with self._tok_lock:
+            token = self._tokens.pop(shard, None)
         if token is not None:
             with contextlib.suppress(Exception):
                 token.undeclare()

@@ -86,6 +86,21 @@ class EncodedArray(_Model):
 ArrayPayload = EncodedArray | list[Any]
 
 
+OWNER_PATTERN = r"^[A-Za-z0-9_.:-]{1,64}$"
+"""A worker's name as answers carry it (`owner`): a fleet worker's name, or HOST:PORT."""
+
+
+class Fence(_Model):
+    """The owner and epoch of the last answer the robot accepted for this episode.
+
+    A worker that holds the episode at a lower epoch knows that another worker has owned it
+    since: it restarts the episode (radius q_max, `restarted`) at a higher epoch instead of
+    resuming a state the robot moved past (docs/deploy.md, "Fencing")."""
+
+    owner: str = Field(pattern=OWNER_PATTERN)
+    epoch: WireInt = Field(ge=0, le=INT64_MAX)
+
+
 class StepRequest(_Model):
     episode_id: str = Field(pattern=EPISODE_ID_PATTERN)
     t: WireInt = Field(ge=0, le=INT64_MAX)
@@ -103,6 +118,8 @@ class StepRequest(_Model):
     deadline_ms: float | None = Field(default=None, ge=MIN_DEADLINE_MS, le=60_000)
     """How long after its arrival the answer is still of use; a step that the service predicts
     it cannot answer by then is refused at once (503 overloaded). Default: the service's."""
+    fence: Fence | None = None
+    """The last answer the robot accepted (its owner and epoch); None from older clients."""
 
 
 class Diagnostics(_Model):
@@ -138,6 +155,11 @@ class StepResponse(_Model):
     bundle_version: str
     bundle_digest: str = ""
     """sha256 of the loaded bundle's manifest (which holds every network's hash)."""
+    owner: str | None = None
+    """The worker that answered (None from a service that names none)."""
+    epoch: int | None = None
+    """The answering worker's ownership epoch of this episode: higher for each new owner, so a
+    robot never executes an answer whose epoch is below one it already accepted."""
 
 
 class EpisodeSummary(_Model):

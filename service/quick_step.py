@@ -180,5 +180,8 @@ class QuickStep:
             deadline = float(deadline)
             if not MIN_DEADLINE_MS <= deadline <= MAX_DEADLINE_MS:  # NaN fails too
                 return False
-        fields.update(obs_age=age, filter=name, episode_secret=secret, deadline_ms=deadline)
+        if data.get("fence") is not None:  # rare (after a move): the general path checks it
+            return False
+        fields.update(obs_age=age, filter=name, episode_secret=secret, deadline_ms=deadline,
+                      fence=None)
         return True

@@ -26,9 +26,10 @@ from service.episodes import EpisodeStore, StoreConfig
 from service.filters import FilterSettings, SafetyFilter, StepInput
 from service.latent import LatentModel
 from service.metrics import Metrics
-from service.protocol import JSON_TYPE, MAX_OBS_AGE, parse_step_request
+from service.protocol import JSON_TYPE, MAX_OBS_AGE, ProtocolError, parse_step_request
 from service.quick_step import QuickStep
 from service.validation import StepChecker
+from service.wire import EPISODE_HEADER
 
 log = logging.getLogger("skeptic.service")
 
@@ -122,7 +123,17 @@ class ServiceConfig:
     fleet: str | None = None
     """Join this zenoh fleet: serve the shards this worker owns (service.fleet)."""
     fleet_worker: str | None = None
-    """This worker's name in the fleet (None: its zenoh session id)."""
+    """This worker's name in the fleet and in every answer's `owner` (None: its zenoh
+    session id in a fleet, else HOST:PORT)."""
+    zenoh_lease_ms: int = 1000
+    """zenoh's lease: how long the router waits on a silent session before it drops it and
+    its tokens (service.zenoh_endpoint.ZenohSettings.lease_ms)."""
+    fleet_settle: float = 0.15
+    """Seconds a fresh shard claim stands unchallenged before it is served (service.fleet)."""
+    stall_timeout: float = 0.3
+    """Seconds without progress, work waiting, before the watchdog withdraws the worker."""
+    rejoin_after: float = 2.0
+    """Seconds of progress after a stall before the worker serves again (service.watchdog)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -251,10 +262,12 @@ class Runtime:
 
     def submit(self, body: bytes, content_type: str | None, *, arrival: float | None = None,
                reply_type: str = JSON_TYPE, client: str | None = None,
-               screened: bool = False) -> Future[Answer]:
+               screened: bool = False, episode_header: str | None = None) -> Future[Answer]:
         """Parse, validate and queue one step body (raises the ProtocolError refusing it);
         `client`: the token's client, who owns the episodes it starts; `screened`: it holds
-        a place from `engine.precheck(hold=True)`, given up here whatever happens."""
+        a place from `engine.precheck(hold=True)`, given up here whatever happens;
+        `episode_header`: the X-Episode-Id a proxy routed the step by, which must name the
+        body's episode (else the step may have reached a worker that does not own it)."""
         t0 = time.perf_counter() if arrival is None else arrival
         try:
             quick = self.quick(body, content_type, self.max_body_bytes)
@@ -263,6 +276,11 @@ class Runtime:
             else:
                 req = parse_step_request(body, content_type, max_bytes=self.max_body_bytes)
                 checked = self.check(req)
+            if episode_header is not None and episode_header != req.episode_id:
+                raise ProtocolError(400, "episode_header_mismatch",
+                                    f"{EPISODE_HEADER} names another episode than the body's "
+                                    "episode_id (the proxy routed the step by the header)",
+                                    "episode_id")
         except BaseException:
             if screened:
                 self.engine.release()

@@ -118,6 +118,14 @@ class ZenohSettings:
     """Join this fleet: serve the shards this worker owns (service.fleet), not one key space."""
     fleet_worker: str | None = None
     """This worker's name in the fleet (None: the zenoh session id)."""
+    fleet_settle: float = 0.15
+    """Seconds a fresh shard claim stands unchallenged before it is served (service.fleet)."""
+    lease_ms: int = 1000
+    """zenoh's lease (`transport/link/tx/lease`): a peer that hears nothing of this session
+    for this long (a dead host, dropped packets, a stopped process) closes it, and the router
+    deletes its liveliness tokens, so its shards move. zenoh's own default is 10 s."""
+    keep_alive: int = 4
+    """Keep-alive messages sent per lease (`transport/link/tx/keep_alive`)."""
 
 
 def session_config(s: ZenohSettings) -> zenoh.Config:
@@ -137,6 +145,8 @@ def session_config(s: ZenohSettings) -> zenoh.Config:
                    '{"period_init_ms": 200, "period_max_ms": 2000, "period_increase_factor": 2}')
     if s.mode == "client":
         c.insert_json5("connect/timeout_ms", "10000")
+    c.insert_json5("transport/link/tx/lease", str(int(s.lease_ms)))
+    c.insert_json5("transport/link/tx/keep_alive", str(int(s.keep_alive)))
     return c
 
 
@@ -191,6 +201,13 @@ class ZenohEndpoint:
         self._shard_pending: collections.Counter[int] = collections.Counter()
         self._shard_episodes: dict[int, set[str]] = collections.defaultdict(set)
         self._membership: Any = None
+        self._decl_lock = threading.Lock()
+        """Shard declarations are undeclared by the watchdog's thread too (`withdraw`)."""
+        self.fenced = False
+        """Withdrawn by the watchdog: no shard is served, every step is refused `not_owner`."""
+        self._fence_cleared = True
+        self.handled_at = time.perf_counter()
+        """When the worker thread last took an item (the watchdog's probe)."""
         self._wake = threading.Event()
         self._ticker: threading.Thread | None = None
         self._stopped = threading.Event()
@@ -239,7 +256,7 @@ class ZenohEndpoint:
     def _join_fleet(self, s: zenoh.Session) -> None:
         from service.fleet import FleetSettings, Membership, ShardController
 
-        fs = FleetSettings(self.settings.fleet or "")
+        fs = FleetSettings(self.settings.fleet or "", settle=self.settings.fleet_settle)
         self.worker_id = self.settings.fleet_worker or str(s.zid())
         self._membership = Membership(s, fs, self.worker_id, self._wake.set).start()
         self.fleet = ShardController(self._membership, serve=self._serve_shard,
@@ -262,13 +279,18 @@ class ZenohEndpoint:
 
     def _serve_shard(self, shard: int) -> None:
         assert self._session is not None and self.settings.fleet is not None
-        self._shard_decls[shard] = self._declare(
-            self._session, Keys.for_shard(self.settings.fleet, shard))
+        with self._decl_lock:
+            if self.fenced:
+                return
+            self._shard_decls[shard] = self._declare(
+                self._session, Keys.for_shard(self.settings.fleet, shard))
         self.runtime.metrics.fleet_moves.labels("in").inc()
         log.info("fleet %s: serving shard %d", self.settings.fleet, shard)
 
     def _unserve_shard(self, shard: int) -> None:
-        for d in self._shard_decls.pop(shard, []):
+        with self._decl_lock:
+            decls = self._shard_decls.pop(shard, [])
+        for d in decls:
             with contextlib.suppress(Exception):
                 d.undeclare()
         self.runtime.metrics.fleet_moves.labels("out").inc()
@@ -280,7 +302,61 @@ class ZenohEndpoint:
         ids = self._shard_episodes.pop(shard, set())
         self.runtime.store.forget(ids)
 
+    # -- the watchdog (service.watchdog): its thread, not this one, withdraws ----------------
+
+    def withdraw(self, reason: str = "") -> None:
+        """From the watchdog's thread, while this endpoint's worker may be stuck: drop the
+        member and claim tokens and every shard's declarations, so zenoh routes the shards'
+        steps to the next owners and no pub/sub request reaches this worker any more."""
+        if self.fleet is None:
+            return
+        with self._decl_lock:
+            self.fenced = True
+            self._fence_cleared = False
+            decls = [d for ds in self._shard_decls.values() for d in ds]
+            self._shard_decls.clear()
+        self._membership.withdraw()
+        for d in decls:
+            with contextlib.suppress(Exception):
+                d.undeclare()
+        self.runtime.metrics.error("fleet_withdrawn")
+        self._wake.set()
+
+    def rejoin(self) -> None:
+        """The watchdog saw progress again: take part in the fleet as a new member."""
+        if self.fleet is not None and self.fenced:
+            self._inbox.put(("rejoin", None))
+
+    def _rejoin_item(self, _: Any) -> None:
+        if not self._fence_cleared:
+            self._clear_fence()
+        with self._decl_lock:
+            self.fenced = False
+        self._membership.rejoin()
+        self.fleet.tick()
+
+    def _clear_fence(self) -> None:
+        """On this thread after a withdrawal: forget every shard's episodes (their robots
+        moved on; if the shards come back they start afresh) and the controller's state."""
+        c = self.fleet
+        for k in sorted(c.serving | c.draining | set(c.claimed)):
+            self._forget_shard(k)
+        c.serving.clear()
+        c.draining.clear()
+        c.claimed.clear()
+        self._fence_cleared = True
+
+    def inbox_probe(self, now: float) -> float:
+        """Seconds this endpoint's worker has been stuck with items waiting (0: fine)."""
+        if self._inbox.empty():
+            return 0.0
+        return max(time.perf_counter() - self.handled_at, 0.0)
+
     def _fleet_item(self, _: Any) -> None:
+        if self.fenced:
+            if not self._fence_cleared:
+                self._clear_fence()
+            return
         if self.fleet is not None and self._session is not None:
             self.fleet.tick()
             m = self.runtime.metrics
@@ -390,6 +466,7 @@ class ZenohEndpoint:
                     "episode": self._episode_query, "answer": self._deliver,
                     "overloaded_query": self._overloaded_query,
                     "fleet": self._fleet_item, "join": self._join_item,
+                    "rejoin": self._rejoin_item,
                     "unserve": lambda _: self.fleet.stop()}
         stopping = False
         while True:
@@ -399,6 +476,7 @@ class ZenohEndpoint:
                 item = self._inbox.get(timeout=10.0 if stopping else None)
             except queue.Empty:
                 return  # the engine never answered: give up rather than hang the shutdown
+            self.handled_at = time.perf_counter()
             if item is None:
                 stopping = True
                 continue
@@ -460,7 +538,7 @@ class ZenohEndpoint:
 
     def _not_owner(self, key: str) -> ProtocolError | None:
         """In a fleet, the refusal of a step whose shard this worker does not serve (now)."""
-        if self.fleet is None or self.fleet.owns(shard_in(key)):
+        if self.fleet is None or (not self.fenced and self.fleet.owns(shard_in(key))):
             return None
         return NotOwnerError(f"shard {shard_in(key)} is not served here (it is moving): "
                              "send the step again")
