@@ -33,7 +33,15 @@ from clients.adapters import (
     dubins_config,
     make_adapter,
 )
-from clients.episode import Client, as_transport, episode_id, run_episode, run_filter
+from clients.episode import (
+    Client,
+    Observers,
+    StepObserver,
+    as_transport,
+    episode_id,
+    run_episode,
+    run_filter,
+)
 from clients.options import (
     CLIENT_ERRORS,
     ZENOH_MODES,
@@ -58,6 +66,7 @@ from clients.records import (
     format_table,
     write_json,
 )
+from clients.rerun_view import RerunRecorder, add_rerun_args, rerun_config
 from service.protocol import FILTERS
 
 __all__ = [
@@ -92,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path, default=None, help="write the results here")
     p.add_argument("--plot", type=Path, default=None, metavar="DIR",
                    help="plot the first episode with an intervention (or the first) into DIR")
+    add_rerun_args(p)
+    m = p.add_argument_group("robot metrics (clients/robot_metrics.py)")
+    m.add_argument("--metrics-port", type=int, default=None, metavar="PORT",
+                   help="export this robot's skeptic_robot_* metrics for Prometheus on PORT")
+    m.add_argument("--metrics-bind", default="127.0.0.1",
+                   help="the address the metrics port binds (0.0.0.0 in a container)")
     return p
 
 
@@ -99,8 +114,22 @@ def main(argv: list[str] | None = None) -> int:
     p = build_parser()
     a = p.parse_args(argv)
     check_service_args(p, a)
+    try:
+        view = rerun_config(a, a.robot)
+    except ValueError as e:
+        p.error(str(e))
     adapter = make_adapter(a.env, **shift_kwargs(a, a.slip_factor))
     progress = None if a.quiet else sys.stdout
+    recorder = None if view is None else RerunRecorder(view)
+    if recorder is not None and progress is not None:
+        for url in recorder.urls:
+            print(f"rerun: web viewer at {url}", file=progress)
+    watchers: list[StepObserver] = [] if recorder is None else [recorder]
+    if a.metrics_port is not None:
+        from clients.robot_metrics import RobotMetrics
+
+        watchers.append(RobotMetrics(a.robot, a.metrics_port, a.metrics_bind))
+    observer = Observers(*watchers) if watchers else None
     try:
         with service_session(a) as (client, info):
             check_bundle_fits(adapter, info["_model"], adapter.reset(a.seed))
@@ -109,11 +138,14 @@ def main(argv: list[str] | None = None) -> int:
                       f"filter {a.filter}, {adapter.condition()}", file=progress)
             result = run_filter(client, adapter, a.filter, a.episodes, a.seed,
                                 bundle_identity(info), out=progress, max_steps=a.max_steps,
-                                rate=a.rate, fallback=a.fallback)
+                                rate=a.rate, fallback=a.fallback, observer=observer)
     except CLIENT_ERRORS as e:
         print(client_error_line(e), file=sys.stderr)
         close_adapter(adapter)
         return 1
+    finally:
+        if recorder is not None:
+            recorder.close()
     print(format_loop([result]))
     print(format_table([result]))
     if a.json is not None:

@@ -10,8 +10,8 @@ from __future__ import annotations
 import math
 import sys
 import uuid
-from collections.abc import Callable
-from typing import Any, TextIO
+from collections.abc import Callable, Mapping
+from typing import Any, Protocol, TextIO
 
 import numpy as np
 
@@ -29,6 +29,37 @@ def episode_id(env: str, filter: str, seed: int) -> str:
 Client = HttpClient | Transport
 
 
+class StepObserver(Protocol):
+    """Sees each step of a driven episode as it happens (clients/rerun_view.py records them)."""
+
+    def begin_episode(self, episode_id: str, seed: int) -> None: ...
+
+    def step(self, request: Mapping[str, Any], response: Mapping[str, Any] | None,
+             record: StepRecord, transport: Transport | None = None) -> None: ...
+
+    def end_episode(self, result: EpisodeResult) -> None: ...
+
+
+class Observers:
+    """Several StepObservers as one (the Rerun view and the robot's own metrics)."""
+
+    def __init__(self, *observers: StepObserver) -> None:
+        self.observers = observers
+
+    def begin_episode(self, episode_id: str, seed: int) -> None:
+        for o in self.observers:
+            o.begin_episode(episode_id, seed)
+
+    def step(self, request: Mapping[str, Any], response: Mapping[str, Any] | None,
+             record: StepRecord, transport: Transport | None = None) -> None:
+        for o in self.observers:
+            o.step(request, response, record, transport)
+
+    def end_episode(self, result: EpisodeResult) -> None:
+        for o in self.observers:
+            o.end_episode(result)
+
+
 def as_transport(client: Client) -> Transport:
     """The Transport interface over a bare HttpClient (what older callers pass)."""
     return client if isinstance(client, Transport) else HttpTransport(client)
@@ -37,6 +68,7 @@ def as_transport(client: Client) -> Transport:
 def run_episode(
     client: Client, adapter: EnvAdapter, filter: str, seed: int,
     warn: Callable[[str], None] | None = None, *, loop: RateLoop | None = None,
+    observer: StepObserver | None = None,
 ) -> EpisodeResult:
     """Drive one episode to its outcome: nominal from the privileged state, action from the
     service (or the loop's fallback on a missed deadline), applied to the simulator; then end
@@ -51,6 +83,8 @@ def run_episode(
     min_margin = cur.margin
     misses0 = loop.stats.deadline_misses
     loop.begin_episode()
+    if observer is not None:
+        observer.begin_episode(eid, seed)
     t = 0
     while cur.outcome is None:
         nominal = adapter.nominal(cur.state)
@@ -74,6 +108,8 @@ def run_episode(
             margin=cur.margin, latency_ms=float(r.get("latency_ms", math.nan)) if r else math.nan,
             rtt_ms=math.nan if tick.latency_ms is None else tick.latency_ms, missed=tick.missed,
         ))
+        if observer is not None:
+            observer.step(request, r, records[-1], loop.transport)
         min_margin = min(min_margin, nxt.margin)
         cur = nxt
         t += 1
@@ -87,10 +123,13 @@ def run_episode(
              f"the client saw {interventions}")
     first = next((r.t for r in records if r.intervened), None)
     assert cur.outcome is not None
-    return EpisodeResult(seed=seed, episode_id=eid, outcome=cur.outcome, steps=len(records),
-                         interventions=interventions, first_intervention=first,
-                         min_margin=min_margin, start=start, records=records, summary=summary,
-                         deadline_misses=misses)
+    result = EpisodeResult(seed=seed, episode_id=eid, outcome=cur.outcome, steps=len(records),
+                           interventions=interventions, first_intervention=first,
+                           min_margin=min_margin, start=start, records=records, summary=summary,
+                           deadline_misses=misses)
+    if observer is not None:
+        observer.end_episode(result)
+    return result
 
 
 def _close_wrapper(transport: Transport, client: Client) -> None:
@@ -117,7 +156,7 @@ def _check_response(r: dict[str, Any], eid: str, t: int, filter: str,
 def run_filter(
     client: Client, adapter: EnvAdapter, filter: str, episodes: int, seed: int,
     bundle: dict[str, Any], out: TextIO | None = None, max_steps: int | None = None,
-    *, rate: float | None = None, fallback: str = "hold",
+    *, rate: float | None = None, fallback: str = "hold", observer: StepObserver | None = None,
 ) -> RunResult:
     """Episodes seed, seed+1, ...: every filter meets the same starts. With `rate`, a
     RateLoop keeps the control rate and applies `fallback` on missed deadlines."""
@@ -132,7 +171,8 @@ def run_filter(
 
     try:
         for i in range(episodes):
-            ep = run_episode(transport, adapter, filter, seed + i, warn=warn, loop=loop)
+            ep = run_episode(transport, adapter, filter, seed + i, warn=warn, loop=loop,
+                             observer=observer)
             result.episodes.append(ep)
             if out is not None:
                 fi = ep.first_intervention
