@@ -92,7 +92,10 @@ class HttpClient:
         executed_action: Any | None = None,
         filter: str | None = None,
         obs_age: int | None = None,
+        fence: Mapping[str, Any] | None = None,
     ) -> dict[str, Any]:
+        """`fence`: the owner and epoch of the last answer the robot accepted (a worker that
+        holds the episode at a lower epoch restarts it rather than resume a stale state)."""
         binary = self.content_type == MSGPACK_TYPE
         body: dict[str, Any] = {
             "episode_id": episode_id,
@@ -108,6 +111,8 @@ class HttpClient:
             body["filter"] = filter
         if obs_age is not None:
             body["obs_age"] = int(obs_age)
+        if fence is not None:
+            body["fence"] = {"owner": str(fence["owner"]), "epoch": int(fence["epoch"])}
         content = encode_body(body, self.content_type)
         headers = {"content-type": self.content_type, "accept": self.content_type,
                    EPISODE_HEADER: episode_id}

@@ -1,4 +1,4 @@
-"""Run Debian's nginx in front of several service processes, from docker/nginx's template.
+"""Run Debian's nginx or HAProxy in front of several service processes, from docker/'s templates.
 
     with NginxProcess([w.url for w in workers], run_dir=tmp) as proxy:
         HttpTransport(proxy.url)  # POST /step reaches the episode's worker
@@ -6,6 +6,10 @@
 The configuration is docker/nginx/skeptic.conf.template (why it routes and retries as it does is
 written there), filled with a loopback port, the workers' addresses and a run directory of our
 own: nginx runs as a child process, not a daemon, never touching /etc/nginx or /var.
+
+`HAProxyProcess` (same interface) runs docker/haproxy/skeptic.cfg.template: consistent hashing on
+the same header plus active health checks (`HealthChecks`), which notice a dead host, dropped
+packets or a frozen worker that nginx's passive checks only notice by timing out.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -117,6 +122,119 @@ class NginxProcess:
                 self.proc.wait(10)
 
     def __enter__(self) -> NginxProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+HAPROXY_DIR = Path(__file__).resolve().parents[1] / "docker" / "haproxy"
+HAPROXY_TEMPLATE = HAPROXY_DIR / "skeptic.cfg.template"
+
+
+def haproxy_binary() -> str | None:
+    """haproxy on PATH or where Debian puts it."""
+    return shutil.which("haproxy") or next(
+        (p for p in ("/usr/sbin/haproxy", "/usr/local/sbin/haproxy") if os.access(p, os.X_OK)),
+        None)
+
+
+@dataclass(frozen=True)
+class HealthChecks:
+    """HAProxy's active checks of GET /health/ready: they set how fast a silent worker is out.
+
+    A worker is out after about `fall` x `inter` (plus up to one `inter` of phase) when its
+    checks fail or take longer than `timeout`; it is back after `rise` good ones. `connect` is
+    how long a new connection to a worker may take before the step is sent to the next one.
+    On loopback every figure can be small; on a real network keep `timeout` above the
+    workers' round-trip time under load (docs/deploy.md)."""
+
+    inter_ms: int = 50
+    timeout_ms: int = 50
+    fall: int = 2
+    rise: int = 3
+    connect_ms: int = 100
+
+
+def haproxy_servers(workers: Sequence[str]) -> str:
+    """`server wN HOST:PORT` per worker URL or HOST:PORT (the checks are default-server's)."""
+    out = []
+    for i, w in enumerate(workers):
+        u = urlsplit(w if "://" in w else f"http://{w}")
+        if u.hostname is None or u.port is None:
+            raise ValueError(f"worker {w!r} is not HOST:PORT or http://HOST:PORT")
+        out.append(f"    server w{i} {u.hostname}:{u.port}")
+    return "\n".join(out)
+
+
+def render_haproxy(workers: Sequence[str], *, listen: str, run_dir: str,
+                   checks: HealthChecks = HealthChecks(), global_lines: str = "",
+                   errors: Path = HAPROXY_DIR, template: Path = HAPROXY_TEMPLATE) -> str:
+    """The HAProxy template with its @FIELD@s filled (a field left unfilled fails loudly)."""
+    fields = {"RUN_DIR": run_dir, "LISTEN": listen, "SERVERS": haproxy_servers(workers),
+              "GLOBAL_LINES": global_lines, "ERRORS": str(errors),
+              "CONNECT_TIMEOUT": f"{checks.connect_ms}ms",
+              "CHECK_TIMEOUT": f"{checks.timeout_ms}ms", "CHECK_INTER": f"{checks.inter_ms}ms",
+              "FALL": str(checks.fall), "RISE": str(checks.rise)}
+    return FIELD.sub(lambda m: fields[m.group(1)], template.read_text())
+
+
+class HAProxyProcess:
+    """haproxy -db -f RUN_DIR/haproxy.cfg on a free loopback port, as a child process."""
+
+    def __init__(self, workers: Sequence[str], run_dir: Path | str, *, port: int | None = None,
+                 checks: HealthChecks = HealthChecks(), binary: str | None = None) -> None:
+        self.binary = binary or haproxy_binary()
+        if self.binary is None:
+            raise FileNotFoundError("haproxy is not installed (Debian: apt-get install haproxy; "
+                                    "scripts/setup.sh installs it)")
+        self.workers = list(workers)
+        self.checks = checks
+        self.port = port or free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.run_dir = Path(run_dir).resolve()
+        self.conf = self.run_dir / "haproxy.cfg"
+        self.log_file = self.run_dir / "haproxy.log"
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self, timeout: float = 15.0) -> HAProxyProcess:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.conf.write_text(render_haproxy(self.workers, listen=f"127.0.0.1:{self.port}",
+                                            run_dir=str(self.run_dir), checks=self.checks))
+        log = self.log_file.open("ab")
+        self.proc = subprocess.Popen(
+            [self.binary, "-db", "-f", str(self.conf)], stdout=log, stderr=subprocess.STDOUT,
+            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+        log.close()
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"haproxy exited with {self.proc.returncode}: "
+                                   f"{self.log_tail()}")
+            try:
+                with socket.create_connection(("127.0.0.1", self.port), timeout=0.5):
+                    return self
+            except OSError:
+                time.sleep(0.05)
+        self.stop()
+        raise TimeoutError(f"haproxy on {self.url} did not listen within {timeout} s")
+
+    def log_tail(self, lines: int = 20) -> str:
+        try:
+            return "\n".join(self.log_file.read_text().splitlines()[-lines:])
+        except OSError:
+            return ""
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+
+    def __enter__(self) -> HAProxyProcess:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

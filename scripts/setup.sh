@@ -2,13 +2,15 @@
 # Set up everything Skeptic needs on a fresh machine, idempotently: a virtualenv in .venv with the
 # CPU build of torch (installed first, so nothing pulls a CUDA build) and the project with all
 # extras, after the system packages it needs, with apt-get when missing (Mesa's lavapipe for
-# ManiSkill, nginx for the fleet's HTTP proxy). Re-running it on a set-up machine takes a few
+# ManiSkill, nginx and HAProxy for the fleet's HTTP proxy, iptables
+# for its failover tests). Re-running it on a set-up machine takes a few
 # seconds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 bash scripts/install_vulkan.sh
 bash scripts/install_nginx.sh
+bash scripts/install_haproxy.sh
 VENV=${SKEPTIC_VENV:-.venv}
 
 if [ ! -x "$VENV/bin/python" ]; then

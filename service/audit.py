@@ -114,3 +114,38 @@ def read_episode(directory: Path | str, episode_id: str) -> list[dict[str, Any]]
     """One episode's lines from every segment of a log folder, in the order they were written."""
     return [r for p in segments(directory) for r in _lines(p)
             if r.get("episode_id") == episode_id]
+
+
+def counted(records: Iterable[dict[str, Any]]) -> dict[int, dict[str, Any]]:
+    """For each t of one episode, the record that counts among every worker's lines of it.
+
+    When an episode moves, its new owner starts it at a higher epoch than any the robot
+    accepted (service.episodes.new_epoch), and the robot never executes an answer whose epoch
+    is below the last one it executed. So of two records of one (episode_id, t), written by
+    two workers (a step committed by a worker whose answer never left, then retried elsewhere;
+    a worker that woke from a pause and answered a step it no longer owned), the one of the
+    higher epoch counts. Lines without an epoch (an older service) rank below every epoch."""
+    best: dict[int, dict[str, Any]] = {}
+    for r in records:
+        t = int(r["t"])
+        old = best.get(t)
+        if old is None or _rank(r) > _rank(old):
+            best[t] = r
+    return best
+
+
+def double_writes(records: Iterable[dict[str, Any]]) -> dict[int, list[dict[str, Any]]]:
+    """The t written by more than one (owner, epoch), with all their records, counted first."""
+    by_t: dict[int, list[dict[str, Any]]] = {}
+    for r in records:
+        by_t.setdefault(int(r["t"]), []).append(r)
+    out = {}
+    for t, rs in by_t.items():
+        if len({(r.get("owner"), r.get("epoch")) for r in rs}) > 1:
+            out[t] = sorted(rs, key=_rank, reverse=True)
+    return out
+
+
+def _rank(r: dict[str, Any]) -> tuple[int, float]:
+    epoch = r.get("epoch")
+    return (-1 if epoch is None else int(epoch), float(r.get("logged_at", 0.0)))

@@ -125,6 +125,9 @@ def wire_request(request: Mapping[str, Any], *, packed: bool, binary: bool) -> d
         body["filter"] = request["filter"]
     if request.get("obs_age") is not None:
         body["obs_age"] = int(request["obs_age"])
+    if request.get("fence") is not None:
+        fence = request["fence"]
+        body["fence"] = {"owner": str(fence["owner"]), "epoch": int(fence["epoch"])}
     return body
 
 

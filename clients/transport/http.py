@@ -48,7 +48,8 @@ class HttpTransport(Transport):
         return self._call(lambda: self.client.step(
             request["episode_id"], int(request["t"]), request["observation"],
             request["nominal_action"], executed_action=request.get("executed_action"),
-            filter=request.get("filter"), obs_age=request.get("obs_age")))
+            filter=request.get("filter"), obs_age=request.get("obs_age"),
+            fence=request.get("fence")))
 
     def submit(self, request: Mapping[str, Any]) -> Pending:
         pending = Pending()

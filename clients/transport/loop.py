@@ -20,6 +20,12 @@ no answer at all) is handled like a miss, and so is a 503 `overloaded` refusal (
 capacity refuses at once rather than answer late; the first step retries it for a while); any
 other refusal by the service (ServiceError) is raised.
 Without a rate (`rate_hz=None`) the loop runs as fast as the service answers, with no deadlines.
+
+Fencing: every answer of a fleet names its worker (`owner`) and that worker's ownership epoch
+of the episode; each request carries the last accepted pair as `fence`. An answer whose epoch
+is below the fence's comes from a replaced owner (a worker that woke from a pause and answered
+a step it no longer owns): it is never executed, the fallback is (`LoopStats.fenced_answers`).
+A worker that holds the episode at an epoch below the fence restarts it at radius q_max.
 """
 
 from __future__ import annotations
@@ -63,6 +69,8 @@ class Tick:
     missed: bool
     latency_ms: float | None
     """Round trip of an answer in time (None on a miss)."""
+    fenced: bool = False
+    """The answer came in time from a replaced owner and was refused (`missed` too)."""
 
 
 @dataclass
@@ -78,6 +86,8 @@ class LoopStats:
     refusals: int = 0
     """Steps the service refused as overloaded (the fallback was applied)."""
     transport_errors: int = 0
+    fenced_answers: int = 0
+    """Answers of a replaced owner (epoch below the fence), refused: the fallback ran."""
     overruns: int = 0
     latencies_ms: list[float] = field(default_factory=list)
     """Client round trip of every answer, in time or late."""
@@ -90,6 +100,7 @@ class LoopStats:
                 "deadline_misses": self.deadline_misses, "late_answers": self.late_answers,
                 "lost_answers": self.lost_answers, "refusals": self.refusals,
                 "transport_errors": self.transport_errors,
+                "fenced_answers": self.fenced_answers,
                 "overruns": self.overruns, "latency_ms": self.latency()}
 
 
@@ -121,6 +132,8 @@ class RateLoop:
         self.begin_episode()
 
     def begin_episode(self) -> None:
+        self._fence: dict[str, Any] | None = None
+        """The owner and epoch of the last answer executed in this episode."""
         self._last_safe: np.ndarray | None = None
         self._applied: np.ndarray | None = None
         self._next: float | None = None
@@ -160,6 +173,8 @@ class RateLoop:
                 self.stats.overruns += 1
         if self._applied is not None:
             req["executed_action"] = self._applied.tolist()
+        if self._fence is not None:
+            req["fence"] = self._fence
         self.stats.steps += 1
         if self._applied is None:  # first step: the robot waits for the filter
             tick = self._step_blocking(req, t, count=False)
@@ -180,13 +195,18 @@ class RateLoop:
                 raise
             self.stats.refusals += 1
             pending = None  # type: ignore[assignment]
+        fenced = response is not None and self._replaced(response)
+        if fenced:
+            self.stats.fenced_answers += 1
+            response = None
         if response is None:
             self.stats.deadline_misses += 1
             if pending is not None:
                 self._late.append(pending)
             action = self._fallback_action()
             self._applied = action
-            return Tick(t=t, action=action, response=None, missed=True, latency_ms=None)
+            return Tick(t=t, action=action, response=None, missed=True, latency_ms=None,
+                        fenced=fenced)
         latency = pending.latency_ms
         self.stats.latencies_ms.append(latency or 0.0)
         return self._accept(t, response, latency)
@@ -208,7 +228,16 @@ class RateLoop:
         self.stats.latencies_ms.append(latency)
         return self._accept(t, response, latency)
 
+    def _replaced(self, response: dict[str, Any]) -> bool:
+        """Whether the answer's epoch is below the last executed one's (a replaced owner)."""
+        epoch = response.get("epoch")
+        return (self._fence is not None and isinstance(epoch, int)
+                and epoch < int(self._fence["epoch"]))
+
     def _accept(self, t: int, response: dict[str, Any], latency: float | None) -> Tick:
+        epoch, owner = response.get("epoch"), response.get("owner")
+        if isinstance(epoch, int) and isinstance(owner, str):
+            self._fence = {"owner": owner, "epoch": epoch}
         action = np.asarray(response["action"], dtype=float)
         self._last_safe = action
         self._applied = action
