@@ -10,6 +10,7 @@ cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 bash scripts/install_vulkan.sh
 bash scripts/install_nginx.sh
+bash scripts/install_operator.sh
 bash scripts/install_haproxy.sh
 VENV=${SKEPTIC_VENV:-.venv}
 
