@@ -27,6 +27,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from envs.recording import Split, record_split, recorder_main
+
 ENV_ID = "StackCube-v1"
 CONTROL_MODE = "pd_ee_delta_pos"
 IMAGE_SIZE = 64
@@ -210,87 +212,27 @@ SPLITS = {
 control at 5 Hz while the model assumes 10 Hz (the quality gate's recorded shift)."""
 
 
+def _split(name: str) -> Split:
+    spec = SPLITS[name]
+    return Split(seed=spec["seed"],
+                 make_env=lambda: make_env(control_freq=spec["control_freq"]),
+                 make_policy=lambda: ScriptedStacker(spec["config"]),
+                 finished=lambda info, _policy: bool(np.asarray(info["success"]).reshape(-1)[0]),
+                 max_steps=MAX_STEPS, description=f"skeptic ScriptedStacker, {name} split")
+
+
 def record(out: str, split: str, episodes: int, shard_size: int = 25, failure_tail: int = 5,
            progress: bool = True, worker: tuple[int, int] = (0, 1)) -> list[str]:
-    """ManiSkill trajectory files (RecordEpisode's .h5 + .json) of one split, in shards written
-    under a .part name and renamed when complete, so a killed run resumes at the next shard.
-    `worker` (k, n) records only the shards whose index is k modulo n: n processes fill one
-    folder in parallel, each episode's seed fixed by its index whoever records it."""
-    from pathlib import Path
-
-    from mani_skill.utils.wrappers import RecordEpisode
-    from tqdm import tqdm
-
-    spec = SPLITS[split]
-    folder = Path(out)
-    folder.mkdir(parents=True, exist_ok=True)
-    written = []
-    bar = tqdm(total=episodes, desc=f"record {split}", disable=not progress)
-    k, n = worker
-    for first in range(0, episodes, shard_size):
-        stem = f"{split}_{first // shard_size:03d}"
-        count = min(shard_size, episodes - first)
-        if (first // shard_size) % n != k:
-            bar.update(count)
-            continue
-        if (folder / f"{stem}.h5").is_file() and (folder / f"{stem}.json").is_file():
-            bar.update(count)
-            written.append(str(folder / f"{stem}.h5"))
-            continue
-        env = RecordEpisode(make_env(control_freq=spec["control_freq"]), output_dir=str(folder),
-                            trajectory_name=f"{stem}.part", save_video=False,
-                            source_type="scripted",
-                            source_desc=f"skeptic ScriptedStacker, {split} split")
-        policy = ScriptedStacker(spec["config"])
-        for i in range(first, first + count):
-            seed = spec["seed"] + i
-            env.reset(seed=seed)
-            policy.reset(seed)
-            failed, tail = False, 0
-            for _ in range(MAX_STEPS):
-                _, _, _, _, info = env.step(policy.act(env))
-                failed = failed or bool(np.asarray(info["fail"]).reshape(-1)[0])
-                if failed:
-                    tail += 1
-                    if tail > failure_tail:
-                        break
-                elif bool(np.asarray(info["success"]).reshape(-1)[0]):
-                    break
-            bar.update(1)
-        env.close()
-        for suffix in (".h5", ".json"):
-            (folder / f"{stem}.part{suffix}").replace(folder / f"{stem}{suffix}")
-        written.append(str(folder / f"{stem}.h5"))
-    bar.close()
-    return written
+    """ManiSkill trajectory files of one split (envs/recording.py: resumable shards, n
+    processes in parallel)."""
+    return record_split(out, split, _split(split), episodes, shard_size, failure_tail, progress,
+                        worker)
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m envs.stack_cube",
-                                description="Record StackCube-v1 episodes with the knock label "
-                                            "in ManiSkill's trajectory format.")
-    p.add_argument("--out", required=True, help="folder of the .h5 + .json shards")
-    p.add_argument("--split", choices=sorted(SPLITS), required=True)
-    p.add_argument("--episodes", type=int, required=True)
-    p.add_argument("--shard-size", type=int, default=25)
-    p.add_argument("--worker", default="0/1", metavar="K/N",
-                   help="record only shards K, K+N, ... (N processes in parallel; default 0/1)")
-    p.add_argument("--no-progress", action="store_true")
-    a = p.parse_args(argv)
-    if a.episodes < 1 or a.shard_size < 1:
-        p.error("--episodes and --shard-size must be >= 1")
-    try:
-        k, n = (int(x) for x in a.worker.split("/"))
-    except ValueError:
-        p.error(f"--worker wants K/N such as 0/2, got {a.worker!r}")
-    if not 0 <= k < n:
-        p.error(f"--worker {a.worker}: K must be in 0..N-1")
-    for path in record(a.out, a.split, a.episodes, a.shard_size, progress=not a.no_progress,
-                       worker=(k, n)):
-        print(path)
-    return 0
+    return recorder_main("python -m envs.stack_cube", "Record StackCube-v1 episodes with the "
+                         "knock label in ManiSkill's trajectory format.",
+                         {name: _split(name) for name in SPLITS}, argv)
 
 
 if __name__ == "__main__":

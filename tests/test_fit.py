@@ -16,6 +16,7 @@ from fastapi.testclient import TestClient
 from service.bundle import Bundle
 from service.protocol import encode_array
 from service.wire import ROUTE_MODEL
+from training.cli import WEAK_EXIT
 from training.cli import main as training_main
 from training.recordings import ReadOptions, RecordingError, read
 
@@ -139,7 +140,8 @@ def write_lerobot(root: Path, episodes: list[dict[str, np.ndarray]]) -> Path:
 
 def _step_through_service(bundle: Path, make_client: Callable[..., TestClient],
                           episode: dict[str, np.ndarray], camera: str) -> list[dict]:
-    client = make_client(bundle=bundle)
+    weak = Bundle.load(bundle).manifest.quality_verdict == "weak"  # a tiny fit usually is
+    client = make_client(bundle=bundle, allow_weak_bundle=weak)
     out = []
     for t in range(4):
         body = {"episode_id": "fit-1", "t": t, "filter": "pessimistic",
@@ -158,22 +160,26 @@ def test_fit_builds_a_served_bundle_from_a_maniskill_file(
     eps = _episodes()
     data = write_maniskill(tmp_path / "point.h5", eps)
     out = tmp_path / "bundle"
-    assert training_main(["fit", "--data", str(data), "--out", str(out), "--preset", "tiny",
-                          "--work", str(tmp_path / "work"), "--threads", "1",
-                          "--no-progress"]) == 0
+    code = training_main(["fit", "--data", str(data), "--out", str(out), "--preset", "tiny",
+                          "--work", str(tmp_path / "work"), "--threads", "1", "--baselines",
+                          "--no-progress"])
     said = capsys.readouterr().out
     m = Bundle.load(out).manifest
+    assert m.quality is not None
+    assert code == (0 if m.quality.verdict == "usable" else WEAK_EXIT)
+    for metric in m.quality.metrics:  # the verdict per metric, in words
+        assert f"quality {'PASS' if metric.passed else 'FAIL'}  {metric.words()}" in said
     assert m.name == "point-tiny"
     assert [o.name for o in m.observation] == ["base_camera", "state"]
     assert m.observation[0].shape == [SIZE, SIZE, 3] and m.action.size == 2
     assert {"encoder", "dynamics", "posterior", "value", "policy", "margin", "decoder", "critic",
             "ood", "unisafe_value"} == set(m.networks)
+    assert [x.name for x in m.quality.metrics] == [
+        "error_auroc", "value_auroc", "safe_intervention_rate", "failures_foreseen"]
+    assert "frames skipped x2" in m.quality.metrics[0].description  # no --shift: synthetic
     q = m.training.metrics["quality"]
-    assert {"auroc_staleness_2", "auroc_staleness_4", "value_auroc_imminent_failure"} <= set(q)
-    sig = q["signal"]
-    assert sig["best_shift"] in ("staleness 2", "staleness 4")
-    assert ("WARNING: " if not sig["usable"] else "quality: ") + sig["message"] in said
-    assert m.calibration.n_cal == 2  # 0.2 of 8 episodes held out
+    assert {"error_auroc_staleness_2", "error_auroc_frames_skipped_x2", "stage_seconds"} <= set(q)
+    assert m.calibration.n_cal == 2  # 0.2 of 8 episodes held out (stratified) for q_max
     responses = _step_through_service(out, make_client, eps[0], "base_camera")
     assert [r["t"] for r in responses] == [0, 1, 2, 3]
     assert responses[0]["diagnostics"]["prediction_error"] is None
@@ -189,7 +195,7 @@ def test_fit_builds_a_served_bundle_from_a_lerobot_folder(
     out = tmp_path / "bundle"
     assert training_main(["fit", "--data", str(root), "--calib", str(calib), "--out", str(out),
                           "--preset", "tiny", "--work", str(tmp_path / "work"), "--threads", "1",
-                          "--no-progress", "--name", "point"]) == 0
+                          "--no-progress", "--name", "point"]) in (0, WEAK_EXIT)
     m = Bundle.load(out).manifest
     assert m.name == "point"  # --name is the bundle's name as given
     assert [o.name for o in m.observation] == ["images_top", "state"]
@@ -211,7 +217,8 @@ def test_fit_builds_a_served_bundle_from_a_lerobot_folder(
     assert mk.filter.k_step_q_max[2] == pytest.approx(got["2"]["q_max"])
     assert mk.filter.k_step_q_max[4] == m.filter.k_step_q_max[4]  # kept
     assert not (k_out / "manifest.sig").exists()  # the old signature signed another manifest
-    client = make_client(bundle=k_out, error_steps=2)
+    client = make_client(bundle=k_out, error_steps=2,
+                         allow_weak_bundle=mk.quality_verdict == "weak")
     errs = []
     for t in range(4):
         body = {"episode_id": "k-1", "t": t, "filter": "pessimistic",
@@ -298,16 +305,6 @@ def test_steps_to_failure_grades_the_margin_before_a_failure() -> None:
     np.testing.assert_array_equal(d, [3, 2, 1, -2, -2, NO_FAILURE, NO_FAILURE])
     np.testing.assert_allclose(graded_target(d, 2.0), [1, 1, 0.5, -1, -1, 1, 1])
     assert (graded_target(d, 2.0) < 0).tolist() == fail.tolist()
-
-
-def test_verdict_says_when_the_error_is_too_weak() -> None:
-    from training.tasks.recorded import verdict
-
-    weak = verdict({"staleness 2": 0.52, "staleness 4": 0.55}, 0.6)
-    assert not weak["usable"] and weak["best_shift"] == "staleness 4"
-    assert "too weak" in weak["message"] and "0.55" in weak["message"]
-    ok = verdict({"staleness 2": 0.52, "recorded shift": 0.81}, 0.6)
-    assert ok["usable"] and ok["best_shift"] == "recorded shift"
 
 
 def test_presets_are_defaults_plus_an_overlay() -> None:

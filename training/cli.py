@@ -86,14 +86,38 @@ def _fit(args: argparse.Namespace) -> Manifest:
     spec = FitData(data=tuple(args.data), read=opts, calib=tuple(args.calib or ()),
                    shift=tuple(args.shift or ()), name=args.name, action_low=args.action_low,
                    action_high=args.action_high)
-    t = task(spec, args.preset, **changes)
+    for flag, key in (("alpha_cal", "alpha_cal"), ("alpha_traj", "alpha_traj"),
+                      ("holdout", "validation_fraction")):
+        v = getattr(args, flag)
+        if v is not None:
+            if not 0 < v < 1:
+                raise SystemExit(f"error: --{flag.replace('_', '-')} must be in (0, 1), got {v}")
+            changes[key] = v
+    t = task(spec, args.preset, baselines=args.baselines, **changes)
     work = args.work or Path("runs") / f"fit-{t.bundle_name}"
-    manifest = run(t, Job(work=work, out=args.out, seed=args.seed,
-                          progress=not args.no_progress, threads=args.threads,
-                          device=args.device))
-    signal = manifest.training.metrics["quality"]["signal"]
-    print(("quality: " if signal["usable"] else "WARNING: ") + signal["message"])
-    return manifest
+    return run(t, Job(work=work, out=args.out, seed=args.seed,
+                      progress=not args.no_progress, threads=args.threads, device=args.device))
+
+
+WEAK_EXIT = 3
+"""`fit`'s exit code when it wrote the bundle but the held-out gate found it weak."""
+
+
+def verdict_lines(manifest: Manifest) -> list[str]:
+    """The gate's verdict per metric, then the bundle's, in words."""
+    q = manifest.quality
+    if q is None:
+        return ["quality: not measured (no quality block)"]
+    lines = [f"quality {'PASS' if m.passed else 'FAIL'}  {m.words()}" for m in q.metrics]
+    lines.append(f"quality: measured on {q.measured_on}")
+    if q.verdict == "usable":
+        lines.append(f"bundle {manifest.name} is usable")
+    else:
+        lines.append(f"bundle {manifest.name} is WEAK: written, but the checker and the service "
+                     "refuse it (serve it knowingly with --allow-weak-bundle). What helps: more "
+                     "episodes, more failures, longer training (--wm-steps), cameras that show "
+                     "what fails")
+    return lines
 
 
 def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -132,6 +156,15 @@ def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="steps (or distance units) over which the margin grades (default 10)")
     p.add_argument("--action-low", type=float, default=None)
     p.add_argument("--action-high", type=float, default=None)
+    p.add_argument("--holdout", type=float, default=None, metavar="FRACTION",
+                   help="fraction of the episodes held out for the quality gate (default 0.2)")
+    p.add_argument("--alpha-cal", type=float, default=None,
+                   help="q_max's miscoverage over calibration trajectories (default 0.05)")
+    p.add_argument("--alpha-traj", type=float, default=None,
+                   help="the per-trajectory quantile's miscoverage (default 0.1)")
+    p.add_argument("--baselines", action="store_true",
+                   help="also train ACoFi's and UNISafe's networks (for a five-filter study; "
+                        "doubles the time)")
     _add_pipeline_options(p, "fit", full="a deployable bundle", work=False, small=True)
     p.set_defaults(build=_fit)
 
@@ -260,6 +293,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CheckpointMismatchError, RecordingError) as err:
         raise SystemExit(f"error: {err}") from None
     print(summary(Path(args.out), manifest))
+    if args.bundle == "fit":
+        print("\n".join(verdict_lines(manifest)))
+        return 0 if manifest.quality_verdict == "usable" else WEAK_EXIT
     return 0
 
 

@@ -43,6 +43,7 @@ from service.bundle import (
     sha256_file,
     write_manifest,
 )
+from service.bundle_quality import QualityRecord
 from service.signature import SIGNATURE_NAME
 from training.graph_passes import optimize
 from training.value_graph import build_value_and_grad
@@ -469,6 +470,7 @@ def write_bundle(
     training: Any = None,
     description: str = "",
     decoder_outputs: Sequence[str] | None = None,
+    quality: QualityRecord | None = None,
 ) -> Manifest:
     """Export every role with the loader's exact IO names, parity-check, write and verify.
 
@@ -506,6 +508,7 @@ def write_bundle(
         filter=_as(FilterDefaults, filter),
         calibration=_as(CalibrationRecord, calibration or {}),
         training=_as(TrainingRecord, training or {}),
+        quality=quality,
     )
     expected = draft.expected_signatures()
 

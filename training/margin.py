@@ -36,6 +36,20 @@ class MarginFitConfig:
     lr: float = 1e-3
     seed: int = 0
     log_every: int = 250
+    band_fraction: float = 0.0
+    """Where fewer than this fraction of the frames lie before or at a failure (target below 1),
+    draw them this often: an episode ends at its first failure, so a recording has few."""
+
+
+def band_weights(targets: Tensor, fraction: float) -> Tensor | None:
+    """Sampling weights that give the frames before and at failures (graded margin below 1)
+    `fraction` of the draws when they are rarer than that; None when no reweighting is due."""
+    band = targets < 1.0
+    n_band = int(band.sum())
+    if fraction <= 0 or n_band == 0 or n_band >= fraction * len(targets):
+        return None
+    w = torch.where(band, fraction / n_band, (1 - fraction) / (len(targets) - n_band))
+    return w.double()
 
 
 def graded_target(signed_distance: np.ndarray, scale: float) -> np.ndarray:
@@ -66,6 +80,7 @@ def fit_margin(
     if feats.shape[0] != targets.shape[0] or feats.shape[0] == 0:
         raise ValueError(f"{feats.shape[0]} features for {targets.shape[0]} targets")
     gen = torch.Generator().manual_seed(cfg.seed)
+    weights = band_weights(targets, cfg.band_fraction)
     for p in head.parameters():
         p.requires_grad_(True)
     head.train()
@@ -74,7 +89,9 @@ def fit_margin(
     log = log_path.open("a") if log_path is not None else None
     t0 = time.time()
     for step in tqdm(range(1, cfg.steps + 1), desc="margin", disable=not progress):
-        idx = torch.randint(0, feats.shape[0], (min(cfg.batch, feats.shape[0]),), generator=gen)
+        n = min(cfg.batch, feats.shape[0])
+        idx = (torch.randint(0, feats.shape[0], (n,), generator=gen) if weights is None
+               else torch.multinomial(weights, n, replacement=True, generator=gen))
         loss = ((head(feats[idx]).squeeze(-1) - targets[idx]) ** 2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()

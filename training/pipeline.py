@@ -25,9 +25,17 @@ import torch
 from torch import Tensor, nn
 
 from service.bundle import Manifest
+from service.bundle_quality import QualityRecord
 from training.baselines import BaselineConfig, BaselineParts, baselines_stage
 from training.export import ValueAndGrad, write_bundle
-from training.margin import MarginFitConfig, episode_samples, graded_target, margin_stage
+from training.latent_norm import NormKind, fold, residual_whitening
+from training.margin import (
+    MarginFitConfig,
+    band_weights,
+    episode_samples,
+    graded_target,
+    margin_stage,
+)
 from training.quality import auroc, filter_means, trajectory_q_max
 from training.robust_actor import RobustActorConfig, train_robust_actor
 from training.rssm import RSSM, DynamicsRole, MarginRole, PosteriorRole, RSSMConfig
@@ -66,6 +74,9 @@ class Preset:
     export_before_baselines: bool = False
     """Write the method's bundle before the baselines train (usable during a long run), then
     again with them."""
+    latent_norm: NormKind = "none"
+    """Whiten the stochastic latent by its nominal one-step residuals after the world model
+    trains ("diag" or "full", training/latent_norm.py): e_t becomes a Mahalanobis distance."""
     k_steps: tuple[int, ...] = (2, 4, 8)
     """k of the k-step prediction errors whose caps are calibrated beside q_max (the manifest's
     `filter.k_step_q_max`, for a service run with `--error-steps K`)."""
@@ -326,6 +337,29 @@ def stage_world_model(task: Task, job: Job, train: Any) -> RSSM:
                              progress=job.progress, device=job.device)
 
 
+def stage_latent_norm(run: Run) -> dict[str, object] | None:
+    """Fold the residual whitening into the model (computed once, kept in the work folder: the
+    margin and value checkpoints after it were trained in its coordinates)."""
+    kind = run.preset.latent_norm
+    if kind == "none":
+        return None
+    path = run.job.work / "latent_norm.pt"
+    if path.is_file():
+        saved = torch.load(path, weights_only=False)
+        if saved["kind"] != kind:
+            raise ValueError(f"{path} whitens {saved['kind']!r}, this run asks for {kind!r}: "
+                             "give this run its own work folder")
+        w = saved["whitening"]
+    else:
+        res = [(post - prior)[1:] for _, post, prior in
+               filtered_episodes(run.model, run.task, run.data["train"])]
+        w = residual_whitening(torch.cat(res), kind)
+        torch.save({"kind": kind, "whitening": w}, path)
+    fold(run.model, w)
+    run.task.log(f"latent: whitened by the nominal residuals ({json.dumps(w.record())})")
+    return w.record()
+
+
 def stage_margin(run: Run) -> dict[str, float] | None:
     """Refit model.margin_head to the graded target on frozen posterior and prior features."""
     p, task, model, train = run.preset, run.task, run.model, run.data["train"]
@@ -384,8 +418,16 @@ def stage_value(run: Run) -> ValueLearner:
             learner.policy.eval()
             return learner
     bank = load_bank(run)
-    run.task.log(f"safety value: bank of {len(bank)} posterior features")
-    return train_value(learner, bank, run.job.work, progress=run.job.progress)
+    weights = None
+    p = run.preset
+    if p.margin_scale is not None and p.value.band_fraction > 0:
+        targets = torch.from_numpy(np.concatenate([
+            graded_target(d, p.margin_scale) for d in run.task.margin_distance(run.data["train"])]))
+        weights = band_weights(targets, p.value.band_fraction)
+    run.task.log(f"safety value: bank of {len(bank)} posterior features"
+                 + ("" if weights is None else f", {p.value.band_fraction:.0%} of the rollouts "
+                    "started before or at failures"))
+    return train_value(learner, bank, run.job.work, progress=run.job.progress, weights=weights)
 
 
 def stage_calibrate(run: Run) -> dict[str, Any]:
@@ -518,7 +560,8 @@ class ActorPolicy(nn.Module):
 
 
 def export_bundle(run: Run, calibration: dict[str, Any], quality: dict[str, Any],
-                  baselines: BaselineParts | None = None) -> Manifest:
+                  baselines: BaselineParts | None = None,
+                  quality_record: QualityRecord | None = None) -> Manifest:
     task, p, model, learner = run.task, run.preset, run.model, run.learner
     assert learner is not None
     c = model.cfg
@@ -574,7 +617,37 @@ def export_bundle(run: Run, calibration: dict[str, Any], quality: dict[str, Any]
             "steps": {"world_model": p.wm.steps, "value": p.value.steps},
             "metrics": task.metrics(quality, model),
         },
+        quality=quality_record,
     )
+
+
+class StageClock:
+    """Which stage runs, how long each took (logged, and kept in the manifest): a lab needs to
+    know where its two cores' hour goes. Each stage's own bar shows its time left."""
+
+    def __init__(self, task: Task, names: list[str]) -> None:
+        self.task, self.names = task, names
+        self.seconds: dict[str, float] = {}
+        self._t0 = time.time()
+        self._start = self._t0
+        self._current: str | None = None
+
+    def start(self, name: str) -> None:
+        self.stop()
+        self._current, self._start = name, time.time()
+        k = self.names.index(name) + 1 if name in self.names else len(self.seconds) + 1
+        self.task.log(f"stage {k}/{len(self.names)}: {name} "
+                      f"({(self._start - self._t0) / 60:.1f} min so far)")
+
+    def stop(self) -> None:
+        if self._current is not None:
+            self.seconds[self._current] = round(time.time() - self._start, 1)
+            self.task.log(f"stage {self._current}: {self.seconds[self._current] / 60:.1f} min")
+            self._current = None
+
+    def record(self) -> dict[str, float]:
+        self.stop()
+        return {**self.seconds, "total": round(sum(self.seconds.values()), 1)}
 
 
 def run(task: Task, job: Job) -> Manifest:
@@ -586,27 +659,49 @@ def run(task: Task, job: Job) -> Manifest:
     torch.set_num_threads(job.threads)
     p = task.preset
     job.work.mkdir(parents=True, exist_ok=True)
+    names = ["data", "world model", "latent", "margin", "safety value", "calibration",
+             "robust policy", "quality", "export"] + (["baselines"] if p.baselines else [])
+    clock = StageClock(task, names)
+    clock.start("data")
     data = task.collect(job)
+    clock.start("world model")
     r = Run(task=task, job=job, data=data, model=stage_world_model(task, job, data["train"]))
     r.model.eval()
+    clock.start("latent")
+    latent = stage_latent_norm(r)
+    clock.start("margin")
     margin_stats = stage_margin(r)
+    clock.start("safety value")
     r.learner = stage_value(r)
+    clock.start("calibration")
     calibration = stage_calibrate(r)
+    r.extra["calibration"] = calibration
+    clock.start("robust policy")
     robust = stage_robust_actor(r, calibration["q_max"])
+    clock.start("quality")
     quality = task.quality(r)
     quality["margin_fit"] = margin_stats
+    quality["latent_norm"] = latent
     if p.robust_actor is not None:
         quality["robust_actor"] = robust
     quality_path = job.work / "quality.json"
-    quality_path.write_text(json.dumps(quality, indent=2))
+    quality_path.write_text(json.dumps(quality, indent=2, default=float))
+    record = r.extra.get("quality_record")
     baselines = None
     if p.baselines is None or p.export_before_baselines:
-        manifest = export_bundle(r, calibration, quality)
+        clock.start("export")
+        quality["stage_seconds"] = clock.seconds | {"export": 0.0}
+        manifest = export_bundle(r, calibration, quality, quality_record=record)
         task.log(f"bundle written to {job.out}")
     if p.baselines is not None:
+        clock.start("baselines")
         baselines = stage_baselines(r)
         quality["baselines"] = baselines.record
-        quality_path.write_text(json.dumps(quality, indent=2))
-        manifest = export_bundle(r, calibration, quality, baselines)
+        quality["stage_seconds"] = clock.record()
+        quality_path.write_text(json.dumps(quality, indent=2, default=float))
+        manifest = export_bundle(r, calibration, quality, baselines, quality_record=record)
         task.log(f"bundle with the baselines written to {job.out}")
+    seconds = clock.record()
+    task.log("stage times (min): " + ", ".join(f"{k} {v / 60:.1f}" for k, v in seconds.items()))
+    (job.work / "stages.json").write_text(json.dumps(seconds, indent=2))
     return manifest

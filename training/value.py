@@ -60,6 +60,10 @@ class ValueTrainConfig:
     learned). An actor that maximises V through the model exploits every dimension the data never
     varied, where the model's prediction is extrapolation: Franka pins the rotation (the data never
     rotates) and keeps the gripper closed (opening drops the carried globe)."""
+    band_fraction: float = 0.0
+    """Where fewer than this fraction of the bank lies before or at a failure, start that share
+    of the imagined rollouts there (`train_value`'s weights): the few failures of a recording
+    are where the backups must reach."""
     seed: int = 0
     log_every: int = 50
     ckpt_every: int = 1000
@@ -230,7 +234,7 @@ class ValueLearner:
 
 def train_value(
     learner: ValueLearner, bank: Tensor, out_dir: Path, progress: bool = True,
-    name: str = "value",
+    name: str = "value", weights: Tensor | None = None,
 ) -> ValueLearner:
     """Train (or resume) on a bank of posterior features; checkpoints and a log in out_dir
     (`name`.pt, `name`.jsonl: UNISafe's value trains beside the main one)."""
@@ -240,11 +244,17 @@ def train_value(
     if ckpt.is_file():
         learner.load_state_dict(torch.load(ckpt, weights_only=False))
     rng = np.random.default_rng([cfg.seed, learner.step])
+    p_start = None
+    if weights is not None:
+        p_start = weights.double().numpy()
+        p_start = p_start / p_start.sum()
     log = (out_dir / f"{name}.jsonl").open("a")
     bar = tqdm(total=cfg.steps, initial=learner.step, desc=name, disable=not progress)
     t0 = time.time()
     while learner.step < cfg.steps:
-        starts = bank[torch.from_numpy(rng.integers(0, len(bank), cfg.batch // 4))]
+        pick = (rng.integers(0, len(bank), cfg.batch // 4) if p_start is None
+                else rng.choice(len(bank), cfg.batch // 4, p=p_start))
+        starts = bank[torch.from_numpy(pick)]
         z = learner.imagine(starts, rng)
         z = z[torch.from_numpy(rng.permutation(len(z))[: cfg.batch])]
         logs = learner.update(z)

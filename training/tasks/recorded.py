@@ -12,11 +12,16 @@ dataset (training/recordings.py) with a per-frame failure label. What the task d
   frames, so l* = clip(d / scale, -1, 1) is -1 exactly on failed frames and rises over the
   `margin_scale` steps before a failure. A privileged signed distance (`--distance KEY`) replaces
   it where the file has one.
-- Calibration: the episodes of `--calib PATH` (nominal operation) or a held-out fraction.
-- Quality gate: the AUROC of e_t between the calibration episodes and the same episodes with the
-  observations `staleness` steps old (a synthetic shift every recording provides), and against
-  the episodes of `--shift PATH` where a recorded shift exists; the verdict says plainly when the
-  error signal is too weak for the method to help.
+- Splits (training/fit_checks.py): whole episodes held out, stratified by failure: a
+  calibration fraction (or `--calib PATH`) for q_max and a validation fraction the quality gate
+  is measured on; every size that matters is checked before training starts.
+- Latent: the stochastic coordinates whitened by the nominal one-step residuals after the world
+  model trains (training/latent_norm.py), so e_t is a Mahalanobis distance.
+- Quality gate (training/fit_quality.py): the validation episodes replayed through the filter as
+  the service would; e_t's AUROC against the recorded shift (`--shift PATH`) or a synthetic
+  control-rate shift (frames skipped), V's AUROC before failures, and the pessimistic filter's
+  interventions; the verdict goes into the manifest's quality block, and `fit` exits non-zero
+  when the bundle is weak.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from __future__ import annotations
 import json
 import re
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +37,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from training.fit_checks import preflight, stratified_split
+from training.fit_quality import FilterParams, GateThresholds, gate, replay, skip_frames
+from training.margin import MarginFitConfig
 from training.pipeline import (
     TINY,
     EpisodeInputs,
@@ -40,11 +48,10 @@ from training.pipeline import (
     Run,
     Task,
     episode_errors,
-    imminent_failure_scores,
     merge,
     overlay,
 )
-from training.quality import auroc, to_tensor
+from training.quality import to_tensor
 from training.recordings import ReadOptions, Recording, RecordingError, concat, read
 from training.robust_actor import RobustActorConfig
 from training.rssm import RSSM, RSSMConfig
@@ -59,19 +66,24 @@ NO_FAILURE = 1e3
 class RecordedPreset(Preset):
     calib_fraction: float = 0.2
     """Episodes held out for calibration when no --calib file is given."""
+    validation_fraction: float = 0.2
+    """Episodes held out for the quality gate (never trained on, never calibrated on)."""
     staleness: tuple[int, ...] = (2, 4)
-    fail_horizon: int = 10
-    """V's score: does V(feat) <= 0 flag the frames within this many steps of a failure?"""
-    weak_auroc: float = 0.6
-    """Below this best AUROC of e_t under the shifts, the error signal is too weak to help."""
+    gate: GateThresholds = field(default_factory=GateThresholds)
+    synthetic_skip: int = 2
+    """The synthetic control-rate shift: every k-th frame (the model told one step passed)."""
+    min_held_out: int = 3
+    """Failing and never-failing episodes each held-out split needs (training/fit_checks.py)."""
 
 
 DEFAULTS = RecordedPreset(
     rssm=RSSMConfig(deter=128, stoch=32, hidden=256, embed=128, cnn_depth=32, keypoints=12,
                     decoder_depth=24),
     wm=WMTrainConfig(steps=9000, chunk=16),
-    value=ValueTrainConfig(steps=8000, tau=0.02, actor="ddpg"),
+    value=ValueTrainConfig(steps=8000, tau=0.02, actor="ddpg", band_fraction=0.5),
     margin_scale=10.0,  # steps before a failure over which the margin grades
+    margin_fit=MarginFitConfig(band_fraction=0.5),
+    latent_norm="full",
     robust_actor=RobustActorConfig(),
     policy="actor",
     pgd_steps=2,
@@ -83,7 +95,7 @@ DEFAULTS = RecordedPreset(
 TINY_RECORDED: dict[str, Any] = {
     "wm": {"steps": 20, "batch": 4, "chunk": 6},
     "value": {"steps": 40, "warmup_steps": 10, "ckpt_every": 20},
-    "alpha_cal": 0.5, "alpha_traj": 0.5,
+    "alpha_cal": 0.5, "alpha_traj": 0.5, "min_held_out": 1,
     "margin_fit": {"steps": 30, "batch": 64},
     "baselines": {"ensemble": {"steps": 20}},
     "robust_actor": {"steps": 10, "batch": 64, "pgd_steps": 2, "log_every": 5, "ckpt_every": 5},
@@ -176,27 +188,25 @@ class RecordedTask(Task):
 
     # -- data
     def _read(self) -> dict[str, Recording]:
-        spec, opts = self.spec, self.spec.read
-        data = concat([read(p, opts) for p in spec.data])
+        """train / calib / validation (+ shift), checked before anything trains."""
+        spec, opts, p = self.spec, self.spec.read, self.p
+        data = concat([read(path, opts) for path in spec.data])
         short = [i for i, n in enumerate(data.episode_frames) if n < 2]
         if short:
             raise RecordingError(f"episodes {[data.episode_ids[i] for i in short[:5]]} have "
                                  "fewer than 2 frames")
-        if spec.calib:
-            train, calib = data, concat([read(p, opts) for p in spec.calib])
-        else:
-            n = len(data.episode_frames)
-            k = max(1, round(self.p.calib_fraction * n))
-            if n - k < 1:
-                raise RecordingError(f"{n} episode(s): too few to hold out calibration episodes; "
-                                     "give --calib PATH")
-            order = np.random.default_rng(0).permutation(n)
-            calib_idx = sorted(order[:k].tolist())
-            train = data.select([i for i in range(n) if i not in set(calib_idx)])
-            calib = data.select(calib_idx)
-        out = {"train": train, "calib": calib}
+        fractions = (p.validation_fraction,) if spec.calib else (p.validation_fraction,
+                                                                 p.calib_fraction)
+        parts = stratified_split(data, fractions, seed=0)
+        validation, train = data.select(parts[0]), data.select(parts[-1])
+        calib = (concat([read(path, opts) for path in spec.calib]) if spec.calib
+                 else data.select(parts[1]))
+        if len(train.episode_frames) < 1:
+            raise RecordingError(f"{len(data.episode_frames)} episode(s): too few to hold out "
+                                 "calibration and validation episodes; record more")
+        out = {"train": train, "calib": calib, "validation": validation}
         if spec.shift:
-            out["shift"] = concat([read(p, opts) for p in spec.shift])
+            out["shift"] = concat([read(path, opts) for path in spec.shift])
         for split, rec in out.items():
             if list(rec.cameras) != list(train.cameras) or rec.state.shape[1] != \
                     train.state.shape[1] or rec.action.shape[1] != train.action.shape[1]:
@@ -207,6 +217,12 @@ class RecordedTask(Task):
             raise RecordingError(f"no failed frame in the training episodes (label "
                                  f"{spec.read.failure!r}): a safety value needs failures to learn "
                                  "from")
+        checks = preflight(train, calib, validation, p.alpha_cal, p.alpha_traj,
+                           min_failing=p.min_held_out, min_safe=p.min_held_out)
+        for note in checks.notes:
+            self.log("data check: " + note)
+        checks.raise_if_failed()
+        out["calib"] = calib.select(checks.calib_episodes)
         return out
 
     def _privileged_stats(self, train: Recording) -> tuple[np.ndarray, np.ndarray]:
@@ -269,26 +285,39 @@ class RecordedTask(Task):
 
     # -- quality
     def quality(self, run: Run) -> dict[str, Any]:
+        """The held-out gate (training/fit_quality.py) on the validation episodes."""
         p, model, data = self.p, run.model, run.data
         assert run.learner is not None
-        nominal = data["calib"]
-        e_nom = np.concatenate(episode_errors(model, self, nominal))
-        res: dict[str, Any] = {"transitions": len(e_nom), "e_nominal_mean": float(e_nom.mean()),
-                               "e_nominal_p90": float(np.quantile(e_nom, 0.9))}
-        shifts: dict[str, float] = {}
+        cal = run.extra["calibration"]
+        params = FilterParams(q_max=cal["q_max"], delta=p.delta, pgd_steps=p.pgd_steps,
+                              pgd_restarts=p.pgd_restarts, pgd_warm_start=p.pgd_warm_start,
+                              seed=run.job.seed)
+        val = data["validation"]
+        value = run.learner.value
+        replays = [replay(model, value, ep, f, params) for ep, f in
+                   zip(self.episode_inputs(val), self.failures(val), strict=True)]
+        shifts: dict[str, list[np.ndarray]] = {}
         if "shift" in data:
-            e = np.concatenate(episode_errors(model, self, data["shift"]))
-            res["auroc_recorded_shift"] = shifts["recorded shift"] = auroc(e_nom, e)
-            res["e_recorded_shift_mean"] = float(e.mean())
+            shifts["recorded shift"] = episode_errors(model, self, data["shift"])
+        shifts[f"frames skipped x{p.synthetic_skip}"] = [
+            e for e in (_errors(model, ep) for ep in
+                        skip_frames(self.episode_inputs(val), p.synthetic_skip))]
         for L in p.staleness:
-            e = np.concatenate(episode_errors(model, self, nominal, staleness=L))
-            res[f"auroc_staleness_{L}"] = shifts[f"staleness {L}"] = auroc(e_nom, e)
-            res[f"e_staleness_{L}_mean"] = float(e.mean())
-        splits = [data["calib"], *([data["shift"]] if "shift" in data else [])]
-        res.update(imminent_failure_scores(model, run.learner.value, self, splits,
-                                           p.fail_horizon))
-        res["signal"] = verdict(shifts, p.weak_auroc)
-        self.log("quality: " + json.dumps(res))
+            shifts[f"staleness {L}"] = episode_errors(model, self, val, staleness=L)
+        gated = "recorded shift" if "shift" in data else f"frames skipped x{p.synthetic_skip}"
+        n_fail = sum(r.first_failure is not None for r in replays)
+        record, figures = gate(replays, shifts, gated, p.gate,
+                               f"{len(replays)} held-out validation episodes ({n_fail} failing, "
+                               f"{len(replays) - n_fail} never failing) replayed through the "
+                               f"filter; e_t against {gated}"
+                               + (f" ({len(data['shift'].episode_frames)} episodes)"
+                                  if "shift" in data else ""))
+        run.extra["quality_record"] = record
+        e_nom = np.concatenate([r.errors[1:] for r in replays])
+        res: dict[str, Any] = {"transitions": len(e_nom), "e_nominal_mean": float(e_nom.mean()),
+                               "e_nominal_p90": float(np.quantile(e_nom, 0.9)), **figures,
+                               "verdict": record.verdict}
+        self.log("quality: " + json.dumps(res, default=float))
         return res
 
     # -- export
@@ -343,28 +372,22 @@ def steps_to_failure(fail: np.ndarray, scale: float) -> np.ndarray:
     return out
 
 
-def verdict(shifts: dict[str, float], threshold: float) -> dict[str, Any]:
-    """Whether e_t separates shifted from nominal transitions well enough for the method."""
-    finite = {k: v for k, v in shifts.items() if np.isfinite(v)}
-    if not finite:
-        return {"usable": False, "best_shift": None, "best_auroc": None, "threshold": threshold,
-                "message": "no shift could be scored (too few transitions)"}
-    best = max(finite, key=lambda k: finite[k])
-    ok = finite[best] >= threshold
-    msg = (f"the prediction error separates {best} from nominal transitions (AUROC "
-           f"{finite[best]:.2f} >= {threshold}): the pessimistic filter can react to it"
-           if ok else
-           f"the prediction error is too weak for the method to help: its best AUROC is "
-           f"{finite[best]:.2f} ({best}), below {threshold}, so the ACI radius will not grow "
-           "when the model is wrong and the pessimistic filter will act like latentsafe. "
-           "More episodes, longer training (--wm-steps) or images that show what matters help")
-    return {"usable": bool(ok), "best_shift": best, "best_auroc": float(finite[best]),
-            "threshold": threshold, "aurocs": finite, "message": msg}
+def _errors(model: RSSM, episode: EpisodeInputs) -> np.ndarray:
+    """e_t along one episode's inputs (from step 1), as the service computes it."""
+    from training.quality import filter_means
+
+    _, post, prior = filter_means(model, *episode)
+    return (post - prior)[1:].norm(dim=-1).numpy()
 
 
-def task(spec: FitData, preset: str = "full", **changes: Any) -> RecordedTask:
+def task(spec: FitData, preset: str = "full", baselines: bool = False,
+         **changes: Any) -> RecordedTask:
+    """The task of a preset with overrides; ACoFi's and UNISafe's networks only when asked
+    (a study needs them, a deployed filter does not, and they double the fit's time)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
     base = overlay(PRESETS[preset], changes) if changes else PRESETS[preset]
+    if not baselines:
+        base = replace(base, baselines=None)
     return RecordedTask(base, spec)
 
