@@ -238,9 +238,10 @@ def add_rerun_args(p: argparse.ArgumentParser) -> None:
     """--rerun TARGET (repeatable) and its companions, for clients.drive."""
     g = p.add_argument_group("Rerun view (clients/rerun_view.py)")
     g.add_argument("--rerun", action="append", default=None, metavar="TARGET",
-                   help="record every step to Rerun: a .rrd path, a rerun+http://HOST:PORT/proxy "
-                        "viewer, or serve (host the web viewer); repeatable. Default: "
-                        "$SKEPTIC_RERUN if set (off: none)")
+                   help="record every step to Rerun: a .rrd path ({robot} is replaced by "
+                        "--robot), a rerun+http://HOST:PORT/proxy viewer, or serve (host the "
+                        "web viewer); repeatable. Default: $SKEPTIC_RERUN, comma-separated "
+                        "(off: none)")
     g.add_argument("--rerun-imagination", choices=IMAGINATION_MODES, default="interventions",
                    help="steps whose decoded imaginations are logged (HTTP only; default "
                         "%(default)s)")
@@ -255,7 +256,7 @@ def rerun_config(a: argparse.Namespace, robot: str) -> RerunConfig | None:
     if targets is None:
         env = os.environ.get("SKEPTIC_RERUN", "").strip()
         targets = [] if env in ("", "off") else env.split(",")
-    targets = [t for t in targets if t != "off"]
+    targets = [t.replace("{robot}", robot) for t in targets if t != "off"]
     if not targets:
         return None
     return RerunConfig(targets=targets, imagination=a.rerun_imagination,

@@ -86,9 +86,47 @@ def test_the_demo_services_and_the_franka_profile(compose: dict[str, Any]) -> No
     for name, needs in [("skeptic", "zenoh"), ("sim-dubins", "skeptic"),
                         ("skeptic-franka", "zenoh"), ("sim-franka", "skeptic-franka")]:
         assert s[name]["depends_on"][needs]["condition"] == "service_healthy"
-        # every service and simulator waits for the deployment's generated token
-        assert s[name]["depends_on"]["token"]["condition"] == "service_completed_successfully"
-        assert "token:/run/skeptic:ro" in s[name]["volumes"], name
+    # no one-shot container (Compose v1's --abort-on-container-exit would stop the stack when it
+    # exits): each service writes the deployment's token on first start, the robots read it
+    assert "token" not in s and "name" not in compose  # v1 refuses a top-level name
+    for name, svc in s.items():
+        if svc.get("build", {}).get("dockerfile") == "docker/Dockerfile.service":
+            assert svc["environment"]["SKEPTIC_TOKEN_FILE"] == "/run/skeptic/token", name
+            assert "token:/run/skeptic" in [v.split("#")[0].strip() for v in svc["volumes"]]
+        elif "clients.drive" in argv(svc):
+            assert "token:/run/skeptic:ro" in svc["volumes"], name
+    entry = (ROOT / "docker" / "service-entrypoint.sh").read_text()
+    assert "service.auth --generate \"$SKEPTIC_TOKEN_FILE\"" in entry and 'exec "$@"' in entry
+    assert 'ENTRYPOINT ["skeptic-entrypoint"]' in (ROOT / "docker" / "Dockerfile.service"
+                                                  ).read_text()
+
+
+def test_dockerfiles_need_no_frontend_image() -> None:
+    """A `# syntax=` line makes BuildKit pull a frontend image; the base images are enough."""
+    for df in (ROOT / "docker").glob("Dockerfile.*"):
+        if df.suffix != ".dockerignore":
+            assert not df.read_text().startswith("# syntax="), df.name
+
+
+def test_the_operator_profiles(compose: dict[str, Any]) -> None:
+    s = services(compose)
+    assert s["rerun"]["profiles"] == ["rerun"]
+    assert {n for n, v in s.items() if "dashboard" in v.get("profiles", [])} == {
+        "prometheus", "grafana"}
+    prom = yaml.safe_load((ROOT / "docker" / "prometheus" / "prometheus.yml").read_text())
+    jobs = {j["job_name"]: j for j in prom["scrape_configs"]}
+    workers = {n for n, v in s.items()
+               if v.get("build", {}).get("dockerfile") == "docker/Dockerfile.service"}
+    robots = {n for n, v in s.items() if "clients.drive" in argv(v)}
+    assert {t.split(":")[0] for t in jobs["skeptic"]["static_configs"][0]["targets"]} == workers
+    assert {t.split(":")[0] for t in jobs["robots"]["static_configs"][0]["targets"]} == robots
+    assert jobs["skeptic"]["authorization"]["credentials_file"] == "/run/skeptic/token"
+    for name in robots:
+        args = argv(s[name])
+        assert args[args.index("--metrics-port") + 1] == "9100", name
+        assert args[args.index("--rerun") + 1] == "${SKEPTIC_RERUN:-off}", name
+    mounts = " ".join(s["grafana"]["volumes"])
+    assert "./docker/grafana/provisioning:" in mounts and "./docker/grafana/dashboards:" in mounts
 
 
 def test_dockerfiles_and_what_they_copy_exist(compose: dict[str, Any]) -> None:
@@ -154,6 +192,9 @@ def test_modules_exist_and_flags_parse(compose: dict[str, Any], monkeypatch: pyt
             continue
         module, args = run
         seen.add(module)
+        if module == "rerun":  # the viewer the rerun-sdk wheel ships
+            assert "--serve-web" in args and "[rerun]" in dockerfile(svc).read_text()
+            continue
         path = ROOT / module.replace(".", "/")
         assert (path / "__main__.py").is_file() or path.with_suffix(".py").is_file(), module
         top = module.split(".")[0]
