@@ -341,7 +341,6 @@ def main(argv: list[str] | None = None) -> int:
                         on_recover=endpoint.rejoin if endpoint is not None else None)
     if endpoint is not None:
         watchdog.add("the zenoh worker", endpoint.inbox_probe)
-    watchdog.start()
     # uvicorn restores the handlers it found and re-raises the signal after its shutdown, so
     # SIGTERM reaches this handler either way and the finally below closes zenoh
     signal.signal(signal.SIGTERM, _on_signal)
@@ -349,6 +348,7 @@ def main(argv: list[str] | None = None) -> int:
     # what start-up built (the app included) is frozen before the first request
     settle(runtime.metrics.gc_pause, freeze=config.gc_freeze,
            young_threshold=config.gc_young_threshold)
+    watchdog.start()  # after start-up's own long pauses (the collector's settle above)
     try:
         if app is not None:
             from service.http_server import HttpSettings, serve

@@ -439,6 +439,8 @@ class StepEngine:
             if waiting is None and self._idle and (
                     not self._linger_until or len(self._ready) >= cfg.max_batch):
                 self._cv.notify()
+            if not self._queued:
+                self.progressed_at = now  # work waits from now on, not since the last batch
             self._queued += 1
             self.metrics.queue_depth.set(self._queued)
         return job.future

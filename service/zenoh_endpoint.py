@@ -279,6 +279,7 @@ class ZenohEndpoint:
 
     def _serve_shard(self, shard: int) -> None:
         assert self._session is not None and self.settings.fleet is not None
+        self.handled_at = time.perf_counter()  # a tick serving many shards is progress
         with self._decl_lock:
             if self.fenced:
                 return
@@ -288,6 +289,7 @@ class ZenohEndpoint:
         log.info("fleet %s: serving shard %d", self.settings.fleet, shard)
 
     def _unserve_shard(self, shard: int) -> None:
+        self.handled_at = time.perf_counter()
         with self._decl_lock:
             decls = self._shard_decls.pop(shard, [])
         for d in decls:

@@ -5,6 +5,11 @@ still in flight when the loop moves on, and the next request must not overtake i
 would refuse the older one as stale) nor share the connection pool with it from another thread.
 A blocking call with nothing in flight runs on the caller's thread instead (a thread hop costs
 about a millisecond on a busy 2-core machine). Use one transport from one control thread.
+
+A step still waiting for the thread when a newer step of its episode was submitted is not sent
+at all (its Pending fails with TransportError): its tick is over, and behind a request stuck on
+a frozen worker (until the proxy cuts it) the queued ticks would otherwise reach the next
+worker one after another, each already too late, instead of the current tick at once.
 """
 
 from __future__ import annotations
@@ -37,6 +42,9 @@ class HttpTransport(Transport):
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="skeptic-http")
         self._inflight = 0
         self._count = threading.Lock()
+        self._latest: dict[str, int] = {}
+        """Per episode, the sequence number of the newest submitted step."""
+        self._seq = 0
 
     def _call(self, fn: Callable[[], T]) -> T:
         try:
@@ -54,6 +62,17 @@ class HttpTransport(Transport):
     def submit(self, request: Mapping[str, Any]) -> Pending:
         pending = Pending()
         req = dict(request)
+        eid = str(req["episode_id"])
+        with self._count:
+            self._seq += 1
+            seq = self._latest[eid] = self._seq
+
+        def send() -> dict[str, Any]:
+            with self._count:
+                superseded = self._latest.get(eid) != seq
+            if superseded:
+                raise TransportError(f"step t = {req['t']} superseded before it was sent")
+            return self._send(req)
 
         def done(f: Future[dict[str, Any]]) -> None:
             with self._count:
@@ -66,7 +85,7 @@ class HttpTransport(Transport):
 
         with self._count:
             self._inflight += 1
-        self._pool.submit(self._send, req).add_done_callback(done)
+        self._pool.submit(send).add_done_callback(done)
         return pending
 
     def _idle(self) -> bool:
