@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 from collections import Counter
@@ -313,20 +314,23 @@ class WebViewer:
         return f"http://{self.bind}:{self.web_port}/?url={relay}"
 
     def start(self) -> WebViewer:
+        # its own process group: `python -m rerun` runs the viewer binary as a child, which
+        # must stop with it
         self.proc = subprocess.Popen(
             [*rerun_cli(), "--serve-web", str(self.rrd), "--web-viewer-port", str(self.web_port),
              "--port", str(self.grpc_port), "--bind", self.bind],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         return self
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        os.killpg(self.proc.pid, signal.SIGTERM)
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
 
     def __enter__(self) -> WebViewer:
         return self.start()

@@ -82,7 +82,7 @@ def screenshot(url: str, out: Path, *, width: int = 1600, height: int = 1000,
                 raise ScreenshotError(f"{url}: {e}") from e
             deadline = time.monotonic() + load_timeout_s
             while True:
-                page.screenshot(path=str(out))
+                page.screenshot(path=str(out), timeout=load_timeout_s * 1000)
                 shot = inspect_png(out)
                 if not shot.blank or time.monotonic() > deadline:
                     break
@@ -90,7 +90,7 @@ def screenshot(url: str, out: Path, *, width: int = 1600, height: int = 1000,
             if shot.blank:
                 raise ScreenshotError(f"{url} stayed blank for {load_timeout_s:g} s")
             time.sleep(settle_s)
-            page.screenshot(path=str(out))
+            page.screenshot(path=str(out), timeout=load_timeout_s * 1000)
         finally:
             browser.close()
     return inspect_png(out)
