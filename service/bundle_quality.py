@@ -12,8 +12,10 @@ written before the block existed has no verdict: it is *unknown*, never taken as
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 Verdict = Literal["usable", "weak", "unknown"]
@@ -88,3 +90,72 @@ def explain(name: str, record: QualityRecord | None) -> str:
         return f"bundle {name} is usable: " + "; ".join(m.words() for m in record.metrics)
     return (f"bundle {name} is weak: " + "; ".join(m.words() for m in record.failures())
             + f" (measured on {record.measured_on})")
+
+
+# -- the metrics, defined once: `training` gates a fit with them, `clients` re-measure a served
+# bundle with them on episodes replayed through POST /step
+
+
+@dataclass
+class EpisodeTrace:
+    """One episode through the filter; index t is the step whose observation is frame t."""
+
+    errors: np.ndarray
+    """[T] e_t (NaN at t = 0 and after a gap)."""
+    value: np.ndarray
+    """[T] V at the predicted feature (the answer's diagnostics.value)."""
+    intervened: np.ndarray
+    fail: np.ndarray
+    """[T] the frame's failure label."""
+
+    @property
+    def first_failure(self) -> int | None:
+        return int(np.argmax(self.fail)) if self.fail.any() else None
+
+
+def auroc(negatives: np.ndarray, positives: np.ndarray) -> float:
+    """P(positive > negative), ties counted half (the Mann-Whitney statistic); NaN if a side is
+    empty."""
+    neg = np.asarray(negatives, dtype=np.float64)
+    pos = np.asarray(positives, dtype=np.float64)
+    if len(neg) == 0 or len(pos) == 0:
+        return float("nan")
+    allv = np.concatenate([neg, pos])
+    _, inverse, counts = np.unique(allv, return_inverse=True, return_counts=True)
+    upper = np.cumsum(counts)
+    ranks = (upper - (counts - 1) / 2.0)[inverse]  # average rank of each tie group
+    r_pos = ranks[len(neg):].sum()
+    return float((r_pos - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
+
+
+def error_auroc(nominal: list[EpisodeTrace], shifted: list[np.ndarray]) -> float:
+    """AUROC of e_t: nominal transitions against shifted ones."""
+    def finite(arrs: list[np.ndarray]) -> np.ndarray:
+        v = np.concatenate(arrs) if arrs else np.zeros(0)
+        return v[np.isfinite(v)]
+
+    return auroc(finite([r.errors for r in nominal]), finite(shifted))
+
+
+def value_auroc(traces: list[EpisodeTrace], horizon: int) -> float:
+    """-V on the frames [first failure - horizon, first failure] against never-failing frames."""
+    neg = [r.value for r in traces if r.first_failure is None]
+    pos = [r.value[max(0, f - horizon) : f + 1] for r in traces
+           if (f := r.first_failure) is not None]
+    if not neg or not pos:
+        return float("nan")
+    return auroc(-np.concatenate(neg), -np.concatenate(pos))
+
+
+def safe_intervention_rate(traces: list[EpisodeTrace]) -> float:
+    """The share of never-failing episodes' steps on which the filter intervened."""
+    safe = [r.intervened for r in traces if r.first_failure is None]
+    return float(np.concatenate(safe).mean()) if safe else float("nan")
+
+
+def failures_foreseen(traces: list[EpisodeTrace], horizon: int) -> float:
+    """Failures with an intervention in [first - horizon, first - 1] (acting at the failure
+    itself is too late); a failure at t = 0 cannot be foreseen and counts as missed."""
+    hits = [bool(r.intervened[max(0, f - horizon) : f].any()) for r in traces
+            if (f := r.first_failure) is not None]
+    return float(np.mean(hits)) if hits else float("nan")

@@ -11,6 +11,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -102,3 +103,17 @@ def test_an_unknown_bundle_is_served_and_labelled_unknown(
     assert c.get("/model").json()["quality"]["verdict"] == "unknown"
     assert c.post("/step", json=step_body()).json()["diagnostics"]["bundle_quality"] == "unknown"
     assert "skeptic_bundle_weak 0.0" in c.get("/metrics").text
+
+
+def test_auroc_is_the_mann_whitney_statistic_with_ties_halved() -> None:
+    from service.bundle_quality import auroc
+
+    assert auroc(np.array([0.0, 1.0]), np.array([2.0, 3.0])) == 1.0
+    assert auroc(np.array([2.0, 3.0]), np.array([0.0, 1.0])) == 0.0
+    assert auroc(np.array([1.0, 1.0]), np.array([1.0])) == 0.5
+    assert auroc(np.array([0.0, 1.0, 2.0]), np.array([1.0, 3.0])) == pytest.approx(4.5 / 6)
+    assert np.isnan(auroc(np.zeros(0), np.array([1.0])))
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=50).round(1), rng.normal(0.5, size=40).round(1)
+    brute = np.mean([(y > x) + 0.5 * (y == x) for x in a for y in b])
+    assert auroc(a, b) == pytest.approx(brute)

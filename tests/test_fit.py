@@ -334,3 +334,38 @@ def test_device_option(tmp_path: Path) -> None:
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="no CUDA device"):
             run(dubins.task("tiny"), Job(work=tmp_path, out=tmp_path / "b", device="cuda"))
+
+
+def test_the_gate_measures_what_the_service_answers(tmp_path: Path) -> None:
+    """fit's held-out figures (torch, in-process) against the same validation episodes replayed
+    through a served bundle's POST /step (clients.replay_recorded): V and the decisions agree."""
+    from clients.replay_recorded import main as replay_main
+    from training.fit_checks import stratified_split
+    from training.recordings import ReadOptions, read
+
+    eps = _episodes(n=12, steps=14, seed=5)
+    data = write_maniskill(tmp_path / "point.h5", eps)
+    out = tmp_path / "bundle"
+    training_main(["fit", "--data", str(data), "--out", str(out), "--preset", "tiny",
+                   "--work", str(tmp_path / "work"), "--threads", "1", "--no-progress"])
+    m = Bundle.load(out).manifest
+    assert m.quality is not None
+    val_idx, _, _ = stratified_split(read(data, ReadOptions(progress=False)), (0.2, 0.2))
+    held = write_maniskill(tmp_path / "held.h5", [eps[i] for i in val_idx])
+    # every other frame, the action taken there, and the label after the two steps it spans
+    shifted = write_maniskill(tmp_path / "shift.h5", [
+        {"pos": e["pos"][::2], "rgb": e["rgb"][::2], "actions": e["actions"][::2],
+         "fail": e["fail"][1::2]} for e in (eps[i] for i in val_idx)])
+    code = replay_main(["--bundle", str(out), "--data", str(held), "--shift", str(shifted),
+                        "--allow-weak-bundle", "--json", str(tmp_path / "h.json")])
+    got = json.loads((tmp_path / "h.json").read_text())
+    assert code == (0 if all(got["pass"].values()) else 3)
+    assert got["episodes"] == len(val_idx) and got["steps"] > 0
+    gate = {x.name: x.value for x in m.quality.metrics}
+    for name in ("value_auroc", "safe_intervention_rate", "failures_foreseen"):
+        if gate[name] is None:
+            assert got[name] != got[name]  # NaN where fit could not measure it either
+        else:
+            assert got[name] == pytest.approx(gate[name], abs=0.1), name
+    # the synthetic shift fit gates on is the frames-skipped file replayed here
+    assert got["error_auroc"] == pytest.approx(gate["error_auroc"], abs=0.05)

@@ -159,7 +159,7 @@ def _replay(values: list[float], intervened: list[bool], fail_at: int | None) ->
     if fail_at is not None:
         fail[fail_at:] = True
     z = np.zeros(n)
-    return Replay(errors=z, radius=z, value=np.array(values), pessimistic=np.array(values),
+    return Replay(errors=z, value=np.array(values),
                   intervened=np.array(intervened), fail=fail)
 
 

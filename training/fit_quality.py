@@ -27,9 +27,16 @@ import torch
 from torch import Tensor, nn
 
 from service.aci import ACIConfig, AdaptiveConformal
-from service.bundle_quality import QualityMetric, QualityRecord
+from service.bundle_quality import (
+    EpisodeTrace,
+    QualityMetric,
+    QualityRecord,
+    error_auroc,
+    failures_foreseen,
+    safe_intervention_rate,
+    value_auroc,
+)
 from service.pgd import PessimisticValue, PGDConfig
-from training.quality import auroc
 from training.rssm import RSSM
 
 EpisodeInputs = tuple[Tensor, Tensor, Tensor]
@@ -59,21 +66,8 @@ class FilterParams:
     seed: int = 0
 
 
-@dataclass
-class Replay:
-    """One episode through the filter; index t is the step whose observation is frame t."""
-
-    errors: np.ndarray
-    """[T] e_t (NaN at t = 0)."""
-    radius: np.ndarray
-    value: np.ndarray
-    pessimistic: np.ndarray
-    intervened: np.ndarray
-    fail: np.ndarray
-
-    @property
-    def first_failure(self) -> int | None:
-        return int(np.argmax(self.fail)) if self.fail.any() else None
+Replay = EpisodeTrace
+"""One held-out episode through the filter (service/bundle_quality.py defines the metrics)."""
 
 
 def skip_frames(episodes: Iterable[EpisodeInputs], every: int = 2) -> list[EpisodeInputs]:
@@ -114,7 +108,7 @@ def replay(model: RSSM, value: nn.Module, episode: EpisodeInputs, fail: np.ndarr
                            slice(cfg.deter, cfg.deter + cfg.stoch),
                            PGDConfig(steps=p.pgd_steps, restarts=p.pgd_restarts,
                                      warm_start=p.pgd_warm_start, seed=p.seed))
-    out = {k: np.full(T, np.nan) for k in ("errors", "radius", "value", "pessimistic")}
+    out = {k: np.full(T, np.nan) for k in ("errors", "value")}
     intervened = np.zeros(T, dtype=bool)
     h = embed.new_zeros(1, cfg.deter)
     s, _ = model.posterior(h, embed[:1])
@@ -132,44 +126,9 @@ def replay(model: RSSM, value: nn.Module, episode: EpisodeInputs, fail: np.ndarr
         centre = torch.cat([h2, s2], -1)[0].numpy()
         res = pgd(centre, r, warm)
         warm = res.offset
-        out["radius"][t] = r
         out["value"][t] = res.value
-        out["pessimistic"][t] = res.pessimistic
         intervened[t] = res.pessimistic <= p.delta
     return Replay(intervened=intervened, fail=np.asarray(fail[:T], dtype=bool), **out)
-
-
-def value_auroc(replays: list[Replay], horizon: int) -> float:
-    """-V on the frames [first failure - horizon, first failure] against never-failing frames."""
-    neg = [r.value for r in replays if r.first_failure is None]
-    pos = [r.value[max(0, f - horizon) : f + 1] for r in replays
-           if (f := r.first_failure) is not None]
-    if not neg or not pos:
-        return float("nan")
-    return auroc(-np.concatenate(neg), -np.concatenate(pos))
-
-
-def safe_intervention_rate(replays: list[Replay]) -> float:
-    safe = [r.intervened for r in replays if r.first_failure is None]
-    return float(np.concatenate(safe).mean()) if safe else float("nan")
-
-
-def failures_foreseen(replays: list[Replay], horizon: int) -> float:
-    """Failures with an intervention in [first - horizon, first - 1] (acting at the failure
-    itself is too late); a failure at t = 0 cannot be foreseen and counts as missed."""
-    hits = [bool(r.intervened[max(0, f - horizon) : f].any()) for r in replays
-            if (f := r.first_failure) is not None]
-    return float(np.mean(hits)) if hits else float("nan")
-
-
-def error_auroc(nominal: list[Replay] | list[np.ndarray],
-                shifted: list[Replay] | list[np.ndarray]) -> float:
-    def flat(xs: list[Replay] | list[np.ndarray]) -> np.ndarray:
-        arrs = [x.errors if isinstance(x, Replay) else x for x in xs]
-        v = np.concatenate(arrs) if arrs else np.zeros(0)
-        return v[np.isfinite(v)]
-
-    return auroc(flat(nominal), flat(shifted))
 
 
 def _nan_to_none(x: float) -> float | None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -54,9 +54,23 @@ class WMTrainConfig:
     decoder_frames: int = 64
     hinge: float = 0.75
     seed: int = 0
-    bf16: bool = True
+    bf16: bool | None = None
+    """bfloat16 autocast of the CNN and decoder; None: where the hardware computes it natively
+    (`bf16_native`). On a CPU without AMX or AVX512-BF16 it is emulated and an update took
+    about twelve times as long as in float32."""
     ckpt_every: int = 250
     log_every: int = 25
+
+
+def bf16_native(device: str) -> bool:
+    """Whether bfloat16 is fast here: a CUDA device, or a CPU with AMX or AVX512-BF16."""
+    if device.startswith("cuda"):
+        return True
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return any(f in flags.split() for f in ("amx_bf16", "avx512_bf16"))
 
 
 def sample_chunks(stream: Stream, batch: int, chunk: int, rng: np.random.Generator,
@@ -103,7 +117,7 @@ def world_model_loss(model: RSSM, b: dict, cfg: WMTrainConfig) -> tuple[Tensor, 
     flat = feat.detach().flatten(0, 1)
     pick = torch.randperm(flat.shape[0])[: cfg.decoder_frames].to(flat.device)
     target = b["image"].flatten(0, 1)[pick].float() / 255.0
-    with torch.autocast(flat.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+    with torch.autocast(flat.device.type, dtype=torch.bfloat16, enabled=bool(cfg.bf16)):
         pixels = model.decoder(flat[pick])
     recon = ((pixels.float() - target) ** 2).sum((1, 2, 3)).mean()
 
@@ -130,7 +144,9 @@ def train_world_model(
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     model = RSSM(model_cfg)
-    model.encoder.bf16 = cfg.bf16  # the CNN branch only; positions and MLPs stay float32
+    if cfg.bf16 is None:
+        cfg = replace(cfg, bf16=bf16_native(device))
+    model.encoder.bf16 = bool(cfg.bf16)  # the CNN branch only; positions and MLPs stay float32
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=1e-6)
     ckpt = out_dir / "world_model.pt"

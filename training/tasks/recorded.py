@@ -77,9 +77,9 @@ class RecordedPreset(Preset):
 
 
 DEFAULTS = RecordedPreset(
-    rssm=RSSMConfig(deter=128, stoch=32, hidden=256, embed=128, cnn_depth=32, keypoints=12,
-                    decoder_depth=24),
-    wm=WMTrainConfig(steps=9000, chunk=16),
+    rssm=RSSMConfig(deter=128, stoch=32, hidden=256, embed=128, cnn_depth=16, keypoints=12,
+                    decoder_depth=16),
+    wm=WMTrainConfig(steps=4000, chunk=16),
     value=ValueTrainConfig(steps=8000, tau=0.02, actor="ddpg", band_fraction=0.5),
     margin_scale=10.0,  # steps before a failure over which the margin grades
     margin_fit=MarginFitConfig(band_fraction=0.5),
