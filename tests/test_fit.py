@@ -369,3 +369,14 @@ def test_the_gate_measures_what_the_service_answers(tmp_path: Path) -> None:
             assert got[name] == pytest.approx(gate[name], abs=0.1), name
     # the synthetic shift fit gates on is the frames-skipped file replayed here
     assert got["error_auroc"] == pytest.approx(gate["error_auroc"], abs=0.05)
+
+
+@pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="needs a CUDA device")
+def test_fit_runs_the_same_pipeline_on_cuda(tmp_path: Path) -> None:
+    data = write_maniskill(tmp_path / "point.h5", _episodes())
+    out = tmp_path / "bundle"
+    code = training_main(["fit", "--data", str(data), "--out", str(out), "--preset", "tiny",
+                          "--work", str(tmp_path / "work"), "--threads", "1", "--no-progress",
+                          "--device", "cuda"])
+    m = Bundle.load(out).manifest
+    assert m.quality is not None and code == (0 if m.quality.verdict == "usable" else WEAK_EXIT)

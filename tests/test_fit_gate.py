@@ -208,3 +208,25 @@ def test_a_hopeless_dataset_is_refused_by_the_gate(tmp_path: Path) -> None:
     assert not value.passed
     fails = {c.name: c.detail for c in check(out).checks if c.status == "FAIL"}
     assert set(fails) == {"quality"} and "is weak" in fails["quality"]
+
+
+def test_the_ablation_job_scores_every_latent_metric_on_one_world_model(tmp_path: Path) -> None:
+    import json
+
+    from tests.test_fit import _episodes, write_maniskill
+    from training.cli import main as training_main
+    from training.fit_ablation import main as ablation_main
+
+    data = write_maniskill(tmp_path / "point.h5", _episodes(n=12, steps=14, seed=4))
+    work = tmp_path / "work"
+    training_main(["fit", "--data", str(data), "--out", str(tmp_path / "b"), "--preset", "tiny",
+                   "--work", str(work), "--threads", "1", "--no-progress"])
+    out = tmp_path / "ablation.csv"
+    assert ablation_main(["--data", str(data), "--work", str(work), "--out", str(out),
+                          "--preset", "tiny"]) == 0
+    rows = json.loads(out.with_suffix(".json").read_text())
+    assert [r["latent"] for r in rows] == ["none", "diag", "full"]
+    for r in rows:
+        assert 0.0 <= r["auroc frames skipped x2"] <= 1.0 and r["q_max"] >= 0
+    # whitened, the nominal error is about sqrt(stoch) whatever the raw scale was
+    assert rows[2]["e_nominal_median"] != pytest.approx(rows[0]["e_nominal_median"], rel=0.05)

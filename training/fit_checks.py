@@ -90,7 +90,7 @@ def preflight(train: Recording, calib: Recording, validation: Recording, alpha_c
         out.problems.append(
             f"calibration: {len(long_enough)} episodes of at least {per_traj + 1} frames, but "
             f"q_max at alpha_cal {alpha_cal:g} needs {n_cal}. Record more episodes or give more "
-            f"with --calib, raise --holdout (now {len(lengths)} calibration episodes), or "
+            f"with --calib, raise --calib-fraction (now {len(lengths)} calibration episodes), or "
             f"loosen --alpha-cal (with {len(long_enough)} episodes it can be as low as "
             f"{_loosest(len(long_enough))}) or --alpha-traj (episodes of n frames need "
             f"alpha_traj >= 1/n)")
