@@ -24,6 +24,7 @@ import sys
 import threading
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
 
 from service.app import create_app
 from service.bundle import BundleError
@@ -33,6 +34,9 @@ from service.protocol import FILTERS, MAX_OBS_AGE
 from service.runtime import DEFAULT_ACI_WINDOW, Runtime, ServiceConfig
 from service.watchdog import Watchdog, WatchdogSettings, engine_probe
 from service.wire import ANY_ROBOT, ROBOT_PATTERN
+
+if TYPE_CHECKING:
+    from service.zenoh_endpoint import ZenohEndpoint
 
 _ENDPOINT = re.compile(r"^(?P<proto>[a-z][a-z0-9+-]*)/(?P<addr>\S+)$")
 
@@ -307,6 +311,15 @@ engine's worker gives the GIL up for every onnxruntime call and needs it back af
 default, an event loop busy parsing requests could hold each of those returns up for 5 ms."""
 
 
+def _export_shard_owners(runtime: Runtime, endpoint: ZenohEndpoint) -> None:
+    """skeptic_fleet_shard_owned{shard}: the shards this worker serves at each scrape, none
+    while the watchdog has it withdrawn (its controller still lists them until it recovers)."""
+    fleet = endpoint.fleet
+    assert fleet is not None
+    runtime.metrics.watch_shards(lambda: () if endpoint.fenced else frozenset(fleet.serving),
+                                 fleet.settings.shards)
+
+
 def main(argv: list[str] | None = None) -> int:
     config = parse_args(argv)
     sys.setswitchinterval(SWITCH_INTERVAL)
@@ -332,6 +345,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: zenoh: {e}", file=sys.stderr)
             return 2
         print(f"skeptic: {endpoint.describe()}", flush=True)
+        if endpoint.fleet is not None:
+            _export_shard_owners(runtime, endpoint)
     runtime.engine.worker = (endpoint.worker_id if endpoint is not None and endpoint.worker_id
                              else config.fleet_worker or f"{socket.gethostname()}:{config.port}")
     watchdog = Watchdog({"the inference worker": engine_probe(runtime.engine)},

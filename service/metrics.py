@@ -6,16 +6,42 @@ included, because that is what a robot waits for; the batch's compute time is a 
 
 from __future__ import annotations
 
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.registry import Collector
 
 _LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.004, 0.006, 0.008, 0.01, 0.015, 0.02, 0.03, 0.05,
                     0.0667, 0.1, 0.25, 1.0)
 _RADIUS_BUCKETS = (0.0, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
 _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 _GC_BUCKETS = (0.0001, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25)
+
+
+SHARD_OWNED_HELP = ("1 for each shard this fleet worker serves, 0 for the others: summed over "
+                    "the workers, every shard should count 1 (0: orphaned, 2: served twice)")
+
+
+class _ShardOwners(Collector):
+    """skeptic_fleet_shard_owned{shard}, read at scrape time from the fleet controller: set on
+    every move instead, it would go stale wherever ownership changes outside a tick (a
+    watchdog's withdrawal runs while the worker thread that ticks is stuck)."""
+
+    def __init__(self, owned: Callable[[], Collection[int]], shards: int) -> None:
+        self.owned, self.shards = owned, shards
+
+    def describe(self) -> Iterator[GaugeMetricFamily]:
+        yield GaugeMetricFamily("skeptic_fleet_shard_owned", SHARD_OWNED_HELP, labels=["shard"])
+
+    def collect(self) -> Iterator[GaugeMetricFamily]:
+        mine = frozenset(self.owned())
+        g = GaugeMetricFamily("skeptic_fleet_shard_owned", SHARD_OWNED_HELP, labels=["shard"])
+        for k in range(self.shards):
+            g.add_metric([str(k)], 1.0 if k in mine else 0.0)
+        yield g
 
 
 @dataclass(frozen=True)
@@ -99,6 +125,11 @@ class Metrics:
         self.fleet_moves = Counter(
             "skeptic_fleet_shard_moves_total", "Shards this worker started (in) or stopped "
             "(out) serving", ["direction"], registry=r)
+
+    def watch_shards(self, owned: Callable[[], Collection[int]], shards: int) -> None:
+        """Export which of the fleet's `shards` this worker owns, as `owned()` says at each
+        scrape: one series per shard, bounded by the fleet's fixed shard count."""
+        self.registry.register(_ShardOwners(owned, shards))
 
     def bundle(self, name: str, version: str, quality: str) -> None:
         """The loaded bundle and its held-out quality verdict (usable, weak or unknown), as an
