@@ -22,11 +22,16 @@ marking it DOWN), per moved robot the time until it executed an answer again and
 unmoved ones, acknowledged steps missing from every audit log, answers of a replaced owner
 executed (epoch below one already executed), and the steps written by two owners with which
 record counted (service.audit.counted) and whether that is the one the robot executed.
+Misses are also counted in a window from the fault and in one as long before it (warm-up to
+fault), with their causes (a refusal's code, `transport`, `fenced`, `late`): on a host that
+other jobs load, the robots miss deadlines without any fault, and only the difference is the
+failover's.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import csv
 import io
@@ -41,7 +46,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Generator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -88,6 +93,7 @@ class FailoverConfig:
     """--rejoin-after: a woken worker stays out for the rest of the run (its move back, a
     graceful one, is not this benchmark's)."""
     check_inter_ms: int = 50
+    check_fastinter_ms: int = 20
     check_timeout_ms: int = 50
     fall: int = 2
     connect_ms: int = 100
@@ -134,6 +140,7 @@ class Fleet:
                 from clients.proxy import HAProxyProcess, HealthChecks
 
                 checks = HealthChecks(inter_ms=cfg.check_inter_ms,
+                                      fastinter_ms=cfg.check_fastinter_ms,
                                       timeout_ms=cfg.check_timeout_ms, fall=cfg.fall,
                                       connect_ms=cfg.connect_ms)
                 self.proxy = HAProxyProcess([w.url for w in self.workers],
@@ -178,7 +185,7 @@ def _zenoh_local_ports(pid: int, router_port: int) -> list[int]:
 
 
 @contextlib.contextmanager
-def dropped(ports: list[int], tag: str) -> Iterator[None]:
+def dropped(ports: list[int], tag: str) -> Generator[None, None, None]:
     """iptables DROP of every loopback packet from or to these ports, removed on the way out
     (rules tagged with a comment of this run, so only they are deleted)."""
     rules = [["INPUT", "-i", "lo", "-p", "tcp", flag, str(p), "-m", "comment", "--comment", tag,
@@ -283,6 +290,10 @@ class Executed:
     epoch: int | None = None
     restarted: bool = False
     radius: float | None = None
+    error: str | None = None
+    """A miss's cause (RateLoop's Tick.error): a refusal's code, `transport`, `fenced`, or
+    None for an answer that came too late."""
+    retries: int = 0
 
 
 @dataclass
@@ -335,7 +346,8 @@ def drive(robot: Robot, transport: Transport, request: dict[str, Any], rate: flo
             r = tick.response or {}
             robot.ticks.append(Executed(
                 t, time.perf_counter(), tick.missed, tick.fenced, r.get("owner"), r.get("epoch"),
-                bool(r.get("restarted")), (r.get("diagnostics") or {}).get("radius")))
+                bool(r.get("restarted")), (r.get("diagnostics") or {}).get("radius"),
+                tick.error, tick.retries))
             t += 1
     except Exception as e:  # a robot that fails is reported, not hidden
         robot.error = f"{type(e).__name__}: {e}"
@@ -452,6 +464,12 @@ def report(cfg: FailoverConfig, fleet: Fleet, robots: list[Robot], owner_before:
     fault = events["fault"]
     moved = [i for i, o in enumerate(owner_before) if o == victim]
     unmoved = [i for i, o in enumerate(owner_before) if o is not None and o != victim]
+    # the load's own misses: a window before the fault as long as the one after it compared
+    window = max(fault - counted_from, period)
+
+    def missed(i: int, lo: float, hi: float) -> list[Executed]:
+        return [x for x in robots[i].ticks if x.missed and lo <= x.at - period < hi]
+
     per_robot = []
     for i in moved:
         r = robots[i]
@@ -464,6 +482,10 @@ def report(cfg: FailoverConfig, fleet: Fleet, robots: list[Robot], owner_before:
             "answered_again_ms": None if back is None else round((back.at - fault) * 1e3, 1),
             "worst_stall_ms": round(max(gaps, default=math.nan) * 1e3, 1),
             "missed": sum(x.missed for x in after),
+            "missed_until_back": sum(x.missed for x in after if back is None or x.at <= back.at),
+            "missed_window": len(missed(i, fault, fault + window)),
+            "missed_before": len(missed(i, fault - window, fault)),
+            "retries": sum(x.retries for x in after if back is None or x.at <= back.at),
             "new_owner": None if back is None else back.owner,
         })
     # acknowledged (executed) steps: each must be in an audit log, as the record that counts
@@ -496,9 +518,13 @@ def report(cfg: FailoverConfig, fleet: Fleet, robots: list[Robot], owner_before:
         victim_late_lines += sum(
             1 for rec in records if rec.get("owner") == victim
             and rec["logged_at"] > time.time() - (time.perf_counter() - fault))
-    def misses(ix: list[int]) -> list[int]:
-        return [sum(x.missed for x in robots[i].ticks if x.at - period >= counted_from)
-                for i in ix]
+
+    def misses(ix: list[int], lo: float = counted_from, hi: float = math.inf) -> list[int]:
+        return [len(missed(i, lo, hi)) for i in ix]
+
+    def causes(ix: list[int], lo: float, hi: float) -> dict[str, int]:
+        c = collections.Counter(x.error or "late" for i in ix for x in missed(i, lo, hi))
+        return dict(sorted(c.items()))
     detect = detector.gone.get(victim)  # HAProxy's server names are the workers' (w0, w1, ...)
     backs = [p["answered_again_ms"] for p in per_robot]
     return {
@@ -511,9 +537,18 @@ def report(cfg: FailoverConfig, fleet: Fleet, robots: list[Robot], owner_before:
         "moved_answered_again_max_ms": None if None in backs else max(backs, default=None),
         "moved_worst_stall_max_ms": max((p["worst_stall_ms"] for p in per_robot), default=None),
         "moved_missed_max": max((p["missed"] for p in per_robot), default=0),
+        "moved_missed_until_back_max": max((p["missed_until_back"] for p in per_robot),
+                                           default=0),
+        "moved_missed_window_max": max((p["missed_window"] for p in per_robot), default=0),
+        "moved_missed_before_max": max((p["missed_before"] for p in per_robot), default=0),
+        "window_s": round(window, 3),
         "unmoved_robots": len(unmoved),
         "unmoved_missed": sum(misses(unmoved)),
         "unmoved_missed_per_robot": misses(unmoved),
+        "unmoved_missed_before": sum(misses(unmoved, fault - window, fault)),
+        "unmoved_missed_after": sum(misses(unmoved, fault, fault + window)),
+        "miss_causes_before": causes(list(range(len(robots))), fault - window, fault),
+        "miss_causes_after": causes(list(range(len(robots))), fault, fault + window),
         "unmoved_miss_offsets_ms": sorted(
             round((x.at - fault) * 1e3) for i in unmoved for x in robots[i].ticks
             if x.missed and x.at - period >= counted_from)[:40],
@@ -537,8 +572,15 @@ def format_report(r: dict[str, Any]) -> str:
         f"{c['rate']:g} Hz; victim {r['victim']} ({r['moved_robots']} robots moved)",
         f"  detected after {r['detect_ms']} ms; every moved robot executing answers again after "
         f"{r['moved_answered_again_max_ms']} ms (worst stall {r['moved_worst_stall_max_ms']} ms,"
-        f" at most {r['moved_missed_max']} missed deadlines a moved robot)",
-        f"  unmoved robots ({r['unmoved_robots']}): {r['unmoved_missed']} missed deadlines",
+        f" at most {r['moved_missed_until_back_max']} missed deadlines a moved robot until then,"
+        f" {r['moved_missed_window_max']} in the {r['window_s']:g} s from the fault against "
+        f"{r['moved_missed_before_max']} in as long before it)",
+        f"  unmoved robots ({r['unmoved_robots']}): {r['unmoved_missed_after']} missed deadlines "
+        f"in the {r['window_s']:g} s from the fault, {r['unmoved_missed_before']} in as long "
+        f"before it ({r['unmoved_missed']} from the warm-up to the end)",
+        f"  why ticks were missed, before / after the fault: {r['miss_causes_before']} / "
+        f"{r['miss_causes_after']}; load average {r.get('load_average_start')} -> "
+        f"{r.get('load_average')}",
         f"  acknowledged steps lost: {r['acknowledged_lost']} of {r['executed_ticks']}; "
         f"replaced owner's answers executed: {r['replaced_owner_answers_executed']} "
         f"(refused by the robots: {r['replaced_owner_answers_refused']})",
@@ -559,8 +601,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fault", choices=FAULTS, default=d.fault)
     p.add_argument("--all", action="store_true", help="every fault on both transports")
     p.add_argument("--repeat", type=int, default=1, help="runs of each combination")
-    for name in ("workers", "robots", "lease_ms", "check_inter_ms", "check_timeout_ms", "fall",
-                 "connect_ms", "seed"):
+    for name in ("workers", "robots", "lease_ms", "check_inter_ms", "check_fastinter_ms",
+                 "check_timeout_ms", "fall", "connect_ms", "seed"):
         p.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(d, name))
     for name in ("rate", "seconds", "fault_at", "cont_after", "warmup", "settle", "stall",
                  "rejoin_after", "timeout"):
@@ -586,11 +628,14 @@ def main(argv: list[str] | None = None) -> int:
                 robots=a.robots, rate=a.rate, seconds=a.seconds, fault_at=a.fault_at,
                 cont_after=a.cont_after, warmup=a.warmup, lease_ms=a.lease_ms,
                 settle=a.settle, stall=a.stall, rejoin_after=a.rejoin_after,
-                check_inter_ms=a.check_inter_ms, check_timeout_ms=a.check_timeout_ms,
+                check_inter_ms=a.check_inter_ms, check_fastinter_ms=a.check_fastinter_ms,
+                check_timeout_ms=a.check_timeout_ms,
                 fall=a.fall, connect_ms=a.connect_ms, timeout=a.timeout, seed=a.seed + k,
                 run_dir=None if a.run_dir is None else a.run_dir / f"{transport}-{fault}-{k}")
+            start_load = [round(x, 2) for x in os.getloadavg()]
             res = run(cfg)
-            res["load_average"] = os.getloadavg()
+            res["load_average_start"] = start_load
+            res["load_average"] = [round(x, 2) for x in os.getloadavg()]
             results.append(res)
             print(format_report(res), flush=True)
     if a.json is not None:

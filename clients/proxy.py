@@ -143,17 +143,19 @@ def haproxy_binary() -> str | None:
 class HealthChecks:
     """HAProxy's active checks of GET /health/ready: they set how fast a silent worker is out.
 
-    A worker is out after about `fall` x `inter` (plus up to one `inter` of phase) when its
-    checks fail or take longer than `timeout`; it is back after `rise` good ones. `connect` is
-    how long a new connection to a worker may take before the step is sent to the next one.
-    On loopback every figure can be small; on a real network keep `timeout` above the
-    workers' round-trip time under load (docs/deploy.md)."""
+    A worker whose checks fail or take longer than `timeout` is out after about inter / 2 +
+    fall x timeout + (fall - 1) x fastinter (a first failure brings the next check forward to
+    `fastinter`); it is back after `rise` good ones. `connect` is how long a new connection to a
+    worker may take before the step is sent to the next one (and the worker is out: `observe
+    layer4`). On loopback every figure can be small; on a real network keep `timeout` above
+    the workers' round-trip time under load (docs/deploy.md)."""
 
     inter_ms: int = 50
     timeout_ms: int = 50
     fall: int = 2
     rise: int = 3
     connect_ms: int = 100
+    fastinter_ms: int = 20
 
 
 def haproxy_servers(workers: Sequence[str]) -> str:
@@ -175,6 +177,7 @@ def render_haproxy(workers: Sequence[str], *, listen: str, run_dir: str,
               "GLOBAL_LINES": global_lines, "ERRORS": str(errors),
               "CONNECT_TIMEOUT": f"{checks.connect_ms}ms",
               "CHECK_TIMEOUT": f"{checks.timeout_ms}ms", "CHECK_INTER": f"{checks.inter_ms}ms",
+              "CHECK_FASTINTER": f"{checks.fastinter_ms}ms",
               "FALL": str(checks.fall), "RISE": str(checks.rise)}
     return FIELD.sub(lambda m: fields[m.group(1)], template.read_text())
 

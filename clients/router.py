@@ -30,6 +30,12 @@ def router_config(listen: Sequence[str], connect: Sequence[str] = ()) -> zenoh.C
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("scouting/multicast/enabled", "false")
+    # a link that cannot take a message that may not be dropped (a declaration, a token) for
+    # 1 s is closed rather than holding up the router for zenoh's default 5 s; steps travel
+    # droppable and wait 1 ms at most (docker/zenoh/router.json5 says the same for zenohd)
+    congestion = "transport/link/tx/queue/congestion_control"
+    c.insert_json5(f"{congestion}/block/wait_before_close", "1000000")
+    c.insert_json5(f"{congestion}/drop/wait_before_drop", "1000")
     return c
 
 

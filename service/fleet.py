@@ -222,6 +222,10 @@ class ShardController:
         self.serving: set[int] = set()
         self.draining: set[int] = set()
         self.moves_made = 0
+        self.due_at: float | None = None
+        """When the earliest claim has stood `settle` (the clock's time; None: no claim): the
+        ticker wakes then rather than at its next tick, which would add up to a tick to every
+        hand-over. Written by `tick`, read from the ticker's thread (one float)."""
 
     def tick(self) -> None:
         m = self.membership
@@ -255,6 +259,8 @@ class ShardController:
                 self.serving.add(k)
                 self._serve(k)
                 self.moves_made += 1
+        self.due_at = (min(self.claimed.values()) + self.settings.settle if self.claimed
+                       else None)
 
     def owns(self, shard: int | None) -> bool:
         return shard is not None and shard in self.serving

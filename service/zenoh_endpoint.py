@@ -30,15 +30,17 @@ encoding; errors are always the JSON error body of HTTP, `{"error": {"code", "me
 for the pub/sub path (with `episode_id` and `t` when the request let them be read), so that a
 client never waits for an answer that will not come.
 
-Zenoh runs its callbacks on its own threads; they stamp a step's arrival, screen it and enqueue.
+Zenoh runs the callbacks on its own network threads (`indirect=False`: no Python thread per
+declaration); they stamp a step's arrival, screen it and enqueue.
 The screen is the HTTP front's: a default-deadline step that admission would refuse now, or one
 that finds the inbox full, is refused there and then, before it is queued or parsed, so that a
 refusal does not wait behind the answers the worker is sending (refusal p99 at 192 Franka robots
 8 to 9 ms, against 19 to 23 ms when refusals were queued).
 One worker thread takes requests in the order they were enqueued, runs the filter and replies or
-publishes, so that a slow step never stalls zenoh's network threads. Order holds per key (each
-declaration's callbacks run on one thread, in arrival order); between keys, say a pub/sub request
-and a query sent right after it, the two callback threads may enqueue in either order, so a
+publishes, so that a slow step never stalls zenoh's network threads. Order holds per key (a
+declaration's callbacks run on the network task of the link they came in on, in arrival order);
+between keys, say a pub/sub request and a query sent right after it, the two may enqueue in
+either order, so a
 client ends an episode only after its steps were answered (clients.transport.loop does). A Query
 object stays valid after its callback returns: the worker replies and then drops it, which
 finalises the query for the querier (a query dropped without a reply ends with no answer, never
@@ -57,6 +59,7 @@ import re
 import threading
 import time
 import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -126,6 +129,23 @@ class ZenohSettings:
     deletes its liveliness tokens, so its shards move. zenoh's own default is 10 s."""
     keep_alive: int = 4
     """Keep-alive messages sent per lease (`transport/link/tx/keep_alive`)."""
+    wait_before_close_ms: int = 1000
+    """`transport/link/tx/queue/congestion_control/block/wait_before_close`: a message that
+    may not be dropped (a declaration, a liveliness token) that waited this long for room on a
+    link closes that link, so a peer that stopped reading costs at most this, not zenoh's
+    default 5 s. Step answers are never of that kind: they are sent droppable
+    (`STEP_CONGESTION`)."""
+    wait_before_drop_us: int = 1000
+    """`.../congestion_control/drop/wait_before_drop` (zenoh's default, set explicitly): how
+    long a droppable message (a step's answer) waits for room on a congested link before it
+    is dropped."""
+
+
+STEP_CONGESTION = zenoh.CongestionControl.DROP
+"""Step answers (replies and `action` samples) are dropped, after `wait_before_drop_us`, when
+the robot's link has no room: the one worker thread that answers every robot must not block on
+a robot that stopped reading (zenoh's default for a reply is to block). The robot then misses
+that tick and sends the step again (clients.transport.loop); the stored answer is replayed."""
 
 
 def session_config(s: ZenohSettings) -> zenoh.Config:
@@ -147,6 +167,10 @@ def session_config(s: ZenohSettings) -> zenoh.Config:
         c.insert_json5("connect/timeout_ms", "10000")
     c.insert_json5("transport/link/tx/lease", str(int(s.lease_ms)))
     c.insert_json5("transport/link/tx/keep_alive", str(int(s.keep_alive)))
+    congestion = "transport/link/tx/queue/congestion_control"
+    c.insert_json5(f"{congestion}/block/wait_before_close",
+                   str(int(s.wait_before_close_ms) * 1000))  # microseconds
+    c.insert_json5(f"{congestion}/drop/wait_before_drop", str(int(s.wait_before_drop_us)))
     return c
 
 
@@ -209,6 +233,8 @@ class ZenohEndpoint:
         self.handled_at = time.perf_counter()
         """When the worker thread last took an item (the watchdog's probe)."""
         self._wake = threading.Event()
+        self._fleet_queued = False
+        """A "fleet" item waits in the inbox (the ticker adds no second one)."""
         self._ticker: threading.Thread | None = None
         self._stopped = threading.Event()
         self._inbox: queue.Queue[tuple[str, Any] | None] = queue.Queue()
@@ -230,7 +256,8 @@ class ZenohEndpoint:
         _LIVE.add(self)
         k = self.keys
         fleet = self.settings.fleet is not None
-        self._action = None if k.wildcard or fleet else s.declare_publisher(k.action, express=True)
+        self._action = None if k.wildcard or fleet else s.declare_publisher(
+            k.action, express=True, congestion_control=STEP_CONGESTION)
         self._diagnostics = None if k.wildcard or fleet else s.declare_publisher(
             k.diagnostics, encoding=zenoh.Encoding.APPLICATION_JSON)
         self._worker = threading.Thread(target=self._run, name="skeptic-zenoh", daemon=True)
@@ -243,12 +270,12 @@ class ZenohEndpoint:
 
     def _declare(self, s: zenoh.Session, k: Keys) -> list[Any]:
         return [
-            s.declare_queryable(k.step, lambda q: self._enqueue("step", q), complete=True),
-            s.declare_queryable(k.model, lambda q: self._enqueue("model", q), complete=True),
-            s.declare_queryable(k.health, lambda q: self._enqueue("health", q), complete=True),
-            s.declare_queryable(f"{k.episodes}/*", lambda q: self._enqueue("episode", q)),
-            s.declare_queryable(f"{k.episodes}/*/end", lambda q: self._enqueue("episode", q)),
-            s.declare_subscriber(k.request, lambda smp: self._enqueue("request", smp)),
+            s.declare_queryable(k.step, _direct(self._enqueue, "step"), complete=True),
+            s.declare_queryable(k.model, _direct(self._enqueue, "model"), complete=True),
+            s.declare_queryable(k.health, _direct(self._enqueue, "health"), complete=True),
+            s.declare_queryable(f"{k.episodes}/*", _direct(self._enqueue, "episode")),
+            s.declare_queryable(f"{k.episodes}/*/end", _direct(self._enqueue, "episode")),
+            s.declare_subscriber(k.request, _direct(self._enqueue, "request")),
         ]
 
     # -- the fleet -----------------------------------------------------------------------------
@@ -269,12 +296,17 @@ class ZenohEndpoint:
         self._ticker.start()
 
     def _tick_fleet(self) -> None:
-        """Wakes the worker thread for the controller: every tick, or at once on news."""
-        tick = self.fleet.settings.tick
+        """Wakes the worker thread for the controller: every tick, at once on news, and when
+        a claim has stood its settle time (so a hand-over waits `settle`, not settle + tick)."""
+        fleet = self.fleet
+        tick = fleet.settings.tick
         while not self._stopped.is_set():
-            self._wake.wait(tick)
+            due = fleet.due_at
+            wait = tick if due is None else min(tick, max(due - fleet.clock(), 0.0) + 1e-3)
+            self._wake.wait(wait)
             self._wake.clear()
-            if not self._stopped.is_set():
+            if not self._stopped.is_set() and not self._fleet_queued:
+                self._fleet_queued = True  # one look queued at a time: it reads the latest view
                 self._inbox.put(("fleet", None))
 
     def _serve_shard(self, shard: int) -> None:
@@ -355,6 +387,7 @@ class ZenohEndpoint:
         return max(time.perf_counter() - self.handled_at, 0.0)
 
     def _fleet_item(self, _: Any) -> None:
+        self._fleet_queued = False
         if self.fenced:
             if not self._fence_cleared:
                 self._clear_fence()
@@ -574,7 +607,8 @@ class ZenohEndpoint:
             if shard is not None:
                 self._shard_episodes[shard].add(answer.response["episode_id"])
             if isinstance(origin, zenoh.Query):
-                origin.reply(key, answer.body, encoding=answer.content_type, express=True)
+                origin.reply(key, answer.body, encoding=answer.content_type, express=True,
+                             congestion_control=STEP_CONGESTION)
             else:
                 self._put(self.keys.action if self._action else f"{origin}/action",
                           answer.body, answer.content_type, self._action)
@@ -589,7 +623,8 @@ class ZenohEndpoint:
             publisher.put(body, encoding=encoding)
         else:
             assert self._session is not None
-            self._session.put(key, body, encoding=encoding, express=True)
+            self._session.put(key, body, encoding=encoding, express=True,
+                              congestion_control=STEP_CONGESTION)
 
     def _step_query(self, step: _Step) -> bool:
         query = step.origin
@@ -682,6 +717,14 @@ class NotOwnerError(ProtocolError):
 
     def __init__(self, message: str) -> None:
         super().__init__(503, "not_owner", message)
+
+
+def _direct(enqueue: Callable[[str, Any], None], kind: str) -> zenoh.handlers.Callback:
+    """A declaration's callback run on zenoh's own thread (`indirect=False`): it only screens
+    and enqueues. zenoh-python's default starts a Python thread per declaration, six a shard:
+    a worker taking over a third of 64 shards started about 130 threads on the thread that
+    also delivers its other robots' answers, which then came late."""
+    return zenoh.handlers.Callback(lambda obj: enqueue(kind, obj), indirect=False)
 
 
 def _encoding(e: zenoh.Encoding | None) -> str | None:

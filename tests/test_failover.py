@@ -164,3 +164,113 @@ def test_step_whose_header_names_another_episode_is_refused() -> None:
         assert answer.response["epoch"] > 0
     finally:
         rt.close()
+
+
+def test_a_claim_is_due_when_it_has_stood_its_settle_time() -> None:
+    """The ticker wakes at `due_at`, so a hand-over waits the settle time, not up to a tick more."""
+    from service.fleet import FleetSettings, ShardController
+
+    class Members:
+        me, settings = "a", FleetSettings("f", shards=4, settle=0.1)
+
+        def view(self) -> tuple[frozenset[str], dict[int, frozenset[str]]]:
+            return frozenset({"a"}), {}
+
+        def claim(self, k: int) -> None: ...
+
+        def unclaim(self, k: int) -> None: ...
+
+    now, served = [1.0], []  # type: ignore[var-annotated]
+    c = ShardController(Members(), serve=served.append, unserve=lambda k: None,  # type: ignore[arg-type]
+                        in_flight=lambda k: 0, forget=lambda k: None, clock=lambda: now[0])
+    assert c.due_at is None
+    c.tick()
+    assert c.due_at is not None and abs(c.due_at - 1.1) < 1e-9 and not served
+    now[0] = c.due_at
+    c.tick()
+    assert sorted(served) == [0, 1, 2, 3] and c.due_at is None
+
+
+def test_serving_a_shard_starts_no_thread(monkeypatch: pytest.MonkeyPatch) -> None:
+    """zenoh-python's default callback starts a Python thread per declaration: six a shard, on
+    the thread that also answers the worker's other robots while it takes over a third of 64."""
+    import zenoh
+
+    from service.wire import Keys
+    from service.zenoh_endpoint import ZenohEndpoint, ZenohSettings, session_config
+    from tests.conftest import count_thread_starts
+
+    session = zenoh.open(session_config(ZenohSettings()))
+    try:
+        ep = ZenohEndpoint.__new__(ZenohEndpoint)  # only _declare, which needs _enqueue
+        got: list[str] = []
+        ep._enqueue = lambda kind, obj: got.append(kind)  # type: ignore[method-assign]
+        starts = count_thread_starts(monkeypatch)
+        decls = [d for k in range(8) for d in ep._declare(session, Keys.for_shard("f", k))]
+        assert len(decls) == 48 and starts == []
+        for d in decls:
+            d.undeclare()
+    finally:
+        session.close()
+
+
+class _Scripted:
+    """A transport whose submits fail or answer as scripted, in order (errors at once)."""
+
+    name = "scripted"
+    timeout = 1.0
+
+    def __init__(self, outcomes: list[Exception | None]) -> None:
+        self.outcomes = outcomes
+        self.sent = 0
+
+    def submit(self, request):
+        from clients.transport.base import Pending
+
+        p = Pending()
+        outcome = self.outcomes[min(self.sent, len(self.outcomes) - 1)]
+        self.sent += 1
+        if outcome is None:
+            p.set_result({"episode_id": "e", "t": request["t"], "action": [0.5]})
+        else:
+            p.set_error(outcome)
+        return p
+
+    def step(self, request, timeout=None):
+        return {"episode_id": "e", "t": request["t"], "action": [0.0]}
+
+
+def _second_tick(outcomes: list[Exception | None]) -> tuple[object, _Scripted]:
+    tr = _Scripted(outcomes)
+    loop = RateLoop(tr, 10.0, retry_gap=0.01)  # type: ignore[arg-type]
+    req = {"episode_id": "e", "observation": {}, "nominal_action": [0.0]}
+    loop.step({**req, "t": 0})  # the first step (blocking, never retried)
+    return loop.step({**req, "t": 1}), tr
+
+
+def test_a_step_no_worker_took_is_sent_again_within_its_tick() -> None:
+    from clients.http import ServiceError
+    from clients.transport.base import TransportError
+
+    tick, tr = _second_tick([TransportError("no answer"), ServiceError(503, "not_owner", "", None),
+                             None])
+    assert not tick.missed and tick.retries == 2 and tr.sent == 3  # type: ignore[attr-defined]
+    # an overloaded service asked for less: the tick misses, nothing is sent again
+    tick, tr = _second_tick([ServiceError(503, "overloaded", "", None), None])
+    assert tick.missed and tick.retries == 0 and tr.sent == 1  # type: ignore[attr-defined]
+    assert tick.error == "overloaded"  # type: ignore[attr-defined]
+    # failing until the deadline leaves no room: a miss, after at most a period / gap sends
+    tick, tr = _second_tick([TransportError("no answer")])
+    assert tick.missed and tick.error == "transport"  # type: ignore[attr-defined]
+    assert 2 <= tr.sent <= 10
+
+
+def test_haproxy_config_takes_a_worker_out_on_its_first_failed_connection() -> None:
+    from clients.proxy import HealthChecks, render_haproxy
+
+    text = render_haproxy(["127.0.0.1:1", "127.0.0.1:2"], listen="127.0.0.1:3", run_dir="/tmp",
+                          checks=HealthChecks(inter_ms=50, fastinter_ms=20))
+    line = next(x for x in text.splitlines() if x.strip().startswith("default-server"))
+    assert "inter 50ms fastinter 20ms" in line
+    assert "observe layer4 error-limit 1 on-error mark-down" in line
+    assert "on-marked-down shutdown-sessions" in line and "@" not in text

@@ -21,6 +21,13 @@ capacity refuses at once rather than answer late; the first step retries it for 
 other refusal by the service (ServiceError) is raised.
 Without a rate (`rate_hz=None`) the loop runs as fast as the service answers, with no deadlines.
 
+A step that fails at once in a way that shows no worker took it (zenoh finalised the query
+without a reply, the connection failed, 503 `not_owner` or `no_worker`) is sent again within its
+own tick, `retry_gap` seconds later, while at least two gaps are left before the deadline: during
+a hand-over the new owner starts serving at some instant inside a tick, and waiting for the next
+tick would add up to a period to every moved robot's stall. An `overloaded` refusal is not sent
+again (the service asked for less).
+
 Fencing: every answer of a fleet names its worker (`owner`) and that worker's ownership epoch
 of the episode; each request carries the last accepted pair as `fence`. An answer whose epoch
 is below the fence's comes from a replaced owner (a worker that woke from a pause and answered
@@ -58,6 +65,15 @@ def _overloaded(e: Exception) -> bool:
     return isinstance(e, ServiceError) and e.status == 503 and e.code in MISS_CODES
 
 
+RETRY_CODES: tuple[str, ...] = ("not_owner", "no_worker")
+"""503 refusals sent again within the tick (no worker took the step); not `overloaded`."""
+
+
+def _retryable(e: Exception) -> bool:
+    return isinstance(e, TransportError) or (
+        isinstance(e, ServiceError) and e.status == 503 and e.code in RETRY_CODES)
+
+
 @dataclass
 class Tick:
     """One control step: what was applied, and whether the service's answer made it."""
@@ -71,6 +87,10 @@ class Tick:
     """Round trip of an answer in time (None on a miss)."""
     fenced: bool = False
     """The answer came in time from a replaced owner and was refused (`missed` too)."""
+    retries: int = 0
+    """Times the step was sent again within its tick (`retry_gap`)."""
+    error: str | None = None
+    """On a miss, why: the refusal's code, `transport` (no answer at all), or None (late)."""
 
 
 @dataclass
@@ -86,6 +106,8 @@ class LoopStats:
     refusals: int = 0
     """Steps the service refused as overloaded (the fallback was applied)."""
     transport_errors: int = 0
+    retries: int = 0
+    """Steps sent again within their tick after a failure that no worker took (`retry_gap`)."""
     fenced_answers: int = 0
     """Answers of a replaced owner (epoch below the fence), refused: the fallback ran."""
     overruns: int = 0
@@ -99,7 +121,7 @@ class LoopStats:
         return {"rate_hz": self.rate_hz, "fallback": self.fallback, "steps": self.steps,
                 "deadline_misses": self.deadline_misses, "late_answers": self.late_answers,
                 "lost_answers": self.lost_answers, "refusals": self.refusals,
-                "transport_errors": self.transport_errors,
+                "transport_errors": self.transport_errors, "retries": self.retries,
                 "fenced_answers": self.fenced_answers,
                 "overruns": self.overruns, "latency_ms": self.latency()}
 
@@ -113,6 +135,7 @@ class RateLoop:
         fallback: str = "hold",
         zero_action: Any | None = None,
         first_timeout: float | None = None,
+        retry_gap: float | None = 0.015,
         clock: Callable[[], float] = time.perf_counter,
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
@@ -126,6 +149,9 @@ class RateLoop:
         self.fallback = fallback
         self.zero_action = None if zero_action is None else np.asarray(zero_action, dtype=float)
         self.first_timeout = first_timeout
+        self.retry_gap = retry_gap
+        """Seconds before a step that no worker took is sent again within its tick (None:
+        never; module docstring)."""
         self.clock, self.sleep = clock, sleep
         self.stats = LoopStats(rate_hz=rate_hz, fallback=fallback)
         self._late: list[Pending] = []
@@ -181,24 +207,34 @@ class RateLoop:
             self._next = self.clock()
             return tick
         sent = self.clock()
-        self._next = sent + self.period
-        pending = self.transport.submit(req)
-        response = None
-        try:
-            if pending.wait(max(0.0, self._next - self.clock())):
-                response = pending.result(0)
-        except TransportError:
-            self.stats.transport_errors += 1
-            pending = None  # type: ignore[assignment]
-        except ServiceError as e:
-            if not _overloaded(e):
-                raise
-            self.stats.refusals += 1
-            pending = None  # type: ignore[assignment]
+        self._next = deadline = sent + self.period
+        pending: Pending | None = self.transport.submit(req)
+        first_sent = pending.sent
+        response, error, retries = None, None, 0
+        while pending is not None:
+            try:
+                if pending.wait(max(0.0, deadline - self.clock())):
+                    response = pending.result(0)
+                break
+            except TransportError as e:
+                self.stats.transport_errors += 1
+                error, failure = "transport", e
+            except ServiceError as e:
+                if not _overloaded(e):
+                    raise
+                self.stats.refusals += 1
+                error, failure = e.code, e
+            pending = None
+            gap = self.retry_gap
+            if gap is not None and _retryable(failure) and deadline - self.clock() >= 2 * gap:
+                self.sleep(gap)
+                retries += 1
+                self.stats.retries += 1
+                pending = self.transport.submit(req)
         fenced = response is not None and self._replaced(response)
         if fenced:
             self.stats.fenced_answers += 1
-            response = None
+            response, error = None, "fenced"
         if response is None:
             self.stats.deadline_misses += 1
             if pending is not None:
@@ -206,10 +242,15 @@ class RateLoop:
             action = self._fallback_action()
             self._applied = action
             return Tick(t=t, action=action, response=None, missed=True, latency_ms=None,
-                        fenced=fenced)
+                        fenced=fenced, retries=retries, error=error)
+        assert pending is not None
         latency = pending.latency_ms
+        if retries and pending.received is not None:  # the robot's wait, from the first send
+            latency = (pending.received - first_sent) * 1000.0
         self.stats.latencies_ms.append(latency or 0.0)
-        return self._accept(t, response, latency)
+        tick = self._accept(t, response, latency)
+        tick.retries = retries
+        return tick
 
     def _step_blocking(self, req: dict[str, Any], t: int, count: bool = True) -> Tick:
         if count:

@@ -38,6 +38,8 @@ from service.protocol import content_type_of as protocol_content_type
 from service.wire import JSON_TYPE, MSGPACK_TYPE, Keys
 
 PATHS: tuple[str, ...] = ("pubsub", "query")
+STEP_CONGESTION = zenoh.CongestionControl.DROP
+"""Steps go droppable both ways (the service answers them so too): `_get`."""
 MODES: tuple[str, ...] = ("peer", "client")
 
 
@@ -70,6 +72,12 @@ def client_config(connect: Sequence[str], *, mode: str = "peer", listen: Sequenc
                    '{"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}')
     if mode == "client":
         c.insert_json5("connect/timeout_ms", str(int(connect_timeout * 1000)))
+    # as the service's (service.zenoh_endpoint.ZenohSettings): a link that cannot take a
+    # message that may not be dropped for 1 s is closed (zenoh's default: 5 s); a droppable one
+    # (a step) waits 1 ms for room at most
+    congestion = "transport/link/tx/queue/congestion_control"
+    c.insert_json5(f"{congestion}/block/wait_before_close", "1000000")
+    c.insert_json5(f"{congestion}/drop/wait_before_drop", "1000")
     return c
 
 
@@ -143,7 +151,8 @@ class ZenohTransport(Transport):
         try:
             if path == "pubsub":
                 self._publisher = self.session.declare_publisher(
-                    self.keys.request, encoding=self.content_type, express=True)
+                    self.keys.request, encoding=self.content_type, express=True,
+                    congestion_control=STEP_CONGESTION)
                 self._subscriber = self.session.declare_subscriber(self.keys.action,
                                                                    self._on_action)
             if wait_ready:
@@ -159,8 +168,12 @@ class ZenohTransport(Transport):
         return encode_body(wire_request(request, packed=self.packed_arrays, binary=binary),
                            self.content_type)
 
-    def _get(self, key: str, payload: bytes | None, timeout: float) -> Pending:
-        """One get whose first reply completes the Pending; finalised without one: an error."""
+    def _get(self, key: str, payload: bytes | None, timeout: float,
+             congestion: zenoh.CongestionControl | None = None) -> Pending:
+        """One get whose first reply completes the Pending; finalised without one: an error.
+        A step is sent droppable (`congestion`): zenoh's default for a query is to block, and
+        a router forwarding it to a worker that stopped reading would then hold up the robot's
+        other traffic for up to `wait_before_close`; a dropped step is a missed tick."""
         pending = Pending()
 
         def on_reply(reply: zenoh.Reply) -> None:
@@ -184,6 +197,8 @@ class ZenohTransport(Transport):
                 f"reachable at {', '.join(self.endpoints)}?)"))
 
         kw: dict[str, Any] = {"timeout": timeout, "express": True}
+        if congestion is not None:
+            kw["congestion_control"] = congestion
         if payload is not None:
             kw.update(payload=payload, encoding=self.content_type)
         if self.attachment is not None:
@@ -232,7 +247,7 @@ class ZenohTransport(Transport):
     def submit(self, request: Mapping[str, Any]) -> Pending:
         payload = self._encode(request)
         if self.path == "query":
-            return self._get(self.keys.step, payload, self.timeout)
+            return self._get(self.keys.step, payload, self.timeout, STEP_CONGESTION)
         key = (str(request["episode_id"]), int(request["t"]))
         with self._lock:
             self._forget_stale(time.perf_counter())
@@ -250,7 +265,8 @@ class ZenohTransport(Transport):
         """Blocking step; on the pub/sub path the same t is sent again every `resend_after`."""
         total = self.timeout if timeout is None else timeout
         if self.path == "query":
-            return self._get(self.keys.step, self._encode(request), total).result(total + 1.0)
+            return self._get(self.keys.step, self._encode(request), total,
+                             STEP_CONGESTION).result(total + 1.0)
         deadline = time.perf_counter() + total
         while True:
             pending = self.submit(request)
