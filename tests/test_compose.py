@@ -314,3 +314,27 @@ def test_zenoh_endpoints_are_explicit_and_meet_the_router(compose: dict[str, Any
             for i, x in enumerate(args):
                 if x == flag:
                     assert args[i + 1] == ROUTER, f"{name}: {flag} {args[i + 1]}"
+
+
+def test_the_root_dockerignore_lets_through_what_every_dockerfile_copies() -> None:
+    """Compose v1's classic builder reads only the root .dockerignore (BuildKit the
+    per-Dockerfile ones): an allowlist that keeps .venv/, runs/ and .git/ out of the context."""
+    ignore = [x.strip() for x in (ROOT / ".dockerignore").read_text().splitlines()
+              if x.strip() and not x.startswith("#")]
+    assert ignore[0] == "*"
+    allowed = [x[1:].rstrip("/") for x in ignore if x.startswith("!")]
+    assert not {".venv", "runs", ".git", "docs", "training"} & set(allowed)
+    for df in (ROOT / "docker").glob("Dockerfile.*"):
+        if df.suffix == ".dockerignore":
+            continue
+        for src in copies(df):
+            assert any(src.rstrip("/") == a or src.startswith(a + "/") for a in allowed), (
+                f".dockerignore hides {src}, which {df.name} copies")
+
+
+def test_dockerfiles_install_from_the_package_index_alone() -> None:
+    """No pip --index-url: a build that needs an index other than PyPI fails where only the
+    package registries are reached."""
+    for df in (ROOT / "docker").glob("Dockerfile.*"):
+        if df.suffix != ".dockerignore":
+            assert "index-url" not in df.read_text(), df.name

@@ -2,8 +2,8 @@
 # deployment's bearer token from the shared volume, and every robot's own metrics
 # (python -m clients.drive --metrics-port 9100). A target of an inactive profile shows as down.
 global:
-  scrape_interval: 5s
-  evaluation_interval: 5s
+  scrape_interval: 1s   # the demo's robots drive for about 20 s
+  evaluation_interval: 1s
 
 scrape_configs:
   - job_name: skeptic
