@@ -2,15 +2,20 @@
 checked not to be blank: what the operator pages (Rerun's web viewer, Grafana, Prometheus) look
 like.
 
+    python -m clients.screenshot 'http://127.0.0.1:9091/graph?g0.expr=up&g0.tab=0' --out up.png
+
 Playwright's own browser download is never used: the system's chromium binary is launched, with
 SwiftShader for WebGL, since the Rerun viewer draws with wgpu on a GL canvas.
 """
 
 from __future__ import annotations
 
+import argparse
 import os
 import shutil
+import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,7 +64,7 @@ def inspect_png(path: Path) -> Shot:
 
 def screenshot(url: str, out: Path, *, width: int = 1600, height: int = 1000,
                settle_s: float = 5.0, load_timeout_s: float = 90.0,
-               wait_for_text: str | None = None) -> Shot:
+               wait_for_text: str | None = None, full_page: bool = False) -> Shot:
     """Load url, wait until the page draws something (and `wait_for_text` shows, for DOM pages),
     let it settle, and write the PNG; raises ScreenshotError if it stays blank."""
     from playwright.sync_api import Error as PlaywrightError
@@ -90,7 +95,37 @@ def screenshot(url: str, out: Path, *, width: int = 1600, height: int = 1000,
             if shot.blank:
                 raise ScreenshotError(f"{url} stayed blank for {load_timeout_s:g} s")
             time.sleep(settle_s)
-            page.screenshot(path=str(out), timeout=load_timeout_s * 1000)
+            page.screenshot(path=str(out), timeout=load_timeout_s * 1000, full_page=full_page)
         finally:
             browser.close()
     return inspect_png(out)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m clients.screenshot", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("url")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--width", type=int, default=1600)
+    p.add_argument("--height", type=int, default=1000)
+    p.add_argument("--settle", type=float, default=5.0, metavar="SECONDS",
+                   help="wait this long after the page drew something (default %(default)s)")
+    p.add_argument("--wait-for-text", default=None,
+                   help="a text the page must show first (DOM pages)")
+    p.add_argument("--full-page", action="store_true",
+                   help="the whole scrollable page, not the viewport (a page that scrolls to "
+                        "its focused input, like Prometheus's graph page)")
+    a = p.parse_args(argv)
+    try:
+        shot = screenshot(a.url, a.out, width=a.width, height=a.height, settle_s=a.settle,
+                          wait_for_text=a.wait_for_text, full_page=a.full_page)
+    except ScreenshotError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(f"wrote {a.out} ({shot.distinct_colours} colours, {shot.busy_fraction:.1%} of the "
+          "pixels off the background)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
