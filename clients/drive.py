@@ -42,6 +42,7 @@ from clients.episode import (
     run_episode,
     run_filter,
 )
+from clients.mcap_view import McapRecorder, add_mcap_args, mcap_config
 from clients.options import (
     CLIENT_ERRORS,
     ZENOH_MODES,
@@ -102,6 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", type=Path, default=None, metavar="DIR",
                    help="plot the first episode with an intervention (or the first) into DIR")
     add_rerun_args(p)
+    add_mcap_args(p)
     m = p.add_argument_group("robot metrics (clients/robot_metrics.py)")
     m.add_argument("--metrics-port", type=int, default=None, metavar="PORT",
                    help="export this robot's skeptic_robot_* metrics for Prometheus on PORT")
@@ -116,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     check_service_args(p, a)
     try:
         view = rerun_config(a, a.robot)
+        foxglove = mcap_config(a, a.robot)
     except ValueError as e:
         p.error(str(e))
     adapter = make_adapter(a.env, **shift_kwargs(a, a.slip_factor))
@@ -125,6 +128,9 @@ def main(argv: list[str] | None = None) -> int:
         for url in recorder.urls:
             print(f"rerun: web viewer at {url}", file=progress)
     watchers: list[StepObserver] = [] if recorder is None else [recorder]
+    mcap = None if foxglove is None else McapRecorder(foxglove)
+    if mcap is not None:
+        watchers.append(mcap)
     if a.metrics_port is not None:
         from clients.robot_metrics import RobotMetrics
 
@@ -146,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if recorder is not None:
             recorder.close()
+        if mcap is not None:
+            mcap.close()
     print(format_loop([result]))
     print(format_table([result]))
     if a.json is not None:
