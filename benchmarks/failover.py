@@ -322,7 +322,8 @@ def build_request(model: dict[str, Any], episode_id: str, rng: np.random.Generat
 
 
 def drive(robot: Robot, transport: Transport, request: dict[str, Any], rate: float,
-          start: float, end: float) -> None:
+          start: float, end: float, stop: threading.Event | None = None) -> None:
+    """One robot's episode on a RateLoop from `start` until `end` (or `stop` is set)."""
     loop = RateLoop(transport, rate, fallback="hold", first_timeout=10.0)
     delay = start - time.perf_counter()
     if delay > 0:
@@ -341,7 +342,7 @@ def drive(robot: Robot, transport: Transport, request: dict[str, Any], rate: flo
         robot.ticks.append(Executed(0, time.perf_counter(), False, False, r.get("owner"),
                                     r.get("epoch")))
         t = 1
-        while time.perf_counter() < end:
+        while time.perf_counter() < end and not (stop is not None and stop.is_set()):
             tick = loop.step({**request, "t": t})
             r = tick.response or {}
             robot.ticks.append(Executed(
@@ -458,6 +459,38 @@ def _owner_at(robot: Robot, at: float) -> str | None:
     return ok[-1].owner if ok else None
 
 
+def audit_check(robot: Robot, records: list[dict[str, Any]], q_max: float) -> dict[str, int]:
+    """What the audit says of one robot's episode against what the robot executed: `lost`,
+    executed steps whose counted record (service.audit.counted) is missing or another owner's;
+    `executed_stale`, answers executed with an epoch below one executed before; `twice`, steps
+    written by two owners, and `twice_right` of them whose counted record is the executed one;
+    `restarts`, and `restarts_at_q_max` of them at radius q_max."""
+    out = dict.fromkeys(("lost", "executed_stale", "twice", "twice_right", "restarts",
+                         "restarts_at_q_max"), 0)
+    best = counted(records)
+    executed = {x.t: x for x in robot.ticks if not x.missed}
+    top = -1
+    for x in robot.ticks:
+        if x.missed or x.epoch is None:
+            continue
+        out["executed_stale"] += int(x.epoch < top)
+        top = max(top, x.epoch)
+        if x.restarted:
+            out["restarts"] += 1
+            out["restarts_at_q_max"] += int(x.radius is not None and math.isclose(
+                x.radius, q_max, rel_tol=1e-6))
+    for t, x in executed.items():
+        rec = best.get(t)
+        if rec is None or (rec.get("owner"), rec.get("epoch")) != (x.owner, x.epoch):
+            out["lost"] += 1
+    for t, rs in double_writes(records).items():
+        out["twice"] += 1
+        x = executed.get(t)
+        out["twice_right"] += int(x is None or (rs[0].get("owner"), rs[0].get("epoch"))
+                                  == (x.owner, x.epoch))
+    return out
+
+
 def report(cfg: FailoverConfig, fleet: Fleet, robots: list[Robot], owner_before: list[str | None],
            victim: str, events: dict[str, float], detector: Detector, q_max: float,
            period: float, counted_from: float, ports: list[int]) -> dict[str, Any]:
@@ -489,35 +522,18 @@ def report(cfg: FailoverConfig, fleet: Fleet, robots: list[Robot], owner_before:
             "new_owner": None if back is None else back.owner,
         })
     # acknowledged (executed) steps: each must be in an audit log, as the record that counts
-    lost, executed_stale, twice, twice_right = 0, 0, 0, 0
-    restarts, restarts_at_q_max, victim_late_lines = 0, 0, 0
+    checks: collections.Counter[str] = collections.Counter()
+    victim_late_lines = 0
     for r in robots:
         records = [rec for w in range(cfg.workers) for rec in read_episode(fleet.audit_dir(w),
                                                                             r.episode_id)]
-        best = counted(records)
-        executed = {x.t: x for x in r.ticks if not x.missed}
-        top = -1
-        for x in r.ticks:
-            if x.missed or x.epoch is None:
-                continue
-            executed_stale += int(x.epoch < top)
-            top = max(top, x.epoch)
-            if x.restarted:
-                restarts += 1
-                restarts_at_q_max += int(x.radius is not None and math.isclose(
-                    x.radius, q_max, rel_tol=1e-6))
-        for t, x in executed.items():
-            rec = best.get(t)
-            if rec is None or (rec.get("owner"), rec.get("epoch")) != (x.owner, x.epoch):
-                lost += 1
-        for t, rs in double_writes(records).items():
-            twice += 1
-            x = executed.get(t)
-            twice_right += int(x is None or (rs[0].get("owner"), rs[0].get("epoch"))
-                               == (x.owner, x.epoch))
+        checks.update(audit_check(r, records, q_max))
         victim_late_lines += sum(
             1 for rec in records if rec.get("owner") == victim
             and rec["logged_at"] > time.time() - (time.perf_counter() - fault))
+    lost, executed_stale = checks["lost"], checks["executed_stale"]
+    twice, twice_right = checks["twice"], checks["twice_right"]
+    restarts, restarts_at_q_max = checks["restarts"], checks["restarts_at_q_max"]
 
     def misses(ix: list[int], lo: float = counted_from, hi: float = math.inf) -> list[int]:
         return [len(missed(i, lo, hi)) for i in ix]
@@ -592,6 +608,43 @@ def format_report(r: dict[str, Any]) -> str:
     ])
 
 
+SUMMARY = ("detect_ms", "moved_answered_again_max_ms", "moved_worst_stall_max_ms",
+           "moved_missed_until_back_max", "moved_missed_window_max", "moved_missed_before_max",
+           "unmoved_missed_after", "unmoved_missed_before", "acknowledged_lost",
+           "replaced_owner_answers_executed")
+"""The figures summarised over the runs of one transport and fault (median, worst)."""
+
+
+def summarize(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per transport and fault: every SUMMARY figure's median and worst (the highest) over its
+    runs, and the 1-minute load averages seen at their ends."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in results:
+        groups.setdefault((r["config"]["transport"], r["config"]["fault"]), []).append(r)
+    out = []
+    for (transport, fault), rs in groups.items():
+        row: dict[str, Any] = {"transport": transport, "fault": fault, "runs": len(rs)}
+        for k in SUMMARY:
+            xs = [float(r[k]) for r in rs if r.get(k) is not None]
+            row[k] = None if not xs else {"median": round(float(np.median(xs)), 1),
+                                          "worst": round(max(xs), 1)}
+        row["load_average_1min"] = [r.get("load_average", [None])[0] for r in rs]
+        out.append(row)
+    return out
+
+
+def format_summary(rows: list[dict[str, Any]]) -> str:
+    def cell(v: dict[str, float] | None) -> str:
+        return "-" if v is None else f"{v['median']:g} / {v['worst']:g}"
+
+    lines = ["median / worst over the runs: " + ", ".join(SUMMARY)]
+    for row in rows:
+        lines.append(f"{row['transport']} / {row['fault']} ({row['runs']} runs, load "
+                     f"{row['load_average_1min']}): "
+                     + "; ".join(f"{k} {cell(row[k])}" for k in SUMMARY))
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
     d = FailoverConfig()
     p = argparse.ArgumentParser(prog="python -m benchmarks.failover", description=__doc__,
@@ -638,9 +691,12 @@ def main(argv: list[str] | None = None) -> int:
             res["load_average"] = [round(x, 2) for x in os.getloadavg()]
             results.append(res)
             print(format_report(res), flush=True)
+    summary = summarize(results)
+    if a.repeat > 1 or a.all:
+        print(format_summary(summary), flush=True)
     if a.json is not None:
         a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(results, indent=2) + "\n")
+        a.json.write_text(json.dumps({"summary": summary, "runs": results}, indent=2) + "\n")
         print(f"wrote {a.json}")
     bad = [r for r in results if r["acknowledged_lost"] or r["replaced_owner_answers_executed"]]
     return 1 if bad else 0

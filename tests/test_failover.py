@@ -11,6 +11,7 @@ from __future__ import annotations
 import shutil
 import subprocess
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -47,13 +48,161 @@ def test_failover(transport: str, fault: str) -> None:
     _check(res)
 
 
+COMPOSE_PROJECT = "skepticfailover"
+FLEET = ("zenoh", "worker-1", "worker-2", "proxy")
+"""The compose `fleet` profile without its simulators: the test's own robots drive it."""
+
+
+def _docker(*args: str, timeout: float = 120.0, **kw: Any) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["docker", *args], capture_output=True, text=True, timeout=timeout,
+                          **kw)
+
+
+def _daemon_answers() -> bool:
+    if shutil.which("docker") is None:
+        return False
+    try:
+        return _docker("info", "--format", "{{.ServerVersion}}", timeout=15).returncode == 0
+    except subprocess.TimeoutExpired:
+        return False
+
+
+def _zenoh_image(root: Path) -> str:
+    """The router's image: ZENOH_IMAGE, compose's default if present, else one built here from
+    docker/Dockerfile.zenoh (no registry serves eclipse/zenoh on every machine)."""
+    import os
+    import re
+
+    import yaml
+
+    if os.environ.get("ZENOH_IMAGE"):
+        return os.environ["ZENOH_IMAGE"]
+    spec = yaml.safe_load((root / "docker-compose.yml").read_text())["services"]["zenoh"]
+    m = re.fullmatch(r"\$\{ZENOH_IMAGE:-([^}]+)\}", spec["image"])
+    default = m.group(1) if m else spec["image"]
+    if _docker("image", "inspect", default).returncode == 0:
+        return default
+    local = "skeptic-zenoh:local"
+    if _docker("image", "inspect", local).returncode != 0:
+        assert (root / "docker" / "Dockerfile.zenoh").exists(), f"no image {default}"
+        b = _docker("build", "-q", "-f", "docker/Dockerfile.zenoh", "-t", local, ".",
+                    cwd=root, timeout=900)
+        assert b.returncode == 0, b.stderr[-2000:]
+    return local
+
+
 @pytest.mark.docker
-def test_failover_docker_kill() -> None:
-    """The compose `fleet` profile with its worker-1 container killed: where a daemon runs."""
-    if shutil.which("docker") is None or subprocess.run(
-            ["docker", "info"], capture_output=True).returncode != 0:
-        pytest.skip("no Docker daemon")
-    pytest.skip("the compose failover run is not automated yet (docs/results/failover.md)")
+def test_failover_docker_kill(tmp_path: Path) -> None:
+    """The compose `fleet` profile (router, two workers, nginx), driven from the host by robots
+    over zenoh and over HTTP; the container of robot 0's worker is killed mid-run. No step a
+    robot executed is missing from the audit (read from the stack's volume) or counted from
+    another owner's record, no answer of a replaced owner is executed, and every robot executes
+    answers again after the kill, the moved ones restarted at q_max by the other worker."""
+    import math
+    import os
+    import threading
+    import time
+
+    import numpy as np
+
+    from benchmarks.failover import Robot, audit_check, build_request, drive
+    from clients.transport import HttpTransport, ZenohTransport
+    from service.audit import read_episode
+
+    if not _daemon_answers():
+        pytest.skip("no Docker daemon answers")
+    assert shutil.which("docker-compose"), "docker-compose (Compose v1) is not installed"
+    root = BUNDLE.parents[1]
+    env = {**os.environ, "ZENOH_IMAGE": _zenoh_image(root)}
+    env.pop("SKEPTIC_RERUN", None)
+    compose = ["docker-compose", "-p", COMPOSE_PROJECT, "--profile", "fleet"]
+
+    def dc(*args: str, timeout: float = 900.0) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([*compose, *args], cwd=root, env=env, capture_output=True,
+                              text=True, timeout=timeout)
+
+    def container(service: str) -> str:
+        r = dc("ps", "-q", service, timeout=60)
+        assert r.returncode == 0 and r.stdout.strip(), r.stderr
+        return r.stdout.split()[0]
+
+    dc("down", "-v", "--remove-orphans", timeout=300)
+    transports: list[Any] = []
+    try:
+        up = dc("up", "-d", "--build", *FLEET)
+        assert up.returncode == 0, (up.stdout + up.stderr)[-3000:]
+        token = _docker("exec", container("worker-2"), "cat", "/run/skeptic/token").stdout.strip()
+        assert token
+        for tr in range(60):  # the proxy starts after the workers' health: wait for its port
+            try:
+                transports = [HttpTransport("http://127.0.0.1:8090", token=token, timeout=2.0)]
+                model = transports[0].model()
+                break
+            except Exception:
+                for t in transports:
+                    t.close()
+                transports = []
+                assert tr < 59, "the fleet's proxy did not answer"
+                time.sleep(1.0)
+        q_max = float(model["effective"]["start_radius"] or model["effective"]["q_max"])
+        robots = [Robot(f"dz{i}", f"dk-z{i}") for i in range(3)]
+        robots += [Robot(f"dh{i}", f"dk-h{i}") for i in range(3)]
+        transports = [ZenohTransport("tcp/127.0.0.1:7447", robot=r.name, path="query",
+                                     mode="client", fleet="dubins", token=token, timeout=2.0,
+                                     connect_timeout=30.0) for r in robots[:3]]
+        transports += [HttpTransport("http://127.0.0.1:8090", token=token, timeout=2.0)
+                       for _ in robots[3:]]
+        stop = threading.Event()
+        threads = [threading.Thread(target=drive, args=(
+            r, tr, build_request(model, r.episode_id, np.random.default_rng(i)), 15.0,
+            time.perf_counter(), math.inf, stop), daemon=True)
+            for i, (r, tr) in enumerate(zip(robots, transports, strict=True))]
+        for th in threads:
+            th.start()
+        deadline = time.perf_counter() + 60.0  # every robot answered for a while, then the kill
+        while not all(sum(not x.missed for x in r.ticks) >= 30 for r in robots):
+            assert time.perf_counter() < deadline and not any(r.error for r in robots), [
+                (r.name, len(r.ticks), r.error) for r in robots]
+            time.sleep(0.2)
+        victim = next((x.owner for x in reversed(robots[0].ticks) if not x.missed), None)
+        assert victim in ("worker-1", "worker-2"), victim
+        kill = _docker("kill", container(victim))
+        killed_at = time.perf_counter()
+        assert kill.returncode == 0, kill.stderr
+        time.sleep(8.0)
+        stop.set()
+        for th in threads:
+            th.join(30)
+        survivor = "worker-2" if victim == "worker-1" else "worker-1"
+        cp = _docker("cp", f"{container(survivor)}:/data/audit", str(tmp_path / "audit"))
+        assert cp.returncode == 0, cp.stderr
+    finally:
+        for t in transports:
+            t.close()
+        dc("down", "-v", "--remove-orphans", timeout=300)
+    assert [r.error for r in robots] == [None] * len(robots)
+    moved = 0
+    for r in robots:
+        records = [rec for d in (tmp_path / "audit").iterdir() if d.is_dir()
+                   for rec in read_episode(d, r.episode_id)]
+        checks = audit_check(r, records, q_max)
+        assert checks["lost"] == 0 and checks["executed_stale"] == 0, (r.name, checks)
+        assert checks["twice_right"] == checks["twice"] and checks["restarts"] == \
+            checks["restarts_at_q_max"]
+        before = [x for x in r.ticks if not x.missed and x.at < killed_at]
+        ran = [x for x in r.ticks if x.at < killed_at]
+        after = [x for x in r.ticks if not x.missed and x.at > killed_at]
+        assert after, f"{r.name} executed no answer after the kill"
+        assert {x.owner for x in after} == {survivor}, (r.name, {x.owner for x in after})
+        if before[-1].owner == victim:  # moved: the new owner's epoch is above the fence
+            moved += 1
+            assert after[0].epoch > max(x.epoch for x in before), r.name  # type: ignore[operator]
+        print(f"{r.name}: {'moved' if before[-1].owner == victim else 'stayed'}, answered "
+              f"again {1e3 * (after[0].at - killed_at):.0f} ms after the kill, "
+              f"{sum(x.missed for x in r.ticks if x.at > killed_at)} deadlines missed since "
+              f"({sorted((x.error or 'late') for x in r.ticks if x.missed and x.at > killed_at)}"
+              f"), {sum(x.missed for x in ran)} of {len(ran)} before")
+    assert moved >= 1  # robot 0 at least
 
 
 def test_fence_newer_than_state_restarts() -> None:
@@ -274,3 +423,16 @@ def test_haproxy_config_takes_a_worker_out_on_its_first_failed_connection() -> N
     assert "inter 50ms fastinter 20ms" in line
     assert "observe layer4 error-limit 1 on-error mark-down" in line
     assert "on-marked-down shutdown-sessions" in line and "@" not in text
+
+
+def test_summary_gives_each_fault_its_median_and_worst() -> None:
+    from benchmarks.failover import SUMMARY, summarize
+
+    def res(transport: str, x: float) -> dict:
+        return {"config": {"transport": transport, "fault": "stop"}, "load_average": [x, 0, 0],
+                **dict.fromkeys(SUMMARY, x)}
+
+    rows = summarize([res("zenoh", 1.0), res("zenoh", 5.0), res("zenoh", 2.0), res("http", 7.0)])
+    assert [(r["transport"], r["runs"]) for r in rows] == [("zenoh", 3), ("http", 1)]
+    assert rows[0]["detect_ms"] == {"median": 2.0, "worst": 5.0}
+    assert rows[0]["load_average_1min"] == [1.0, 5.0, 2.0]
