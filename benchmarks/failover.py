@@ -508,11 +508,15 @@ def report(cfg: FailoverConfig, fleet: Fleet, robots: list[Robot], owner_before:
         r = robots[i]
         after = [x for x in r.ticks if x.at > fault]
         back = next((x for x in after if not x.missed), None)
+        # a serving worker again: its answer, or its admission refusing on a loaded host
+        reached = next((x for x in after if not x.missed or x.error == "overloaded"), None)
         done = [x.at for x in r.ticks if not x.missed]
         gaps = [b - a for a, b in itertools.pairwise(done) if b > fault and a < fault + 5]
         per_robot.append({
             "robot": r.name,
             "answered_again_ms": None if back is None else round((back.at - fault) * 1e3, 1),
+            "reached_again_ms": None if reached is None else round((reached.at - fault) * 1e3,
+                                                                   1),
             "worst_stall_ms": round(max(gaps, default=math.nan) * 1e3, 1),
             "missed": sum(x.missed for x in after),
             "missed_until_back": sum(x.missed for x in after if back is None or x.at <= back.at),
@@ -543,6 +547,7 @@ def report(cfg: FailoverConfig, fleet: Fleet, robots: list[Robot], owner_before:
         return dict(sorted(c.items()))
     detect = detector.gone.get(victim)  # HAProxy's server names are the workers' (w0, w1, ...)
     backs = [p["answered_again_ms"] for p in per_robot]
+    reach = [p["reached_again_ms"] for p in per_robot]
     return {
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
         "victim": victim,
@@ -551,6 +556,7 @@ def report(cfg: FailoverConfig, fleet: Fleet, robots: list[Robot], owner_before:
         "moved_robots": len(moved),
         "moved": per_robot,
         "moved_answered_again_max_ms": None if None in backs else max(backs, default=None),
+        "moved_reached_again_max_ms": None if None in reach else max(reach, default=None),
         "moved_worst_stall_max_ms": max((p["worst_stall_ms"] for p in per_robot), default=None),
         "moved_missed_max": max((p["missed"] for p in per_robot), default=0),
         "moved_missed_until_back_max": max((p["missed_until_back"] for p in per_robot),
@@ -587,7 +593,9 @@ def format_report(r: dict[str, Any]) -> str:
         f"{c['transport']} / {c['fault']}: {c['workers']} workers, {c['robots']} robots at "
         f"{c['rate']:g} Hz; victim {r['victim']} ({r['moved_robots']} robots moved)",
         f"  detected after {r['detect_ms']} ms; every moved robot executing answers again after "
-        f"{r['moved_answered_again_max_ms']} ms (worst stall {r['moved_worst_stall_max_ms']} ms,"
+        f"{r['moved_answered_again_max_ms']} ms, reaching a serving worker again (its answer "
+        f"or its admission's refusal) after {r['moved_reached_again_max_ms']} ms (worst stall "
+        f"{r['moved_worst_stall_max_ms']} ms,"
         f" at most {r['moved_missed_until_back_max']} missed deadlines a moved robot until then,"
         f" {r['moved_missed_window_max']} in the {r['window_s']:g} s from the fault against "
         f"{r['moved_missed_before_max']} in as long before it)",
@@ -608,7 +616,8 @@ def format_report(r: dict[str, Any]) -> str:
     ])
 
 
-SUMMARY = ("detect_ms", "moved_answered_again_max_ms", "moved_worst_stall_max_ms",
+SUMMARY = ("detect_ms", "moved_reached_again_max_ms", "moved_answered_again_max_ms",
+           "moved_worst_stall_max_ms",
            "moved_missed_until_back_max", "moved_missed_window_max", "moved_missed_before_max",
            "unmoved_missed_after", "unmoved_missed_before", "acknowledged_lost",
            "replaced_owner_answers_executed")

@@ -94,10 +94,11 @@ def _zenoh_image(root: Path) -> str:
 @pytest.mark.docker
 def test_failover_docker_kill(tmp_path: Path) -> None:
     """The compose `fleet` profile (router, two workers, nginx), driven from the host by robots
-    over zenoh and over HTTP; the container of robot 0's worker is killed mid-run. No step a
-    robot executed is missing from the audit (read from the stack's volume) or counted from
-    another owner's record, no answer of a replaced owner is executed, and every robot executes
-    answers again after the kill, the moved ones restarted at q_max by the other worker."""
+    over zenoh and over HTTP; the container of the worker whose loss moves robots of both
+    transports (where one does) is killed mid-run. No step a robot executed is missing from the
+    audit (read from the stack's volume) or counted from another owner's record, no answer of a
+    replaced owner is executed, every restart is at q_max, and every robot executes answers
+    again after the kill, all from the survivor, the moved ones at a higher epoch."""
     import math
     import os
     import threading
@@ -145,13 +146,13 @@ def test_failover_docker_kill(tmp_path: Path) -> None:
                 assert tr < 59, "the fleet's proxy did not answer"
                 time.sleep(1.0)
         q_max = float(model["effective"]["start_radius"] or model["effective"]["q_max"])
-        robots = [Robot(f"dz{i}", f"dk-z{i}") for i in range(3)]
-        robots += [Robot(f"dh{i}", f"dk-h{i}") for i in range(3)]
+        robots = [Robot(f"dz{i}", f"dk-z{i}") for i in range(4)]
+        robots += [Robot(f"dh{i}", f"dk-h{i}") for i in range(4)]
         transports = [ZenohTransport("tcp/127.0.0.1:7447", robot=r.name, path="query",
                                      mode="client", fleet="dubins", token=token, timeout=2.0,
-                                     connect_timeout=30.0) for r in robots[:3]]
+                                     connect_timeout=30.0) for r in robots[:4]]
         transports += [HttpTransport("http://127.0.0.1:8090", token=token, timeout=2.0)
-                       for _ in robots[3:]]
+                       for _ in robots[4:]]
         stop = threading.Event()
         threads = [threading.Thread(target=drive, args=(
             r, tr, build_request(model, r.episode_id, np.random.default_rng(i)), 15.0,
@@ -164,8 +165,14 @@ def test_failover_docker_kill(tmp_path: Path) -> None:
             assert time.perf_counter() < deadline and not any(r.error for r in robots), [
                 (r.name, len(r.ticks), r.error) for r in robots]
             time.sleep(0.2)
-        victim = next((x.owner for x in reversed(robots[0].ticks) if not x.missed), None)
-        assert victim in ("worker-1", "worker-2"), victim
+        owner = [next(x.owner for x in reversed(r.ticks) if not x.missed) for r in robots]
+        assert set(owner) <= {"worker-1", "worker-2"}, owner
+
+        def moves(w: str) -> tuple[int, int]:  # robots of each transport that would move
+            z, h = sum(o == w for o in owner[:4]), sum(o == w for o in owner[4:])
+            return min(z, h), z + h
+
+        victim = max(("worker-1", "worker-2"), key=moves)
         kill = _docker("kill", container(victim))
         killed_at = time.perf_counter()
         assert kill.returncode == 0, kill.stderr
@@ -202,7 +209,7 @@ def test_failover_docker_kill(tmp_path: Path) -> None:
               f"{sum(x.missed for x in r.ticks if x.at > killed_at)} deadlines missed since "
               f"({sorted((x.error or 'late') for x in r.ticks if x.missed and x.at > killed_at)}"
               f"), {sum(x.missed for x in ran)} of {len(ran)} before")
-    assert moved >= 1  # robot 0 at least
+    assert moved >= 1
 
 
 def test_fence_newer_than_state_restarts() -> None:
