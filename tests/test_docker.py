@@ -197,10 +197,11 @@ def test_prometheus_in_the_stack_scrapes_the_workers_and_the_robots(stack: Stack
     assert {i: up.get(i) for i in ("skeptic:8000", "worker-1:8000", "worker-2:8000")} == {
         "skeptic:8000": 1.0, "worker-1:8000": 1.0, "worker-2:8000": 1.0}, up
     # every step a robot sent was answered and counted by the worker that owned it
+    # (a worker that answered none has no series: both robots' shards may be the other's)
     steps = _by(_query('sum by (instance) (skeptic_steps_total{job="skeptic"})'), "instance")
     assert steps["skeptic:8000"] == sent["sim-dubins"]
-    assert steps["worker-1:8000"] + steps["worker-2:8000"] == (sent["sim-fleet-1"]
-                                                                + sent["sim-fleet-2"])
+    fleet = steps.get("worker-1:8000", 0.0) + steps.get("worker-2:8000", 0.0)
+    assert fleet == sent["sim-fleet-1"] + sent["sim-fleet-2"], steps
     # the robots' own series, scraped while they drove (they have exited since)
     seen = _by(_query('max by (robot) (max_over_time(skeptic_robot_steps_total[15m]))'),
                "robot")
