@@ -99,6 +99,7 @@ def test_failover_docker_kill(tmp_path: Path) -> None:
     audit (read from the stack's volume) or counted from another owner's record, no answer of a
     replaced owner is executed, every restart is at q_max, and every robot executes answers
     again after the kill, all from the survivor, the moved ones at a higher epoch."""
+    import itertools
     import math
     import os
     import threading
@@ -109,6 +110,8 @@ def test_failover_docker_kill(tmp_path: Path) -> None:
     from benchmarks.failover import Robot, audit_check, build_request, drive
     from clients.transport import HttpTransport, ZenohTransport
     from service.audit import read_episode
+    from service.shards import assignment
+    from service.wire import NUM_SHARDS, shard_of
 
     if not _daemon_answers():
         pytest.skip("no Docker daemon answers")
@@ -146,8 +149,13 @@ def test_failover_docker_kill(tmp_path: Path) -> None:
                 assert tr < 59, "the fleet's proxy did not answer"
                 time.sleep(1.0)
         q_max = float(model["effective"]["start_radius"] or model["effective"]["q_max"])
-        robots = [Robot(f"dz{i}", f"dk-z{i}") for i in range(4)]
-        robots += [Robot(f"dh{i}", f"dk-h{i}") for i in range(4)]
+        # zenoh robots named so that each worker owns two (the fleet's own rendezvous hash)
+        owners = assignment({"worker-1", "worker-2"}, NUM_SHARDS)
+        names = [f"dz{i}" for i in range(64)]
+        zenoh_names = ([n for n in names if owners[shard_of(n)] == "worker-1"][:2]
+                       + [n for n in names if owners[shard_of(n)] == "worker-2"][:2])
+        robots = [Robot(n, f"dk-{n}") for n in zenoh_names]
+        robots += [Robot(f"dh{i}", f"dk-h{i}") for i in range(6)]
         transports = [ZenohTransport("tcp/127.0.0.1:7447", robot=r.name, path="query",
                                      mode="client", fleet="dubins", token=token, timeout=2.0,
                                      connect_timeout=30.0) for r in robots[:4]]
@@ -173,8 +181,12 @@ def test_failover_docker_kill(tmp_path: Path) -> None:
             return min(z, h), z + h
 
         victim = max(("worker-1", "worker-2"), key=moves)
-        kill = _docker("kill", container(victim))
+        print(f"owners before the kill {dict(zip((r.name for r in robots), owner, strict=True))}: "
+              f"killing {victim}")
+        victim_container = container(victim)
         killed_at = time.perf_counter()
+        kill = _docker("kill", victim_container)
+        dead_at = time.perf_counter()  # the victim may answer until `docker kill` returns
         assert kill.returncode == 0, kill.stderr
         time.sleep(8.0)
         stop.set()
@@ -189,7 +201,7 @@ def test_failover_docker_kill(tmp_path: Path) -> None:
         dc("down", "-v", "--remove-orphans", timeout=300)
     assert [r.error for r in robots] == [None] * len(robots)
     moved = 0
-    for r in robots:
+    for r, was in zip(robots, owner, strict=True):
         records = [rec for d in (tmp_path / "audit").iterdir() if d.is_dir()
                    for rec in read_episode(d, r.episode_id)]
         checks = audit_check(r, records, q_max)
@@ -198,14 +210,19 @@ def test_failover_docker_kill(tmp_path: Path) -> None:
             checks["restarts_at_q_max"]
         before = [x for x in r.ticks if not x.missed and x.at < killed_at]
         ran = [x for x in r.ticks if x.at < killed_at]
-        after = [x for x in r.ticks if not x.missed and x.at > killed_at]
+        after = [x for x in r.ticks if not x.missed and x.at > dead_at]
         assert after, f"{r.name} executed no answer after the kill"
         assert {x.owner for x in after} == {survivor}, (r.name, {x.owner for x in after})
-        if before[-1].owner == victim:  # moved: the new owner's epoch is above the fence
+        if was == victim:  # moved: the new owner's epoch is above the fence
             moved += 1
             assert after[0].epoch > max(x.epoch for x in before), r.name  # type: ignore[operator]
-        print(f"{r.name}: {'moved' if before[-1].owner == victim else 'stayed'}, answered "
-              f"again {1e3 * (after[0].at - killed_at):.0f} ms after the kill, "
+        back = next(x for x in r.ticks if not x.missed and x.at > killed_at
+                    and x.owner == survivor)
+        switches = sum(a.owner != b.owner for a, b in itertools.pairwise(before))
+        print(f"{r.name}: {switches} owner changes before the kill; "
+              f"{'moved' if was == victim else 'stayed'}, answered by {survivor} "
+              f"{1e3 * (back.at - killed_at):.0f} ms after `docker kill` began (it returned "
+              f"after {1e3 * (dead_at - killed_at):.0f} ms), "
               f"{sum(x.missed for x in r.ticks if x.at > killed_at)} deadlines missed since "
               f"({sorted((x.error or 'late') for x in r.ticks if x.missed and x.at > killed_at)}"
               f"), {sum(x.missed for x in ran)} of {len(ran)} before")
