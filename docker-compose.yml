@@ -14,7 +14,7 @@
 # scenario is one command: python -m clients.demo_compose --bundle exported_models/dubins
 #
 # `docker compose --profile fleet up` adds a fleet (docs/deploy.md): two workers sharing robots by
-# shard through the router (--fleet dubins), nginx in front of them for HTTP, and two simulators,
+# shard through the router (--fleet dubins), HAProxy in front of them for HTTP, and two simulators,
 # one over each. Without Docker: python -m clients.demo_fleet [--transport http]
 #
 # The operator's views (docs/results/operator.md):
@@ -225,7 +225,7 @@ services:
       skeptic-franka:
         condition: service_healthy
 
-  # ---- profile fleet: two workers sharing robots by shard, nginx in front (docs/deploy.md) ----
+  # ---- profile fleet: two workers sharing robots by shard, HAProxy in front (docs/deploy.md) ----
 
   worker-1:
     profiles: [fleet]
@@ -320,7 +320,8 @@ services:
         condition: service_healthy
 
   proxy:
-    # nginx (Debian's) in front of the workers: POST /step by consistent hashing of X-Episode-Id
+    # HAProxy (Debian's) in front of the workers: POST /step by consistent hashing of X-Episode-Id,
+    # active health checks (a dead or frozen worker is out in about 300 ms)
     profiles: [fleet]
     build:
       context: .

@@ -158,6 +158,20 @@ class HealthChecks:
     fastinter_ms: int = 20
 
 
+COMPOSE_CHECKS = HealthChecks(inter_ms=100, fastinter_ms=50, timeout_ms=100, fall=2, rise=3,
+                              connect_ms=200)
+"""The `fleet` profile's checks (docker/haproxy/skeptic.cfg): containers on one host, but a
+heavier bundle and other containers beside them, so twice the loopback figures; a silent
+worker is out after about 300 ms."""
+
+
+def compose_haproxy(workers: Sequence[str], port: int = 8080) -> str:
+    """docker/haproxy/skeptic.cfg: the template for the compose `fleet` profile's workers, as
+    docker/Dockerfile.proxy lays it out (errors in /etc/haproxy/skeptic, the pid file in /tmp)."""
+    return render_haproxy(workers, listen=f":{port}", run_dir="/tmp", checks=COMPOSE_CHECKS,
+                          errors=Path("/etc/haproxy/skeptic"))
+
+
 def haproxy_servers(workers: Sequence[str]) -> str:
     """`server wN HOST:PORT` per worker URL or HOST:PORT (the checks are default-server's)."""
     out = []

@@ -258,10 +258,10 @@ PROXY_PORT = 8080
 def test_the_fleet_profile_and_its_proxy_configuration(compose: dict[str, Any],
                                                        monkeypatch: pytest.MonkeyPatch,
                                                        tmp_path: Path) -> None:
-    """Two workers of one fleet (distinct names and audit folders), nginx in front of exactly
+    """Two workers of one fleet (distinct names and audit folders), HAProxy in front of exactly
     them, a simulator over each transport; the proxy's configuration is the template filled
     for these workers (no drift between what the tests run and what the stack ships)."""
-    from clients.proxy import render
+    from clients.proxy import compose_haproxy
 
     monkeypatch.setattr("logging.basicConfig", lambda **kw: None)
     (tmp_path / "token").write_text("t\n")
@@ -282,11 +282,12 @@ def test_the_fleet_profile_and_its_proxy_configuration(compose: dict[str, Any],
     assert set(s["proxy"]["depends_on"]) == set(workers)
     assert any(p.endswith(f":{PROXY_PORT}") for p in s["proxy"]["ports"])
     df = dockerfile(s["proxy"])
-    assert "apt-get install" in df.read_text() and "nginx" in df.read_text()
-    (conf,) = copies(df)
-    want = render([f"{n}:{c.port}" for n, c in workers.items()], listen=str(PROXY_PORT),
-                  run_dir="/tmp", error_log="/dev/stderr", user="www-data")
+    assert "apt-get install" in df.read_text() and "haproxy" in df.read_text()
+    conf, errors = copies(df)
+    want = compose_haproxy([f"{n}:{c.port}" for n, c in workers.items()], port=PROXY_PORT)
     assert (ROOT / conf).read_text() == want
+    assert f"/etc/haproxy/skeptic/{Path(errors).name}" in want  # the errorfile it names
+    assert "/etc/haproxy/skeptic/skeptic.cfg" in df.read_text()
 
 
 def _robot_of(compose: dict[str, Any], name: str) -> str:
