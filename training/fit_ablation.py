@@ -27,12 +27,14 @@ import torch
 from service.bundle_quality import auroc
 from training.fit_quality import skip_frames
 from training.latent_norm import NORM_KINDS, fold, residual_whitening
-from training.pipeline import episode_errors, filtered_episodes
+from training.pipeline import episode_errors, episode_k_step_errors, filtered_episodes
 from training.quality import filter_means, trajectory_q_max
 from training.recordings import ReadOptions
 from training.rssm import RSSM
 from training.tasks.recorded import FitData, RecordedTask, task
 from training.world_model import load_world_model
+
+K_STEPS = (2, 4, 8)
 
 
 def _skip_errors(model: RSSM, t: RecordedTask, split: Any, every: int) -> list[np.ndarray]:
@@ -66,6 +68,11 @@ def ablate(t: RecordedTask, raw: RSSM) -> list[dict[str, Any]]:
                                "q_max_over_median": q_max / float(np.median(nominal))}
         for name, errs in shifts.items():
             row[f"auroc {name}"] = auroc(nominal, np.concatenate(errs))
+        if "shift" in data:  # the k-step error: a rate mismatch accumulates over k steps
+            for k, nom_k in episode_k_step_errors(model, t, data["validation"], K_STEPS).items():
+                sh_k = episode_k_step_errors(model, t, data["shift"], (k,))[k]
+                row[f"auroc recorded shift, {k}-step error"] = auroc(
+                    np.concatenate(nom_k), np.concatenate(sh_k))
         rows.append(row)
     return rows
 
