@@ -72,6 +72,18 @@ class HeldOut:
                          f"(target {op} {th})" for k, (op, th) in TARGETS.items()]
 
 
+def skip_recording(rec: Recording, every: int) -> Recording:
+    """The episodes with only every `every`-th frame, each with the action taken there: the
+    robot's stream at 1/every of the rate the model was fitted at (a control-rate shift in the
+    observations, where a recorded one is not at hand). A frame's label is its own."""
+    keep = np.concatenate([np.arange(sl.start, sl.stop, every) for sl in rec.slices()])
+    frames = np.array([len(range(sl.start, sl.stop, every)) for sl in rec.slices()])
+    return Recording(cameras={k: v[keep] for k, v in rec.cameras.items()}, state=rec.state[keep],
+                     action=rec.action[keep], fail=rec.fail[keep], episode_frames=frames,
+                     source=f"{rec.source}, every {every}th frame",
+                     episode_ids=list(rec.episode_ids))
+
+
 def _observation(rec: Recording, k: int) -> dict[str, Any]:
     obs: dict[str, Any] = {name: frames[k] for name, frames in rec.cameras.items()}
     obs["state"] = rec.state[k].astype(np.float32)
@@ -126,8 +138,11 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--url", help="a running service")
     p.add_argument("--data", type=Path, nargs="+", required=True, metavar="PATH",
                    help="nominal held-out episodes (ManiSkill .h5 or LeRobot folders)")
-    p.add_argument("--shift", type=Path, nargs="+", required=True, metavar="PATH",
-                   help="episodes recorded under a shift (for e_t's AUROC)")
+    shift = p.add_mutually_exclusive_group(required=True)
+    shift.add_argument("--shift", type=Path, nargs="+", metavar="PATH",
+                       help="episodes recorded under a shift (for e_t's AUROC)")
+    shift.add_argument("--skip-frames", type=int, metavar="K",
+                       help="instead, the --data episodes with every K-th frame kept")
     p.add_argument("--filter", default="pessimistic")
     p.add_argument("--horizon", type=int, default=10)
     p.add_argument("--allow-weak-bundle", action="store_true",
@@ -140,7 +155,10 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     opts = ReadOptions(progress=False)
     nominal = concat([read(p, opts) for p in a.data])
-    shift = concat([read(p, opts) for p in a.shift])
+    if a.skip_frames is not None and a.skip_frames < 2:
+        raise SystemExit(f"error: --skip-frames must be >= 2, got {a.skip_frames}")
+    shift = (concat([read(p, opts) for p in a.shift]) if a.shift
+             else skip_recording(nominal, a.skip_frames))
     svc = None
     if a.bundle is not None:
         svc = ServiceProcess(a.bundle, extra_args=["--allow-weak-bundle"]

@@ -230,3 +230,21 @@ def test_the_ablation_job_scores_every_latent_metric_on_one_world_model(tmp_path
         assert 0.0 <= r["auroc frames skipped x2"] <= 1.0 and r["q_max"] >= 0
     # whitened, the nominal error is about sqrt(stoch) whatever the raw scale was
     assert rows[2]["e_nominal_median"] != pytest.approx(rows[0]["e_nominal_median"], rel=0.05)
+
+
+def test_the_replays_skipped_frames_are_the_gates() -> None:
+    """clients.replay_recorded --skip-frames builds the shift the gate measures in-process."""
+    from clients.replay_recorded import skip_recording
+
+    rec = _recording([7, 4], failing={1})
+    rec.state[:, 0] = np.arange(len(rec))
+    rec.action[:, 0] = np.arange(len(rec))
+    sk = skip_recording(rec, 2)
+    assert sk.episode_frames.tolist() == [4, 2]
+    assert sk.state[:, 0].tolist() == [0, 2, 4, 6, 7, 9] == sk.action[:, 0].tolist()
+    assert sk.fail.tolist() == [False] * 4 + [False, True]
+    inputs = [(torch.zeros(n, 2, 2, 3, dtype=torch.uint8), torch.from_numpy(rec.state[sl]),
+               torch.from_numpy(rec.action[sl])) for sl, n in zip(rec.slices(), [7, 4],
+                                                                   strict=True)]
+    gate_view = skip_frames(inputs, 2)
+    assert [p[:, 0].tolist() for _, p, _ in gate_view] == [[0, 2, 4, 6], [7, 9]]
