@@ -78,6 +78,8 @@ def _decision(body: bytes, headers: dict[bytes, bytes]) -> dict:
     data = (msgpack.unpackb(body) if headers[b"content-type"].startswith(b"application/msgpack")
             else json.loads(body))
     data.pop("latency_ms", None)
+    # the two services are two owners, each stamping its own epoch: both must be there
+    assert data.pop("owner") and data.pop("epoch") > 0
     return data
 
 
