@@ -27,7 +27,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from envs.recording import ScriptedPolicy, Split, record_split, recorder_main
+from envs.recording import Perturbation, ScriptedPolicy, Split, record_split, recorder_main
 
 ENV_ID = "PushCubeEdge-v1"
 CONTROL_MODE = "pd_ee_delta_pos"
@@ -45,6 +45,8 @@ CAMERA_FOV = 1.2
 """Looking down on x in about [-0.33, 0.35]: the cube's start region, the target and the edge
 (a 4 cm cube is about 4 pixels at 64 x 64)."""
 HALF = 0.02
+RANDOM_SPAN = 0.4
+"""The data policy's random segments move up to this action norm per axis."""
 ACTION_SCALE = 0.1
 """Metres of commanded TCP motion per unit action (ManiSkill's Panda pd_ee_delta_pos)."""
 
@@ -146,14 +148,14 @@ class ScriptedPusher:
         self.stop = 0.0
         self.phase = "behind"
         self.done = False
-        self._random: tuple[int, np.ndarray] = (0, np.zeros(4))
+        self._perturb = Perturbation(self.config.noise, self.config.p_random, RANDOM_SPAN)
 
     def reset(self, seed: int) -> None:
         c = self.config
         self.rng = np.random.default_rng(seed + 7919)
         self.stop = float(self.rng.uniform(c.stop_low, c.stop_high))
         self.phase, self.done = "behind", False
-        self._random = (0, np.zeros(4))
+        self._perturb.reset()
 
     def state(self, env: gym.Env) -> dict[str, np.ndarray]:
         u = env.unwrapped
@@ -191,20 +193,7 @@ class ScriptedPusher:
             if tcp[2] > 0.1:
                 self.done = True
         act = np.concatenate([self._towards(tcp, target, cap), [-1.0]])
-        return self._perturb(act)
-
-    def _perturb(self, act: np.ndarray) -> np.ndarray:
-        c = self.config
-        left, rand = self._random
-        if left == 0 and c.p_random > 0 and self.rng.random() < c.p_random:
-            left = int(self.rng.integers(1, 5))
-            rand = np.concatenate([self.rng.uniform(-0.4, 0.4, 3), [act[3]]])
-        if left > 0:
-            self._random = (left - 1, rand)
-            act = rand.copy()
-        elif c.noise > 0:
-            act = act + np.concatenate([self.rng.normal(0, c.noise, 3), [0.0]])
-        return np.clip(act, -1.0, 1.0).astype(np.float32)
+        return self._perturb(act, self.rng)
 
 
 # -- recording -----------------------------------------------------------------------------------

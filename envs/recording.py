@@ -18,6 +18,31 @@ import gymnasium as gym
 import numpy as np
 
 
+class Perturbation:
+    """The data policies' perturbation of a scripted action (3-D motion, then the gripper):
+    with probability `p_random` a step starts a random segment of 1 to 4 steps of motion drawn
+    from U(-span, span) (the gripper kept), otherwise Gaussian noise of std `noise` on the
+    motion. Random segments cover states the script never visits; noise widens its own."""
+
+    def __init__(self, noise: float, p_random: float, span: float) -> None:
+        self.noise, self.p_random, self.span = noise, p_random, span
+        self.reset()
+
+    def reset(self) -> None:
+        self._left, self._rand = 0, np.zeros(4)
+
+    def __call__(self, act: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        if self._left == 0 and self.p_random > 0 and rng.random() < self.p_random:
+            self._left = int(rng.integers(1, 5))
+            self._rand = np.concatenate([rng.uniform(-self.span, self.span, 3), [act[3]]])
+        if self._left > 0:
+            self._left -= 1
+            act = self._rand.copy()
+        elif self.noise > 0:
+            act = act + np.concatenate([rng.normal(0, self.noise, 3), [0.0]])
+        return np.clip(act, -1.0, 1.0).astype(np.float32)
+
+
 class ScriptedPolicy(Protocol):
     def reset(self, seed: int) -> None: ...
 

@@ -27,7 +27,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from envs.recording import Split, record_split, recorder_main
+from envs.recording import Perturbation, Split, record_split, recorder_main
 
 ENV_ID = "StackCube-v1"
 CONTROL_MODE = "pd_ee_delta_pos"
@@ -45,6 +45,8 @@ ManiSkill's own `sensor_configs`: at 64 x 64 a 4 cm cube is about 5 pixels inste
 knock is visible to the world model; the cubes' spawn region stays in view."""
 HALF = 0.02
 """The cubes' half size (ManiSkill's StackCube)."""
+RANDOM_SPAN = 0.6
+"""The data policy's random segments move up to this action norm per axis."""
 ACTION_SCALE = 0.1
 """Metres of commanded TCP motion per unit action (ManiSkill's Panda pd_ee_delta_pos)."""
 
@@ -128,14 +130,14 @@ class ScriptedStacker:
         self.carry = 0.08
         self.phase = "above_a"
         self.grip_steps = 0
-        self._random: tuple[int, np.ndarray] = (0, np.zeros(4))
+        self._perturb = Perturbation(self.config.noise, self.config.p_random, RANDOM_SPAN)
 
     def reset(self, seed: int) -> None:
         c = self.config
         self.rng = np.random.default_rng(seed + 7919)
         self.carry = float(self.rng.uniform(c.carry_low, c.carry_high))
         self.phase, self.grip_steps = "above_a", 0
-        self._random = (0, np.zeros(4))
+        self._perturb.reset()
 
     def state(self, env: gym.Env) -> dict[str, np.ndarray]:
         u = env.unwrapped
@@ -185,20 +187,7 @@ class ScriptedStacker:
         if self.phase == "release":
             target, grip = tcp.copy(), 1.0
         act = np.concatenate([self._towards(tcp, target), [grip]])
-        return self._perturb(act)
-
-    def _perturb(self, act: np.ndarray) -> np.ndarray:
-        c = self.config
-        left, rand = self._random
-        if left == 0 and c.p_random > 0 and self.rng.random() < c.p_random:
-            left = int(self.rng.integers(1, 5))
-            rand = np.concatenate([self.rng.uniform(-0.6, 0.6, 3), [act[3]]])
-        if left > 0:
-            self._random = (left - 1, rand)
-            act = rand.copy()
-        elif c.noise > 0:
-            act = act + np.concatenate([self.rng.normal(0, c.noise, 3), [0.0]])
-        return np.clip(act, -1.0, 1.0).astype(np.float32)
+        return self._perturb(act, self.rng)
 
 
 # -- recording -----------------------------------------------------------------------------------
