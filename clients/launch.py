@@ -12,6 +12,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import httpx
@@ -31,6 +32,35 @@ def _die_with_parent() -> None:
         libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):  # not Linux: the parent's stop() is all there is
         pass
+
+
+def terminate(proc: subprocess.Popen[bytes] | None, grace: float = 10.0) -> None:
+    """SIGTERM a child still running, and SIGKILL it if it has not exited within `grace` s:
+    every helper process (service, proxies, router, Prometheus) stops the same way."""
+    if proc is None or proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(grace)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(grace)
+
+
+def wait_listening(proc: subprocess.Popen[bytes], port: int, timeout: float, what: str,
+                   tail: Callable[[], str]) -> None:
+    """Until something accepts TCP on 127.0.0.1:`port`; a child that exits first, or a port
+    still closed after `timeout` s, raises with `tail()` (its log) in the message."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"{what} exited with {proc.returncode}: {tail()}")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise TimeoutError(f"{what} on port {port} did not listen within {timeout} s")
 
 
 _HANDED_OUT: set[int] = set()
@@ -100,12 +130,7 @@ class ServiceProcess:
             self.proc.wait(10)
 
     def stop(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.kill()
+        terminate(self.proc)
 
     def __enter__(self) -> ServiceProcess:
         return self.start()

@@ -19,7 +19,7 @@ from typing import Any
 
 import httpx
 
-from clients.launch import free_port
+from clients.launch import free_port, terminate
 
 
 @dataclass
@@ -106,13 +106,7 @@ class PrometheusProcess:
             time.sleep(0.5)
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        terminate(self.proc)
         if self._dir is not None:
             self._dir.cleanup()
             self._dir = None

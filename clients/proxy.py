@@ -17,16 +17,14 @@ from __future__ import annotations
 import os
 import re
 import shutil
-import socket
 import subprocess
 import sys
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from clients.launch import _die_with_parent, free_port
+from clients.launch import _die_with_parent, free_port, terminate, wait_listening
 
 TEMPLATE = Path(__file__).resolve().parents[1] / "docker" / "nginx" / "skeptic.conf.template"
 FIELD = re.compile(r"@([A-Z_]+)@")
@@ -92,19 +90,18 @@ class NginxProcess:
         self.proc = subprocess.Popen(
             cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
             preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                out = self.proc.stdout.read().decode() if self.proc.stdout else ""
-                raise RuntimeError(f"nginx exited with {self.proc.returncode}: {out}"
-                                   f"{self.log_tail()}")
-            try:
-                with socket.create_connection(("127.0.0.1", self.port), timeout=0.5):
-                    return self
-            except OSError:
-                time.sleep(0.05)
-        self.stop()
-        raise TimeoutError(f"nginx on {self.url} did not listen within {timeout} s")
+        proc = self.proc
+
+        def tail() -> str:
+            out = proc.stdout.read().decode() if proc.stdout else ""
+            return out + self.log_tail()
+
+        try:
+            wait_listening(proc, self.port, timeout, "nginx", tail)
+        except TimeoutError:
+            self.stop()
+            raise
+        return self
 
     def log_tail(self, lines: int = 20) -> str:
         try:
@@ -113,13 +110,7 @@ class NginxProcess:
             return ""
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()  # SIGTERM: fast shutdown of the master and its worker
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
+        terminate(self.proc)  # SIGTERM: a fast shutdown of master and workers
 
     def __enter__(self) -> NginxProcess:
         return self.start()
@@ -223,18 +214,12 @@ class HAProxyProcess:
             [self.binary, "-db", "-f", str(self.conf)], stdout=log, stderr=subprocess.STDOUT,
             preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
         log.close()
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"haproxy exited with {self.proc.returncode}: "
-                                   f"{self.log_tail()}")
-            try:
-                with socket.create_connection(("127.0.0.1", self.port), timeout=0.5):
-                    return self
-            except OSError:
-                time.sleep(0.05)
-        self.stop()
-        raise TimeoutError(f"haproxy on {self.url} did not listen within {timeout} s")
+        try:
+            wait_listening(self.proc, self.port, timeout, "haproxy", self.log_tail)
+        except TimeoutError:
+            self.stop()
+            raise
+        return self
 
     def log_tail(self, lines: int = 20) -> str:
         try:
@@ -243,13 +228,7 @@ class HAProxyProcess:
             return ""
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
+        terminate(self.proc)
 
     def __enter__(self) -> HAProxyProcess:
         return self.start()

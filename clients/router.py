@@ -21,7 +21,7 @@ from types import FrameType
 
 import zenoh
 
-from clients.launch import _die_with_parent, free_port
+from clients.launch import _die_with_parent, free_port, terminate
 
 
 def router_config(listen: Sequence[str], connect: Sequence[str] = ()) -> zenoh.Config:
@@ -71,13 +71,7 @@ class RouterProcess:
             pass
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
+        terminate(self.proc)
 
     def __enter__(self) -> RouterProcess:
         return self.start()
