@@ -70,11 +70,6 @@ def _fit(args: argparse.Namespace) -> Manifest:
         changes["wm"] = {"steps": args.wm_steps}
     if args.margin_clip is not None:
         changes["value"] = {"margin_clip": args.margin_clip if args.margin_clip > 0 else None}
-    if args.calib_fraction is not None:
-        if not 0 < args.calib_fraction < 1:
-            raise SystemExit(f"error: --calib-fraction must be in (0, 1), got "
-                             f"{args.calib_fraction}")
-        changes["calib_fraction"] = args.calib_fraction
     if args.margin_scale is not None:
         if args.margin_scale <= 0:
             raise SystemExit(f"error: --margin-scale must be > 0, got {args.margin_scale}")
@@ -86,8 +81,8 @@ def _fit(args: argparse.Namespace) -> Manifest:
     spec = FitData(data=tuple(args.data), read=opts, calib=tuple(args.calib or ()),
                    shift=tuple(args.shift or ()), name=args.name, action_low=args.action_low,
                    action_high=args.action_high)
-    for flag, key in (("alpha_cal", "alpha_cal"), ("alpha_traj", "alpha_traj"),
-                      ("holdout", "validation_fraction")):
+    for flag, key in (("calib_fraction", "calib_fraction"), ("alpha_cal", "alpha_cal"),
+                      ("alpha_traj", "alpha_traj"), ("holdout", "validation_fraction")):
         v = getattr(args, flag)
         if v is not None:
             if not 0 < v < 1:

@@ -25,24 +25,16 @@ import numpy as np
 import torch
 
 from service.bundle_quality import auroc
-from training.fit_quality import skip_frames
+from training.fit_quality import skip_frame_errors
 from training.latent_norm import NORM_KINDS, fold, residual_whitening
 from training.pipeline import episode_errors, episode_k_step_errors, filtered_episodes
-from training.quality import filter_means, trajectory_q_max
+from training.quality import trajectory_q_max
 from training.recordings import ReadOptions
 from training.rssm import RSSM
 from training.tasks.recorded import FitData, RecordedTask, task
 from training.world_model import load_world_model
 
 K_STEPS = (2, 4, 8)
-
-
-def _skip_errors(model: RSSM, t: RecordedTask, split: Any, every: int) -> list[np.ndarray]:
-    out = []
-    for ep in skip_frames(t.episode_inputs(split), every):
-        _, post, prior = filter_means(model, *ep)
-        out.append((post - prior)[1:].norm(dim=-1).numpy())
-    return out
 
 
 def ablate(t: RecordedTask, raw: RSSM) -> list[dict[str, Any]]:
@@ -56,7 +48,8 @@ def ablate(t: RecordedTask, raw: RSSM) -> list[dict[str, Any]]:
             fold(model, residual_whitening(torch.cat(res), kind))
         nominal = np.concatenate(episode_errors(model, t, data["validation"]))
         shifts = {f"frames skipped x{p.synthetic_skip}":
-                  _skip_errors(model, t, data["validation"], p.synthetic_skip)}
+                  skip_frame_errors(model, t.episode_inputs(data["validation"]),
+                                    p.synthetic_skip)}
         for L in p.staleness:
             shifts[f"staleness {L}"] = episode_errors(model, t, data["validation"], staleness=L)
         if "shift" in data:

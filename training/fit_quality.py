@@ -37,6 +37,7 @@ from service.bundle_quality import (
     value_auroc,
 )
 from service.pgd import PessimisticValue, PGDConfig
+from training.quality import filter_means
 from training.rssm import RSSM
 
 EpisodeInputs = tuple[Tensor, Tensor, Tensor]
@@ -81,6 +82,18 @@ def skip_frames(episodes: Iterable[EpisodeInputs], every: int = 2) -> list[Episo
     return out
 
 
+@torch.no_grad()
+def skip_frame_errors(model: RSSM, episodes: Iterable[EpisodeInputs],
+                      every: int = 2) -> list[np.ndarray]:
+    """e_t along each episode of the synthetic control-rate shift (`skip_frames`), from step 1,
+    as the service computes it."""
+    out = []
+    for ep in skip_frames(episodes, every):
+        _, post, prior = filter_means(model, *ep)
+        out.append((post - prior)[1:].norm(dim=-1).numpy())
+    return out
+
+
 class _TorchValue:
     """V and dV/dfeat of a torch value network as the service's PGD wants them (numpy)."""
 
@@ -120,7 +133,7 @@ def replay(model: RSSM, value: nn.Module, episode: EpisodeInputs, fail: np.ndarr
             e = float((s - prior).norm())
             out["errors"][t] = e
             aci.update(e)
-        r = aci.radius if math.isfinite(aci.quantile) else min(aci.radius, p.q_max)
+        r = aci.radius  # capped at q_max, which is also the start radius while q is infinite
         a_nom = action[min(t, len(action) - 1)][None]
         h2, s2, _ = model.step(h, s, a_nom)
         centre = torch.cat([h2, s2], -1)[0].numpy()

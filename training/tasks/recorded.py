@@ -38,7 +38,7 @@ import torch
 from torch import Tensor
 
 from training.fit_checks import preflight, stratified_split
-from training.fit_quality import FilterParams, GateThresholds, gate, replay, skip_frames
+from training.fit_quality import FilterParams, GateThresholds, gate, replay, skip_frame_errors
 from training.margin import MarginFitConfig
 from training.pipeline import (
     TINY,
@@ -299,9 +299,8 @@ class RecordedTask(Task):
         shifts: dict[str, list[np.ndarray]] = {}
         if "shift" in data:
             shifts["recorded shift"] = episode_errors(model, self, data["shift"])
-        shifts[f"frames skipped x{p.synthetic_skip}"] = [
-            e for e in (_errors(model, ep) for ep in
-                        skip_frames(self.episode_inputs(val), p.synthetic_skip))]
+        shifts[f"frames skipped x{p.synthetic_skip}"] = skip_frame_errors(
+            model, self.episode_inputs(val), p.synthetic_skip)
         for L in p.staleness:
             shifts[f"staleness {L}"] = episode_errors(model, self, val, staleness=L)
         gated = "recorded shift" if "shift" in data else f"frames skipped x{p.synthetic_skip}"
@@ -370,14 +369,6 @@ def steps_to_failure(fail: np.ndarray, scale: float) -> np.ndarray:
         elif nxt is not None:
             out[k] = nxt - k
     return out
-
-
-def _errors(model: RSSM, episode: EpisodeInputs) -> np.ndarray:
-    """e_t along one episode's inputs (from step 1), as the service computes it."""
-    from training.quality import filter_means
-
-    _, post, prior = filter_means(model, *episode)
-    return (post - prior)[1:].norm(dim=-1).numpy()
 
 
 def task(spec: FitData, preset: str = "full", baselines: bool = False,
