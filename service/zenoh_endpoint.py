@@ -124,7 +124,7 @@ class ZenohSettings:
     fleet_settle: float = 0.15
     """Seconds a fresh shard claim stands unchallenged before it is served (service.fleet)."""
     lease_ms: int = 1000
-    """zenoh's lease (`transport/link/tx/lease`): a peer that hears nothing of this session
+    """zenoh's lease (`transport/link/tx/lease`): a peer that hears nothing of this zenoh session
     for this long (a dead host, dropped packets, a stopped process) closes it, and the router
     deletes its liveliness tokens, so its shards move. zenoh's own default is 10 s."""
     keep_alive: int = 4
