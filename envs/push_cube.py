@@ -199,12 +199,16 @@ class ScriptedPusher:
 # -- recording -----------------------------------------------------------------------------------
 
 SPLITS = {
-    "train": {"seed": 0, "config": PusherConfig(noise=0.1, p_random=0.08), "control_freq": 10},
+    "train": {"seed": 0, "config": PusherConfig(stop_high=0.2, noise=0.1, p_random=0.08),
+              "control_freq": 10},
     "test": {"seed": 500_000, "config": PusherConfig(), "control_freq": 10},
     "shift": {"seed": 600_000, "config": PusherConfig(), "control_freq": 5},
 }
-"""train: the data policy (what a lab records); test: the nominal policy on seeds the fit never
-saw; shift: the nominal policy with control at 5 Hz while the model assumes 10 Hz."""
+"""train: the data policy (what a lab records; its stop points reach further than the nominal
+policy's, since its noise and random segments cut many pushes short: about a quarter of its
+episodes fail, against about a tenth with the nominal range); test: the nominal policy on seeds
+the fit never saw; shift: the nominal policy with control at 5 Hz while the model assumes
+10 Hz."""
 
 
 def _finished(_info: dict[str, Any], policy: ScriptedPolicy) -> bool:

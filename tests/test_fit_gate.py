@@ -59,6 +59,16 @@ def test_the_split_is_stratified_by_failure() -> None:
     assert stratified_split(rec, (0.2, 0.2)) == [val, cal, train]  # seeded
 
 
+def test_a_safe_only_part_leaves_the_failures_to_training() -> None:
+    """Calibration from never-failing episodes: the validation part is the same as without it,
+    the calibration part holds no failure, and training keeps the 8 failures not validated."""
+    rec = _recording([20] * 50, failing=set(range(10)))
+    val, cal, train = stratified_split(rec, (0.2, 0.2), safe_only=(1,))
+    assert val == stratified_split(rec, (0.2, 0.2))[0]
+    assert len(cal) == 10 and not any(i < 10 for i in cal)
+    assert sum(i < 10 for i in train) == 8 and sorted(val + cal + train) == list(range(50))
+
+
 def test_preflight_stops_short_calibration_episodes_before_training() -> None:
     """The held-out failure mode: episodes ending at a failure within 9 frames have too few
     scores for the trajectory quantile at alpha_traj 0.1, and 30 calibration episodes are too

@@ -35,22 +35,24 @@ def scores_needed(alpha: float) -> int:
     return n
 
 
-def stratified_split(rec: Recording, fractions: tuple[float, ...],
-                     seed: int = 0) -> list[list[int]]:
+def stratified_split(rec: Recording, fractions: tuple[float, ...], seed: int = 0,
+                     safe_only: tuple[int, ...] = ()) -> list[list[int]]:
     """Episode indices of len(fractions) held-out parts and the rest (last), failing and safe
-    episodes apportioned separately so every part has both in the data's proportion."""
+    episodes apportioned separately so every part has both in the data's proportion. The parts
+    listed in `safe_only` take never-failing episodes only (their fraction of all episodes):
+    calibration measures the nominal error, and failing episodes, the scarce ones, are worth more
+    to the value than to the quantile."""
     rng = np.random.default_rng(seed)
     failing = [i for i, sl in enumerate(rec.slices()) if rec.fail[sl].any()]
     safe = [i for i in range(len(rec.episode_frames)) if i not in set(failing)]
+    order_f, order_s = rng.permutation(failing).tolist(), rng.permutation(safe).tolist()
     parts: list[list[int]] = [[] for _ in range(len(fractions) + 1)]
-    for group in (failing, safe):
-        order = rng.permutation(group).tolist()
-        start = 0
-        for k, f in enumerate(fractions):
-            n = round(f * len(group))
-            parts[k] += order[start : start + n]
-            start += n
-        parts[-1] += order[start:]
+    for k, f in enumerate(fractions):
+        n_f, n_s = ((0, round(f * len(rec.episode_frames))) if k in safe_only
+                    else (round(f * len(failing)), round(f * len(safe))))
+        parts[k] += order_f[:n_f] + order_s[:n_s]
+        order_f, order_s = order_f[n_f:], order_s[n_s:]
+    parts[-1] += order_f + order_s
     return [sorted(p) for p in parts]
 
 

@@ -28,6 +28,8 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
+from service.bundle_quality import auroc
+
 
 @dataclass(frozen=True)
 class MarginFitConfig:
@@ -39,6 +41,16 @@ class MarginFitConfig:
     band_fraction: float = 0.0
     """Where fewer than this fraction of the frames lie before or at a failure (target below 1),
     draw them this often: an episode ends at its first failure, so a recording has few."""
+    head: str = "mlp"
+    """"mlp": the world model's head refit by Adam (a privileged distance labels every frame).
+    "linear": a ridge regression on the features, its penalty chosen by cross-validation over
+    whole episodes. A margin graded from failure labels alone learns its band from a few failing
+    episodes, which an MLP memorises: on PushCube's held-out episodes the MLP head ranked the
+    frames before failures at AUROC 0.61, the cross-validated linear one at 0.80
+    (docs/results/fit.md)."""
+    ridge: tuple[float, ...] = (0.3, 3.0, 30.0, 300.0)
+    """Ridge penalties tried (on standardised features, per sample weight summing to N)."""
+    folds: int = 5
 
 
 def band_weights(targets: Tensor, fraction: float) -> Tensor | None:
@@ -113,32 +125,110 @@ def fit_margin(
             "sign_accuracy": float(sign_ok), "samples": int(feats.shape[0])}
 
 
+MARGIN_HEADS = ("mlp", "linear")
+
+
+def _ridge(x: Tensor, y: Tensor, w: Tensor, lam: float) -> Tensor:
+    """Weighted ridge on [x, 1] (the intercept unpenalised): coefficients [F + 1]."""
+    xa = torch.cat([x, torch.ones(len(x), 1, dtype=x.dtype)], 1)
+    a = xa.T @ (xa * w[:, None])
+    a += lam * torch.diag(torch.cat([torch.ones(x.shape[1], dtype=x.dtype),
+                                     torch.zeros(1, dtype=x.dtype)]))
+    return torch.linalg.solve(a, xa.T @ (w * y))
+
+
+def _fold_auroc(pred: Tensor, targets: Tensor) -> float:
+    """How well pred ranks the frames before and at failures (target < 1) below the rest."""
+    band = targets < 1.0
+    if not band.any() or band.all():
+        return float("nan")
+    return auroc(-pred[~band].numpy(), -pred[band].numpy())
+
+
+def fit_linear_margin(head: nn.Linear, feats: Tensor, targets: Tensor, groups: Tensor,
+                      cfg: MarginFitConfig) -> dict[str, float]:
+    """Closed-form weighted ridge of targets on standardised features, the penalty chosen by
+    the mean held-out AUROC over `cfg.folds` folds of whole episodes (`groups`); written into
+    `head` in the features' own units."""
+    if feats.shape[0] != targets.shape[0] or feats.shape[0] != groups.shape[0]:
+        raise ValueError(f"{feats.shape[0]} features, {targets.shape[0]} targets, "
+                         f"{groups.shape[0]} groups")
+    x = feats.double()
+    mu, sd = x.mean(0), x.std(0).clamp_min(1e-6)
+    x = (x - mu) / sd
+    y = targets.double()
+
+    def weights(t: Tensor) -> Tensor:
+        w = band_weights(t.float(), cfg.band_fraction)
+        return torch.ones(len(t), dtype=torch.float64) if w is None else w * len(t)
+
+    episodes = torch.unique(groups)
+    order = episodes[torch.randperm(len(episodes), generator=torch.Generator().manual_seed(
+        cfg.seed))]
+    folds = [order[k :: cfg.folds] for k in range(min(cfg.folds, len(order)))]
+    scores: dict[float, float] = {}
+    for lam in cfg.ridge:
+        per_fold = []
+        for held in folds:
+            test = torch.isin(groups, held)
+            if test.all():
+                continue
+            beta = _ridge(x[~test], y[~test], weights(y[~test]), lam)
+            pred = torch.cat([x[test], torch.ones(int(test.sum()), 1, dtype=x.dtype)], 1) @ beta
+            per_fold.append(_fold_auroc(pred, y[test]))
+        finite = [v for v in per_fold if np.isfinite(v)]
+        scores[lam] = float(np.mean(finite)) if finite else float("nan")
+    ranked = [lam for lam in cfg.ridge if np.isfinite(scores[lam])]
+    best = max(ranked, key=lambda lam: scores[lam]) if ranked else cfg.ridge[len(cfg.ridge) // 2]
+    beta = _ridge(x, y, weights(y), best)
+    with torch.no_grad():
+        head.weight.copy_((beta[:-1] / sd).float()[None])
+        head.bias.copy_((beta[-1] - (beta[:-1] / sd * mu).sum()).float()[None])
+        pred = head(feats).squeeze(-1)
+    err = (pred - targets).abs()
+    return {"mae": float(err.mean()), "rmse": float(err.pow(2).mean().sqrt()),
+            "sign_accuracy": float(((pred < 0) == (targets < 0)).float().mean()),
+            "samples": int(feats.shape[0]), "ridge": best, "cv_auroc": scores[best],
+            "cv_auroc_by_ridge": {str(k): v for k, v in scores.items()}}
+
+
 def margin_stage(
     work: Path,
     head: nn.Module,
     scale: float,
-    samples: Callable[[], tuple[Tensor, Tensor]],
+    samples: Callable[[], tuple[Tensor, Tensor, Tensor]],
     cfg: MarginFitConfig,
     progress: bool = True,
 ) -> tuple[dict[str, float], bool]:
     """The resumable refit stage shared by the bundles: load work/margin.pt when it was fitted
-    at this scale, else fit `head` on `samples()` (features, targets), save it, and discard a
-    safety value trained on the old margin (work/value.pt). Returns (stats, fitted_now)."""
+    at this scale with this kind of head, else fit `head` on `samples()` (features, targets,
+    episode of each), save it, and discard a safety value trained on the old margin
+    (work/value.pt). Returns (stats, fitted_now)."""
+    if cfg.head not in MARGIN_HEADS:
+        raise ValueError(f"margin head must be one of {MARGIN_HEADS}, got {cfg.head!r}")
+    if (cfg.head == "linear") != isinstance(head, nn.Linear):
+        raise TypeError(f"a {cfg.head!r} margin fit was given a {type(head).__name__} head")
     ckpt = work / "margin.pt"
     if ckpt.is_file():
         state = torch.load(ckpt, weights_only=False)
-        if state["scale"] == scale:
+        if state["scale"] == scale and state.get("head_kind", "mlp") == cfg.head:
             head.load_state_dict(state["head"])
             for prm in head.parameters():
                 prm.requires_grad_(False)
             return state["stats"], False
-    feats, targets = samples()
+    feats, targets, groups = samples()
     for name in ("value.pt", "value_unisafe.pt"):
         (work / name).unlink(missing_ok=True)  # a value of another margin is not this one's
     torch.manual_seed(cfg.seed)
-    stats = fit_margin(head, feats, targets, cfg, work / "margin.jsonl", progress=progress)
+    if cfg.head == "linear":
+        assert isinstance(head, nn.Linear)
+        stats = fit_linear_margin(head, feats, targets, groups, cfg)
+    else:
+        stats = fit_margin(head, feats, targets, cfg, work / "margin.jsonl", progress=progress)
     for prm in head.parameters():
         prm.requires_grad_(False)
     stats["scale"] = scale
-    torch.save({"head": head.state_dict(), "scale": scale, "stats": stats}, ckpt)
+    stats["head"] = cfg.head
+    torch.save({"head": head.state_dict(), "scale": scale, "stats": stats,
+                "head_kind": cfg.head}, ckpt)
     return stats, True

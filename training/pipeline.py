@@ -367,16 +367,21 @@ def stage_margin(run: Run) -> dict[str, float] | None:
         return None
     scale = p.margin_scale
 
+    if p.margin_fit.head == "linear" and not isinstance(model.margin_head, nn.Linear):
+        model.margin_head = nn.Linear(model.cfg.deter + model.cfg.stoch, 1)
+
     @torch.no_grad()
-    def samples() -> tuple[Tensor, Tensor]:
-        feats, targets = [], []
+    def samples() -> tuple[Tensor, Tensor, Tensor]:
+        feats, targets, groups = [], [], []
         dists = task.margin_distance(train)
-        for (h, post, prior), d in zip(filtered_episodes(model, task, train), dists, strict=True):
+        for k, ((h, post, prior), d) in enumerate(zip(filtered_episodes(model, task, train),
+                                                      dists, strict=True)):
             y = torch.from_numpy(graded_target(d, scale))
             f, ys = episode_samples(h, post, prior, y)
             feats += f
             targets += ys
-        return torch.cat(feats), torch.cat(targets)
+            groups += [torch.full((len(v),), k) for v in ys]
+        return torch.cat(feats), torch.cat(targets), torch.cat(groups)
 
     stats, fitted = margin_stage(run.job.work, model.margin_head, scale, samples,
                                  replace(p.margin_fit, seed=run.job.seed), run.job.progress)

@@ -12,9 +12,10 @@ dataset (training/recordings.py) with a per-frame failure label. What the task d
   frames, so l* = clip(d / scale, -1, 1) is -1 exactly on failed frames and rises over the
   `margin_scale` steps before a failure. A privileged signed distance (`--distance KEY`) replaces
   it where the file has one.
-- Splits (training/fit_checks.py): whole episodes held out, stratified by failure: a
-  calibration fraction (or `--calib PATH`) for q_max and a validation fraction the quality gate
-  is measured on; every size that matters is checked before training starts.
+- Splits (training/fit_checks.py): whole episodes held out: a validation fraction, stratified by
+  failure, that the quality gate is measured on, and a calibration fraction of never-failing
+  episodes (or `--calib PATH`) for q_max, so that training keeps the other failing episodes;
+  every size that matters is checked before training starts.
 - Latent: the stochastic coordinates whitened by the nominal one-step residuals after the world
   model trains (training/latent_norm.py), so e_t is a Mahalanobis distance.
 - Quality gate (training/fit_quality.py): the validation episodes replayed through the filter as
@@ -82,7 +83,7 @@ DEFAULTS = RecordedPreset(
     wm=WMTrainConfig(steps=4000, chunk=16),
     value=ValueTrainConfig(steps=8000, tau=0.02, actor="ddpg", band_fraction=0.5),
     margin_scale=10.0,  # steps before a failure over which the margin grades
-    margin_fit=MarginFitConfig(band_fraction=0.5),
+    margin_fit=MarginFitConfig(band_fraction=0.2, head="linear"),
     latent_norm="full",
     robust_actor=RobustActorConfig(),
     policy="actor",
@@ -197,7 +198,7 @@ class RecordedTask(Task):
                                  "fewer than 2 frames")
         fractions = (p.validation_fraction,) if spec.calib else (p.validation_fraction,
                                                                  p.calib_fraction)
-        parts = stratified_split(data, fractions, seed=0)
+        parts = stratified_split(data, fractions, seed=0, safe_only=() if spec.calib else (1,))
         validation, train = data.select(parts[0]), data.select(parts[-1])
         calib = (concat([read(path, opts) for path in spec.calib]) if spec.calib
                  else data.select(parts[1]))
