@@ -5,7 +5,7 @@ query is one reviewed line here, and the queries can be checked against a real P
     python -m clients.dashboard --out docker/grafana/dashboards/skeptic.json
     python -m clients.dashboard --check docker/grafana/dashboards/skeptic.json
 
-Sources: the workers' /metrics (service/metrics.py; never labelled by episode, so per-worker and
+Sources: the workers' /metrics (service/ops/metrics.py; never labelled by episode, so per-worker and
 per-filter only) and each robot's own `skeptic_robot_*{robot}` (clients/robot_metrics.py), which
 is where per-robot interventions, e_t and deadline misses live.
 """

@@ -28,11 +28,11 @@ from typing import TYPE_CHECKING
 
 from service.app import create_app
 from service.bundle import BundleError
-from service.collector import settle
 from service.filters import MAX_ERROR_STEPS
+from service.ops.collector import settle
+from service.ops.watchdog import Watchdog, WatchdogSettings, engine_probe
 from service.protocol import FILTERS, MAX_OBS_AGE
 from service.runtime import DEFAULT_ACI_WINDOW, Runtime, ServiceConfig
-from service.watchdog import Watchdog, WatchdogSettings, engine_probe
 from service.wire import ANY_ROBOT, ROBOT_PATTERN
 
 if TYPE_CHECKING:

@@ -32,8 +32,9 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service.auth import bearer
 from service.engine import Answer, OverloadedError
 from service.http_server import FastRoute, Reply
-from service.logs import RateLimitedLog
 from service.openapi import complete
+from service.ops.logs import RateLimitedLog
+from service.ops.watchdog import Watchdog
 from service.protocol import (
     EpisodeSummary,
     ProtocolError,
@@ -41,7 +42,6 @@ from service.protocol import (
     default_deadline,
 )
 from service.runtime import Runtime
-from service.watchdog import Watchdog
 from service.wire import (
     EPISODE_HEADER,
     EPISODE_ID_PATTERN,

@@ -37,8 +37,8 @@ from typing import Any
 from service.audit import AuditLog
 from service.episodes import EpisodeStore, Plan
 from service.filters import NonFiniteOutputError, SafetyFilter, StepInput
-from service.logs import RateLimitedLog
-from service.metrics import Metrics
+from service.ops.logs import RateLimitedLog
+from service.ops.metrics import Metrics
 from service.protocol import JSON_TYPE, ProtocolError, StepRequest, encode_body
 from service.validation import CheckedStep
 
@@ -302,7 +302,7 @@ class StepEngine:
         event loop's lag, measured by the app): admission counts it too."""
         self._worker: threading.Thread | None = None
         self.progressed_at = clock()
-        """When the worker last finished a batch or found nothing to do (service.watchdog)."""
+        """When the worker last finished a batch or found nothing to do (service.ops.watchdog)."""
         self._stopping = False
         self._idle = False
         """The worker waits for work (only then does a submit need to wake it)."""

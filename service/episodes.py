@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from service.filters import FilterState, SafetyFilter
-from service.metrics import Metrics
+from service.ops.metrics import Metrics
 from service.protocol import Fence, ProtocolError, StepRequest, encode_array
 
 

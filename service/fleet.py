@@ -105,7 +105,7 @@ class Membership:
             self._members.add(self.me)
 
     def withdraw(self) -> None:
-        """Drop the member and every claim token at once, from any thread (service.watchdog):
+        """Drop the member and every claim token at once, from any thread (service.ops.watchdog):
         the others see this worker gone and take its shards; nothing is declared again until
         `rejoin`."""
         with self._tok_lock:

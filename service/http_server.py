@@ -40,7 +40,7 @@ from typing import Any, NamedTuple
 import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
-from service.logs import RateLimitedLog
+from service.ops.logs import RateLimitedLog
 
 try:  # httptools is the fast parser (the `service` extra installs it); h11 is uvicorn's own
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol as _Base

@@ -20,12 +20,12 @@ from service.audit import DEFAULT_SEGMENT_BYTES, AuditLog
 from service.auth import Tokens
 from service.bundle import Bundle, BundleError, Manifest, SessionOptions
 from service.bundle_quality import explain
-from service.collector import YOUNG_THRESHOLD
 from service.engine import Answer, EngineConfig, StepEngine
 from service.episodes import EpisodeStore, StoreConfig
 from service.filters import FilterSettings, SafetyFilter, StepInput
 from service.latent import LatentModel
-from service.metrics import Metrics
+from service.ops.collector import YOUNG_THRESHOLD
+from service.ops.metrics import Metrics
 from service.protocol import JSON_TYPE, MAX_OBS_AGE, ProtocolError, parse_step_request
 from service.quick_step import QuickStep
 from service.validation import StepChecker
@@ -111,9 +111,9 @@ class ServiceConfig:
     parse_ms_per_turn: float = 1.0
     """Milliseconds a turn of the event loop parsing fast-path steps (_Intake)."""
     gc_freeze: bool = True
-    """Freeze what start-up built out of the garbage collector's scans (service.collector)."""
+    """Freeze what start-up built out of the garbage collector's scans (service.ops.collector)."""
     gc_young_threshold: int = YOUNG_THRESHOLD
-    """Net new containers between young collections (service.collector; 0: CPython's 700)."""
+    """Net new containers between young collections (service.ops.collector; 0: CPython's 700)."""
     zenoh_listen: tuple[str, ...] = ()
     zenoh_connect: tuple[str, ...] = ()
     zenoh_mode: str = "peer"
@@ -133,7 +133,7 @@ class ServiceConfig:
     stall_timeout: float = 0.3
     """Seconds without progress, work waiting, before the watchdog withdraws the worker."""
     rejoin_after: float = 2.0
-    """Seconds of progress after a stall before the worker serves again (service.watchdog)."""
+    """Seconds of progress after a stall before the worker serves again (service.ops.watchdog)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property

@@ -67,7 +67,7 @@ import zenoh
 
 from service.auth import bearer
 from service.engine import OverloadedError
-from service.logs import RateLimitedLog
+from service.ops.logs import RateLimitedLog
 from service.protocol import (
     EPISODE_ID_PATTERN,
     JSON_TYPE,
@@ -336,7 +336,7 @@ class ZenohEndpoint:
         ids = self._shard_episodes.pop(shard, set())
         self.runtime.store.forget(ids)
 
-    # -- the watchdog (service.watchdog): its thread, not this one, withdraws ----------------
+    # -- the watchdog (service.ops.watchdog): its thread, not this one, withdraws ----------------
 
     def withdraw(self, reason: str = "") -> None:
         """From the watchdog's thread, while this endpoint's worker may be stuck: drop the

@@ -1,4 +1,4 @@
-"""service.collector: start-up's objects frozen out of the collector, later cycles still freed."""
+"""service.ops.collector: start-up's objects frozen out of the collector, later cycles freed."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from collections.abc import Iterator
 import pytest
 
 from service.__main__ import parse_args
-from service.collector import YOUNG_THRESHOLD, freeze_startup, settle
+from service.ops.collector import YOUNG_THRESHOLD, freeze_startup, settle
 
 TOY = "exported_models/toy"
 
@@ -53,7 +53,7 @@ def test_the_service_freezes_by_default_and_can_be_told_not_to() -> None:
 
 def test_settling_freezes_raises_the_young_threshold_and_times_only_what_follows(
         unfrozen: None) -> None:
-    from service.metrics import Metrics
+    from service.ops.metrics import Metrics
 
     before = gc.get_threshold()
     callbacks = list(gc.callbacks)
@@ -74,8 +74,8 @@ def test_settling_freezes_raises_the_young_threshold_and_times_only_what_follows
 
 
 def test_every_collection_is_timed_by_generation() -> None:
-    from service.collector import watch_pauses
-    from service.metrics import Metrics
+    from service.ops.collector import watch_pauses
+    from service.ops.metrics import Metrics
 
     m = Metrics()
     cb = watch_pauses(m.gc_pause)

@@ -31,7 +31,7 @@ from service.engine import (
 from service.episodes import EpisodeStore, StoreConfig
 from service.filters import FilterSettings, NonFiniteOutputError, SafetyFilter, StepInput
 from service.latent import LatentModel
-from service.metrics import Metrics
+from service.ops.metrics import Metrics
 from service.protocol import ProtocolError, StepRequest
 from service.runtime import Runtime, ServiceConfig
 from service.validation import CheckedStep, check_step
@@ -721,7 +721,7 @@ def test_a_flood_of_errors_is_logged_once_a_period_with_a_count(
 ) -> None:
     import logging
 
-    from service.logs import RateLimitedLog
+    from service.ops.logs import RateLimitedLog
 
     rl = RateLimitedLog(logging.getLogger("skeptic.test"), period=3600.0)
     with caplog.at_level(logging.ERROR, logger="skeptic.test"):

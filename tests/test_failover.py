@@ -20,8 +20,8 @@ from clients.proxy import haproxy_binary
 from clients.transport.loop import RateLoop
 from service.audit import counted, double_writes
 from service.episodes import _stale, new_epoch
+from service.ops.watchdog import Watchdog, WatchdogSettings
 from service.protocol import Fence, StepRequest
-from service.watchdog import Watchdog, WatchdogSettings
 
 BUNDLE = Path(__file__).resolve().parents[1] / "exported_models" / "toy"
 

@@ -1,17 +1,16 @@
 """The garbage collector's policy for a long-running service: what start-up built is frozen.
 
 Why: CPython's full (generation 2) collection walks every tracked object. After start-up that is
-some 70,000 objects (the modules, onnx and pydantic schemas, the FastAPI app) that live as long
-as the process, and a full collection over them paused every thread of the Franka service for
-52 to 64 ms, a few times a minute: every robot's step in flight, and every refusal, waited for
-it (refusal p99 about 60 ms at 48 robots). `gc.freeze()` moves them to a permanent generation
+tens of thousands of objects (the modules, onnx and pydantic schemas, the FastAPI app) that live
+as long as the process, and a full collection over them pauses every thread: every robot's step
+in flight, and every refusal, waits for it. `gc.freeze()` moves them to a permanent generation
 the collector no longer scans; full collections then cover only what the service made since
-(episode state, caches) and took 2 to 4 ms. Cycles made later are still collected as before.
+(episode state, caches). Cycles made later are still collected as before.
 
-Young collections ran about 90 times in 15 s of a Dubins service at 48 robots, 1 ms each (85 ms
-in all, each one pausing every thread): a step allocates far more than the default threshold of
-700 containers, and nearly all of it is freed by reference counting anyway. At a threshold of
-7,000 there were 2 in the same time (2.2 to 2.7 ms each).
+Young collections, each pausing every thread too, ran many times a second at CPython's default
+threshold of 700 containers: a step allocates far more than that, and nearly all of it is freed
+by reference counting anyway. A higher threshold makes them rare (the measured pauses:
+docs/results/fleet_runs/2026-12-20/event-loop/).
 
 `settle` does both once the service has started, then times every later collection into
 `skeptic_gc_pause_seconds{generation}`, so an operator sees the pauses a robot's step can be stuck
