@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.bundle import Bundle
+from service.bundle.loader import Bundle
 from service.protocol import encode_array
 from service.wire import ROUTE_MODEL
 from training.cli import WEAK_EXIT
@@ -350,6 +350,10 @@ def test_the_gate_measures_what_the_service_answers(tmp_path: Path) -> None:
                    "--work", str(tmp_path / "work"), "--threads", "1", "--no-progress"])
     m = Bundle.load(out).manifest
     assert m.quality is not None
+    # the served threshold is the one the gate judged with, priced on calibration episodes
+    threshold = m.training.metrics["quality"]["intervention_threshold"]
+    assert m.filter.delta == pytest.approx(threshold["delta"]) and m.filter.delta >= 0.15
+    assert "calibration episodes" in threshold["source"]
     val_idx, _, _ = stratified_split(read(data, ReadOptions(progress=False)), (0.2, 0.2))
     held = write_maniskill(tmp_path / "held.h5", [eps[i] for i in val_idx])
     # every other frame, the action taken there, and the label after the two steps it spans

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from service.bundle import Bundle
-from service.bundle_check import check
+from service.bundle.check import check
+from service.bundle.loader import Bundle
 from training.fit_checks import preflight, scores_needed, stratified_split
 from training.fit_quality import (
     Replay,
@@ -184,6 +184,25 @@ def test_gate_metrics_count_what_the_issue_asks() -> None:
     # -V within 10 steps of the failure against never-failing frames, up to the failure frame
     assert value_auroc([safe, early], horizon=3) == pytest.approx(1.0)
     assert np.isnan(value_auroc([safe], horizon=3))
+
+
+def test_the_intervention_threshold_is_priced_on_never_failing_episodes() -> None:
+    """delta where the filter would act on the given share of nominal steps, never below the
+    floor; a rate outside (0, 1) or no steps at all is an error, not a threshold."""
+    from training.fit_quality import calibrated_delta
+
+    eps = [Replay(errors=np.zeros(50), value=np.zeros(50), intervened=np.zeros(50, bool),
+                  fail=np.zeros(50, bool), pessimistic=np.linspace(-0.5, 1.5, 50) + k)
+           for k in (0.0, 0.01)]
+    delta = calibrated_delta(eps, 0.1, floor=-10.0)
+    acted = np.concatenate([r.pessimistic for r in eps]) <= delta
+    assert acted.mean() == pytest.approx(0.1, abs=0.02)
+    assert calibrated_delta(eps, 0.1, floor=0.5) == 0.5
+    for bad in (0.0, 1.0):
+        with pytest.raises(ValueError, match="rate"):
+            calibrated_delta(eps, bad, floor=0.0)
+    with pytest.raises(ValueError, match="no calibration steps"):
+        calibrated_delta([], 0.1, floor=0.0)
 
 
 def test_skipped_frames_tell_the_model_one_step_passed_where_two_did() -> None:

@@ -10,7 +10,13 @@ import pytest
 import torch
 from torch import nn
 
-from training.margin import MarginFitConfig, fit_margin, graded_target
+from training.margin import (
+    MarginFitConfig,
+    fit_linear_margin,
+    fit_margin,
+    graded_target,
+    margin_stage,
+)
 from training.value import ValueLearner, ValueTrainConfig, train_value
 
 pytestmark = pytest.mark.train
@@ -71,6 +77,63 @@ def test_ddpg_actor_finds_the_action_outside_the_discrete_set(tmp_path: Path) ->
     assert a_distill < 0.3, a_distill
     with pytest.raises(ValueError, match="actor"):
         _line_learner("sac", 1)
+
+
+def _label_graded(episodes: int, seed: int) -> tuple[torch.Tensor, ...]:
+    """Episodes whose first feature walks towards a failure at 1.0 (a few fail), the other
+    eight features noise: the steps-to-failure margin a recording without distances gives."""
+    rng = np.random.default_rng(seed)
+    feats, targets, groups = [], [], []
+    for k in range(episodes):
+        stop = rng.uniform(0.3, 1.3)
+        x = np.minimum(np.linspace(0.0, stop, 30), 1.2)
+        fail = x > 1.0
+        d = np.where(fail, -10.0, 1e3)
+        if fail.any():
+            first = int(np.argmax(fail))
+            d[:first] = first - np.arange(first)
+        f = np.c_[x, rng.normal(size=(30, 8))].astype(np.float32)
+        feats.append(f)
+        targets.append(graded_target(d, 10.0))
+        groups.append(np.full(30, k))
+    return (torch.from_numpy(np.concatenate(feats)), torch.from_numpy(np.concatenate(targets)),
+            torch.from_numpy(np.concatenate(groups)))
+
+
+def test_the_linear_margin_ranks_held_out_frames_before_failures() -> None:
+    """Cross-validated ridge on label-graded targets: on episodes it never saw, the frames in
+    the band before a failure score below the others, and the head holds the solution in the
+    features' own units (no standardisation left outside it)."""
+    from service.bundle.quality import auroc
+
+    x, y, g = _label_graded(60, seed=1)
+    head = nn.Linear(x.shape[1], 1)
+    stats = fit_linear_margin(head, x, y, g, MarginFitConfig(band_fraction=0.2))
+    assert stats["ridge"] in MarginFitConfig().ridge and stats["cv_auroc"] > 0.8, stats
+    xt, yt, _ = _label_graded(40, seed=2)
+    with torch.no_grad():
+        pred = head(xt).squeeze(-1)
+    band = yt < 1.0
+    assert auroc(-pred[~band].numpy(), -pred[band].numpy()) > 0.8
+    w = head.weight.detach()[0]
+    assert abs(float(w[0])) > 5 * float(w[1:].abs().max())
+
+
+def test_the_margin_stage_refits_when_the_head_kind_changes(tmp_path: Path) -> None:
+    x, y, g = _label_graded(20, seed=3)
+    linear = MarginFitConfig(head="linear")
+    stats, fitted = margin_stage(tmp_path, nn.Linear(9, 1), 10.0, lambda: (x, y, g), linear,
+                                 progress=False)
+    assert fitted and stats["head"] == "linear"
+    _, again = margin_stage(tmp_path, nn.Linear(9, 1), 10.0, lambda: (x, y, g), linear,
+                            progress=False)
+    assert not again  # resumed from margin.pt
+    mlp_cfg = MarginFitConfig(head="mlp", steps=5, batch=32)
+    mlp = nn.Sequential(nn.Linear(9, 8), nn.SiLU(), nn.Linear(8, 1))
+    _, refit = margin_stage(tmp_path, mlp, 10.0, lambda: (x, y, g), mlp_cfg, progress=False)
+    assert refit  # a linear checkpoint is not loaded into an MLP head
+    with pytest.raises(TypeError, match="linear"):
+        margin_stage(tmp_path, mlp, 10.0, lambda: (x, y, g), linear, progress=False)
 
 
 def test_dubins_tiny_bundle_exports_the_refit_margin(dubins_tiny_bundle: Path) -> None:

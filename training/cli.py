@@ -14,7 +14,8 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from service.bundle import MANIFEST_NAME, Manifest
+from service.bundle.manifest import Manifest
+from service.bundle.signature import MANIFEST_NAME
 
 __all__ = ["build_parser", "main", "summary"]
 
@@ -82,7 +83,8 @@ def _fit(args: argparse.Namespace) -> Manifest:
                    shift=tuple(args.shift or ()), name=args.name, action_low=args.action_low,
                    action_high=args.action_high)
     for flag, key in (("calib_fraction", "calib_fraction"), ("alpha_cal", "alpha_cal"),
-                      ("alpha_traj", "alpha_traj"), ("holdout", "validation_fraction")):
+                      ("alpha_traj", "alpha_traj"), ("holdout", "validation_fraction"),
+                      ("delta_rate", "delta_rate")):
         v = getattr(args, flag)
         if v is not None:
             if not 0 < v < 1:
@@ -157,6 +159,10 @@ def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="q_max's miscoverage over calibration trajectories (default 0.05)")
     p.add_argument("--alpha-traj", type=float, default=None,
                    help="the per-trajectory quantile's miscoverage (default 0.1)")
+    p.add_argument("--delta-rate", type=float, default=None, metavar="RATE",
+                   help="set the intervention threshold delta where the filter would act on "
+                        "this share of the never-failing calibration episodes' steps (default "
+                        "0.1)")
     p.add_argument("--baselines", action="store_true",
                    help="also train ACoFi's and UNISafe's networks (for a five-filter study; "
                         "doubles the time)")
@@ -217,7 +223,7 @@ def _keygen(args: argparse.Namespace) -> int:
 
 
 def _sign(args: argparse.Namespace) -> int:
-    from service.bundle import BundleError
+    from service.bundle.manifest import BundleError
     from training.signing import sign_bundle
 
     try:

@@ -1,4 +1,5 @@
-r"""`python -m training.fit_ablation`: how the latent's metric moves e_t's AUROC and q_max.
+r"""`python -m training.fit_ablation`: how the latent's metric moves e_t's AUROC and q_max, and
+how the margin head's kind moves the ranking of the frames before failures.
 
 One trained world model (a `fit` work folder), the same held-out episodes, three metrics for the
 one-step error: the raw stochastic latent, each coordinate whitened by its nominal residual
@@ -10,6 +11,11 @@ world model is shared, and none of these figures depends on the value.
 
     python -m training.fit_ablation --data D/train_*.h5 --work runs/fit-x --shift D/shift_*.h5 \
         --out docs/results/fit_ablation_x.csv
+
+With `--margin-heads` it refits the margin both ways on the training split, in the fit's own
+whitened latent (`latent_norm.pt`), and reports how each ranks the frames within the gate's
+horizon before a failure against never-failing frames (the gate's value_auroc with l for V), on
+the validation split and on `--test` episodes the fit never saw.
 """
 
 from __future__ import annotations
@@ -23,14 +29,21 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
-from service.bundle_quality import auroc
+from service.bundle.quality import EpisodeTrace, auroc, value_auroc
 from training.fit_quality import skip_frame_errors
 from training.latent_norm import NORM_KINDS, fold, residual_whitening
-from training.pipeline import episode_errors, episode_k_step_errors, filtered_episodes
+from training.margin import MarginFitConfig, fit_linear_margin, fit_margin
+from training.pipeline import (
+    episode_errors,
+    episode_k_step_errors,
+    filtered_episodes,
+    margin_samples,
+)
 from training.quality import trajectory_q_max
-from training.recordings import ReadOptions
-from training.rssm import RSSM
+from training.recordings import ReadOptions, Recording, concat, read
+from training.rssm import RSSM, mlp
 from training.tasks.recorded import FitData, RecordedTask, task
 from training.world_model import load_world_model
 
@@ -70,6 +83,47 @@ def ablate(t: RecordedTask, raw: RSSM) -> list[dict[str, Any]]:
     return rows
 
 
+@torch.no_grad()
+def _margin_auroc(model: RSSM, head: nn.Module, t: RecordedTask, split: Recording,
+                  horizon: int) -> float:
+    traces = []
+    for (h, post, _), fail in zip(filtered_episodes(model, t, split), t.failures(split),
+                                  strict=True):
+        lz = head(torch.cat([h, post], -1)).squeeze(-1).numpy()
+        z = np.zeros(len(lz))
+        traces.append(EpisodeTrace(errors=z, value=lz, intervened=z.astype(bool), fail=fail))
+    return value_auroc(traces, horizon)
+
+
+def margin_heads(t: RecordedTask, model: RSSM, test: Recording | None) -> list[dict[str, Any]]:
+    """Each margin head kind fitted on the training split (the fit's samples and band
+    weighting), judged on held-out episodes."""
+    p = t.p
+    assert p.margin_scale is not None
+    x, y, g = margin_samples(model, t, t.recordings["train"], p.margin_scale)
+    feat = model.cfg.deter + model.cfg.stoch
+    rows = []
+    for kind in ("mlp", "linear"):
+        cfg = MarginFitConfig(**{**p.margin_fit.__dict__, "head": kind})
+        torch.manual_seed(cfg.seed)
+        head: nn.Module
+        if kind == "linear":
+            head = nn.Linear(feat, 1)
+            stats = fit_linear_margin(head, x, y, g, cfg)
+        else:
+            head = mlp(feat, model.cfg.hidden, 1)
+            stats = fit_margin(head, x, y, cfg, progress=False)
+        row: dict[str, Any] = {"head": kind, "train_mae": stats["mae"],
+                               "ridge": stats.get("ridge", ""),
+                               "auroc validation": _margin_auroc(model, head, t,
+                                                                 t.recordings["validation"],
+                                                                 p.gate.horizon)}
+        if test is not None:
+            row["auroc test"] = _margin_auroc(model, head, t, test, p.gate.horizon)
+        rows.append(row)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m training.fit_ablation",
                                  description=__doc__.split("\n\n")[0])
@@ -80,13 +134,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--privileged", nargs="+", default=None)
     ap.add_argument("--out", type=Path, required=True, help="CSV (a .json beside it)")
     ap.add_argument("--preset", default="full", help="the fit's preset (its splits and alphas)")
+    ap.add_argument("--margin-heads", action="store_true",
+                    help="compare the margin head kinds instead of the latent's metrics")
+    ap.add_argument("--test", type=Path, nargs="+", default=None,
+                    help="with --margin-heads: episodes the fit never saw, judged too")
     a = ap.parse_args(argv)
     spec = FitData(data=tuple(a.data), read=ReadOptions(privileged=tuple(a.privileged or ()),
                                                         progress=False),
                    calib=tuple(a.calib or ()), shift=tuple(a.shift or ()))
     t = task(spec, a.preset)
     raw = load_world_model(a.work / "world_model.pt")
-    rows = ablate(t, raw)
+    if a.margin_heads:
+        saved = torch.load(a.work / "latent_norm.pt", weights_only=False)
+        fold(raw, saved["whitening"])
+        test = (concat([read(path, ReadOptions(progress=False)) for path in a.test])
+                if a.test else None)
+        rows = margin_heads(t, raw, test)
+    else:
+        rows = ablate(t, raw)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     with a.out.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))

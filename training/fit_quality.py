@@ -20,14 +20,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from service.aci import ACIConfig, AdaptiveConformal
-from service.bundle_quality import (
+from service.bundle.quality import (
     EpisodeTrace,
     QualityMetric,
     QualityRecord,
@@ -67,8 +67,26 @@ class FilterParams:
     seed: int = 0
 
 
-Replay = EpisodeTrace
-"""One held-out episode through the filter (service/bundle_quality.py defines the metrics)."""
+@dataclass
+class Replay(EpisodeTrace):
+    """One held-out episode through the filter (service/bundle_quality.py defines the metrics),
+    with the pessimistic value the decision compared with delta."""
+
+    pessimistic: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+def calibrated_delta(replays: list[Replay], rate: float, floor: float) -> float:
+    """The intervention threshold at which the pessimistic filter would act on `rate` of the
+    steps of these (never-failing) episodes, and never below `floor`. The open-loop replay's
+    pessimistic values do not depend on delta, so one replay prices every threshold; a margin
+    graded from labels has no natural unit for delta, the nominal episodes' own values do."""
+    if not 0.0 < rate < 1.0:
+        raise ValueError(f"the calibration intervention rate must be in (0, 1), got {rate}")
+    v = np.concatenate([r.pessimistic for r in replays]) if replays else np.zeros(0)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        raise ValueError("no calibration steps to set the intervention threshold on")
+    return max(float(floor), float(np.quantile(v, rate)))
 
 
 def skip_frames(episodes: Iterable[EpisodeInputs], every: int = 2) -> list[EpisodeInputs]:
@@ -121,7 +139,7 @@ def replay(model: RSSM, value: nn.Module, episode: EpisodeInputs, fail: np.ndarr
                            slice(cfg.deter, cfg.deter + cfg.stoch),
                            PGDConfig(steps=p.pgd_steps, restarts=p.pgd_restarts,
                                      warm_start=p.pgd_warm_start, seed=p.seed))
-    out = {k: np.full(T, np.nan) for k in ("errors", "value")}
+    out = {k: np.full(T, np.nan) for k in ("errors", "value", "pessimistic")}
     intervened = np.zeros(T, dtype=bool)
     h = embed.new_zeros(1, cfg.deter)
     s, _ = model.posterior(h, embed[:1])
@@ -140,6 +158,7 @@ def replay(model: RSSM, value: nn.Module, episode: EpisodeInputs, fail: np.ndarr
         res = pgd(centre, r, warm)
         warm = res.offset
         out["value"][t] = res.value
+        out["pessimistic"][t] = res.pessimistic
         intervened[t] = res.pessimistic <= p.delta
     return Replay(intervened=intervened, fail=np.asarray(fail[:T], dtype=bool), **out)
 

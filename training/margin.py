@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from service.bundle_quality import auroc
+from service.bundle.quality import auroc
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,7 @@ class MarginFitConfig:
     episodes, which an MLP memorises: on PushCube's held-out episodes the MLP head ranked the
     frames before failures at AUROC 0.61, the cross-validated linear one at 0.80
     (docs/results/fit.md)."""
-    ridge: tuple[float, ...] = (0.3, 3.0, 30.0, 300.0)
+    ridge: tuple[float, ...] = (1.0, 10.0, 100.0, 1000.0, 10000.0)
     """Ridge penalties tried (on standardised features, per sample weight summing to N)."""
     folds: int = 5
 

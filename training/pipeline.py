@@ -24,8 +24,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from service.bundle import Manifest
-from service.bundle_quality import QualityRecord
+from service.bundle.manifest import Manifest
+from service.bundle.quality import QualityRecord
 from training.baselines import BaselineConfig, BaselineParts, baselines_stage
 from training.export import ValueAndGrad, write_bundle
 from training.latent_norm import NormKind, fold, residual_whitening
@@ -360,6 +360,21 @@ def stage_latent_norm(run: Run) -> dict[str, object] | None:
     return w.record()
 
 
+@torch.no_grad()
+def margin_samples(model: RSSM, task: Task, split: Any,
+                   scale: float) -> tuple[Tensor, Tensor, Tensor]:
+    """The margin fit's samples of a split: features, graded targets, and each one's episode."""
+    feats, targets, groups = [], [], []
+    dists = task.margin_distance(split)
+    for k, ((h, post, prior), d) in enumerate(zip(filtered_episodes(model, task, split), dists,
+                                                  strict=True)):
+        f, ys = episode_samples(h, post, prior, torch.from_numpy(graded_target(d, scale)))
+        feats += f
+        targets += ys
+        groups += [torch.full((len(v),), k) for v in ys]
+    return torch.cat(feats), torch.cat(targets), torch.cat(groups)
+
+
 def stage_margin(run: Run) -> dict[str, float] | None:
     """Refit model.margin_head to the graded target on frozen posterior and prior features."""
     p, task, model, train = run.preset, run.task, run.model, run.data["train"]
@@ -369,21 +384,8 @@ def stage_margin(run: Run) -> dict[str, float] | None:
 
     if p.margin_fit.head == "linear" and not isinstance(model.margin_head, nn.Linear):
         model.margin_head = nn.Linear(model.cfg.deter + model.cfg.stoch, 1)
-
-    @torch.no_grad()
-    def samples() -> tuple[Tensor, Tensor, Tensor]:
-        feats, targets, groups = [], [], []
-        dists = task.margin_distance(train)
-        for k, ((h, post, prior), d) in enumerate(zip(filtered_episodes(model, task, train),
-                                                      dists, strict=True)):
-            y = torch.from_numpy(graded_target(d, scale))
-            f, ys = episode_samples(h, post, prior, y)
-            feats += f
-            targets += ys
-            groups += [torch.full((len(v),), k) for v in ys]
-        return torch.cat(feats), torch.cat(targets), torch.cat(groups)
-
-    stats, fitted = margin_stage(run.job.work, model.margin_head, scale, samples,
+    stats, fitted = margin_stage(run.job.work, model.margin_head, scale,
+                                 lambda: margin_samples(model, task, train, scale),
                                  replace(p.margin_fit, seed=run.job.seed), run.job.progress)
     if fitted:
         task.log(f"margin: graded target clip(d / {scale}, -1, 1): {stats}")
@@ -611,8 +613,8 @@ def export_bundle(run: Run, calibration: dict[str, Any], quality: dict[str, Any]
         action=task.action_spec(),
         latent={"deter_size": c.deter, "stoch_size": c.stoch, "stoch_kind": "gaussian",
                 "embed_size": c.embed},
-        filter={"delta": p.delta, "gamma": p.value.gamma_end, "aci_alpha": 0.2,
-                "aci_lambda": 0.05, "q_max": q_max, "pgd_steps": p.pgd_steps,
+        filter={"delta": run.extra.get("delta", p.delta), "gamma": p.value.gamma_end,
+                "aci_alpha": 0.2, "aci_lambda": 0.05, "q_max": q_max, "pgd_steps": p.pgd_steps,
                 "pgd_restarts": p.pgd_restarts, "pgd_warm_start": p.pgd_warm_start, **extra},
         networks=networks,
         calibration=calibration,

@@ -39,7 +39,14 @@ import torch
 from torch import Tensor
 
 from training.fit_checks import preflight, stratified_split
-from training.fit_quality import FilterParams, GateThresholds, gate, replay, skip_frame_errors
+from training.fit_quality import (
+    FilterParams,
+    GateThresholds,
+    calibrated_delta,
+    gate,
+    replay,
+    skip_frame_errors,
+)
 from training.margin import MarginFitConfig
 from training.pipeline import (
     TINY,
@@ -75,13 +82,17 @@ class RecordedPreset(Preset):
     """The synthetic control-rate shift: every k-th frame (the model told one step passed)."""
     min_held_out: int = 3
     """Failing and never-failing episodes each held-out split needs (training/fit_checks.py)."""
+    delta_rate: float | None = 0.1
+    """delta is set where the pessimistic filter would act on this share of the calibration
+    episodes' steps (at least `delta`; training/fit_quality.calibrated_delta); None keeps
+    `delta`."""
 
 
 DEFAULTS = RecordedPreset(
     rssm=RSSMConfig(deter=128, stoch=32, hidden=256, embed=128, cnn_depth=16, keypoints=12,
                     decoder_depth=16),
     wm=WMTrainConfig(steps=4000, chunk=16),
-    value=ValueTrainConfig(steps=8000, tau=0.02, actor="ddpg", band_fraction=0.5),
+    value=ValueTrainConfig(steps=5000, tau=0.02, actor="ddpg", band_fraction=0.5),
     margin_scale=10.0,  # steps before a failure over which the margin grades
     margin_fit=MarginFitConfig(band_fraction=0.2, head="linear"),
     latent_norm="full",
@@ -295,6 +306,19 @@ class RecordedTask(Task):
                               seed=run.job.seed)
         val = data["validation"]
         value = run.learner.value
+        delta_record: dict[str, Any] = {"delta": p.delta, "source": "preset"}
+        if p.delta_rate is not None:
+            calib = data["calib"]
+            on_calib = [replay(model, value, ep, f, params) for ep, f in
+                        zip(self.episode_inputs(calib), self.failures(calib), strict=True)]
+            safe = [r for r in on_calib if r.first_failure is None]
+            delta = calibrated_delta(safe, p.delta_rate, p.delta)
+            params = replace(params, delta=delta)
+            run.extra["delta"] = delta
+            delta_record = {"delta": delta, "source": f"{p.delta_rate:.0%} of the steps of "
+                            f"{len(safe)} never-failing calibration episodes (at least "
+                            f"{p.delta})"}
+            self.log(f"intervention threshold: delta = {delta:.4f} ({delta_record['source']})")
         replays = [replay(model, value, ep, f, params) for ep, f in
                    zip(self.episode_inputs(val), self.failures(val), strict=True)]
         shifts: dict[str, list[np.ndarray]] = {}
@@ -316,6 +340,7 @@ class RecordedTask(Task):
         e_nom = np.concatenate([r.errors[1:] for r in replays])
         res: dict[str, Any] = {"transitions": len(e_nom), "e_nominal_mean": float(e_nom.mean()),
                                "e_nominal_p90": float(np.quantile(e_nom, 0.9)), **figures,
+                               "intervention_threshold": delta_record,
                                "verdict": record.verdict}
         self.log("quality: " + json.dumps(res, default=float))
         return res
