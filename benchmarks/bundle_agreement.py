@@ -30,7 +30,7 @@ import numpy as np
 from benchmarks.staleness_scores import DEFAULT_SET, load_frames, render, save_frames
 from clients.records import write_json
 from clients.replay import ReplayEpisode
-from service.bundle import Bundle
+from service.bundle.loader import Bundle
 from service.filters import FilterSettings, SafetyFilter, StepInput
 from service.latent import LatentModel
 from service.runtime import DEFAULT_ACI_WINDOW

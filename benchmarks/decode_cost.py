@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.step_latency import random_action, random_observation, stats
-from service.bundle import Manifest, read_manifest
+from service.bundle.manifest import Manifest, read_manifest
 from service.protocol import (
     JSON_TYPE,
     MAX_BODY_BYTES,

@@ -83,7 +83,7 @@ import numpy as np
 import orjson
 
 from benchmarks.step_latency import machine_info, random_action, random_observation
-from service.bundle import Manifest, read_manifest
+from service.bundle.manifest import Manifest, read_manifest
 from service.protocol import FILTERS, MSGPACK_TYPE, encode_array
 from service.wire import EPISODE_HEADER, KEY_ROOT, ROUTE_STEP, Keys, episode_route, shard_base
 

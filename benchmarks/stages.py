@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.step_latency import machine_info, random_action, random_observation
-from service.bundle import Bundle, SessionOptions
+from service.bundle.loader import Bundle, SessionOptions
 from service.filters import FilterSettings, SafetyFilter, StepInput
 from service.latent import LatentModel
 from service.protocol import FILTERS

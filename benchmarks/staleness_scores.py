@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from service.bundle import Bundle
+from service.bundle.loader import Bundle
 from service.latent import LatentModel
 
 DEFAULT_SET = Path(__file__).resolve().parents[1] / "clients" / "replays" / "franka"

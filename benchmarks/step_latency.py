@@ -38,7 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from service.bundle import Bundle, Manifest, SessionOptions
+from service.bundle.loader import Bundle, SessionOptions
+from service.bundle.manifest import Manifest
 from service.filters import FilterSettings, FilterState, SafetyFilter
 from service.latent import LatentModel
 from service.protocol import FILTERS

@@ -34,7 +34,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from service.bundle import (
+from service.bundle.manifest import (
     ActionSpec,
     CalibrationRecord,
     FilterDefaults,

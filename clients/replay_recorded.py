@@ -3,7 +3,7 @@ r"""`python -m clients.replay_recorded`: a served bundle judged on recorded epis
 Each episode of the given ManiSkill trajectory files (or LeRobot folders, read as `fit` reads
 them, training/recordings.py) is replayed open loop through `POST /step`: the recorded action is
 the nominal action and, one step later, the executed one. From the answers' diagnostics come the
-figures the quality gate stands on (service/bundle_quality.py defines them once): e_t's AUROC
+figures the quality gate stands on (service/bundle/quality.py defines them once): e_t's AUROC
 between the nominal episodes and the `--shift` ones, V's AUROC within `--horizon` steps of a
 failure, how often the filter intervenes on never-failing episodes, and the share of failures
 with an intervention in the `--horizon` steps before them.
@@ -30,7 +30,7 @@ import numpy as np
 
 from clients.http import HttpClient, ServiceError
 from clients.launch import ServiceProcess
-from service.bundle_quality import (
+from service.bundle.quality import (
     EpisodeTrace,
     error_auroc,
     failures_foreseen,

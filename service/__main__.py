@@ -27,7 +27,7 @@ from types import FrameType
 from typing import TYPE_CHECKING
 
 from service.app import create_app
-from service.bundle import BundleError
+from service.bundle.manifest import BundleError
 from service.filters import MAX_ERROR_STEPS
 from service.ops.collector import settle
 from service.ops.watchdog import Watchdog, WatchdogSettings, engine_probe

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.aci import ACIConfig, AdaptiveConformal
-from service.bundle import FilterDefaults
+from service.bundle.manifest import FilterDefaults
 from service.latent import LatentModel
 from service.pgd import PessimisticValue, PGDConfig
 from service.protocol import FILTERS, MAX_OBS_AGE

@@ -11,7 +11,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from service.bundle import Bundle
+from service.bundle.loader import Bundle
 
 
 class LatentModel:

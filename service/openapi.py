@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from service.bundle import Manifest
+from service.bundle.manifest import Manifest
 from service.protocol import (
     EPISODE_SECRET_PATTERN,
     INT64_MAX,

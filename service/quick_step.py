@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from service.bundle import Manifest
+from service.bundle.manifest import Manifest
 from service.protocol import (
     _WIRE_DTYPES,
     EPISODE_SECRET_PATTERN,

@@ -18,8 +18,9 @@ import numpy as np
 
 from service.audit import DEFAULT_SEGMENT_BYTES, AuditLog
 from service.auth import Tokens
-from service.bundle import Bundle, BundleError, Manifest, SessionOptions
-from service.bundle_quality import explain
+from service.bundle.loader import Bundle, SessionOptions
+from service.bundle.manifest import BundleError, Manifest
+from service.bundle.quality import explain
 from service.engine import Answer, EngineConfig, StepEngine
 from service.episodes import EpisodeStore, StoreConfig
 from service.filters import FilterSettings, SafetyFilter, StepInput

@@ -10,7 +10,7 @@ from math import isfinite
 
 import numpy as np
 
-from service.bundle import ActionSpec, Manifest, ObservationInput
+from service.bundle.manifest import ActionSpec, Manifest, ObservationInput
 from service.protocol import ProtocolError, StepRequest, decode_array
 
 

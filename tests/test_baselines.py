@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.bundle import Bundle
+from service.bundle.loader import Bundle
 from service.filters import FilterSettings, SafetyFilter
 from service.latent import LatentModel
 from tests.conftest import TOY, step_body

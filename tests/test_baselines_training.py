@@ -164,7 +164,7 @@ def test_ood_margin_replaces_l_for_unseen_transitions() -> None:
 
 
 def test_tiny_dubins_bundle_ships_the_baselines(dubins_tiny_bundle: Path, tmp_path: Path) -> None:
-    from service.bundle import Bundle
+    from service.bundle.loader import Bundle
 
     m = Bundle.load(dubins_tiny_bundle).manifest
     assert {"critic", "ood", "unisafe_value"} <= set(m.networks)

@@ -22,7 +22,7 @@ from benchmarks.step_latency import (
     random_action,
     random_observation,
 )
-from service.bundle import Bundle
+from service.bundle.loader import Bundle
 from service.validation import check_step
 from tests.conftest import ROOT
 

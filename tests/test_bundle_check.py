@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.bundle import sha256_file
-from service.bundle_check import check, finite_difference_gradient
+from service.bundle.check import check, finite_difference_gradient
+from service.bundle.manifest import sha256_file
 from tests.conftest import COMMITTED_BUNDLES, ROOT, TOY
 
 KEY = ROOT / "keys" / "skeptic-bundles.pub"
@@ -32,7 +32,7 @@ def _failures(bundle: Path, key: Path | None = None) -> dict[str, str]:
 def test_the_committed_bundles_pass_every_check(name: str) -> None:
     r = subprocess.run(
         [sys.executable, "-c",
-         "import sys; from service.bundle_check import main; rc = main(sys.argv[1:]); "
+         "import sys; from service.bundle.check import main; rc = main(sys.argv[1:]); "
          "assert 'torch' not in sys.modules, 'the checker imported torch'; sys.exit(rc)",
          "check", str(ROOT / "exported_models" / name), "--key", str(KEY)],
         capture_output=True, text=True, cwd=ROOT, timeout=300)
@@ -147,7 +147,7 @@ def test_the_docs_export_script_writes_a_bundle_that_passes(tmp_path: Path) -> N
     assert r.returncode == 0, r.stderr[-2000:]
     report = check(out)
     assert report.ok, [c.line() for c in report.checks if c.status == "FAIL"]
-    from service.bundle import Bundle
+    from service.bundle.loader import Bundle
 
     lm = LatentModel(Bundle.load(out))
     obs = {"image": np.zeros((1, 16, 16, 3), np.uint8), "proprio": np.zeros((1, 3), np.float32)}

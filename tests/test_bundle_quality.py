@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.bundle import BundleError
-from service.bundle_check import check
-from service.bundle_quality import QualityMetric, QualityRecord, explain
+from service.bundle.check import check
+from service.bundle.manifest import BundleError
+from service.bundle.quality import QualityMetric, QualityRecord, explain
 from service.runtime import Runtime, ServiceConfig
 from tests.conftest import ROOT, TOY, step_body
 
@@ -106,7 +106,7 @@ def test_an_unknown_bundle_is_served_and_labelled_unknown(
 
 
 def test_auroc_is_the_mann_whitney_statistic_with_ties_halved() -> None:
-    from service.bundle_quality import auroc
+    from service.bundle.quality import auroc
 
     assert auroc(np.array([0.0, 1.0]), np.array([2.0, 3.0])) == 1.0
     assert auroc(np.array([2.0, 3.0]), np.array([0.0, 1.0])) == 0.0

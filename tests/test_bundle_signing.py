@@ -18,8 +18,9 @@ import onnx
 import pytest
 from onnx import numpy_helper
 
-from service.bundle import Bundle, BundleError, bundle_digest
-from service.signature import SIGNATURE_NAME, key_id, load_public_key
+from service.bundle.loader import Bundle
+from service.bundle.manifest import BundleError, bundle_digest
+from service.bundle.signature import SIGNATURE_NAME, key_id, load_public_key
 from tests.conftest import COMMITTED_BUNDLES
 from training.cli import main as training_main
 from training.export import copy_bundle

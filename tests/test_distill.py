@@ -11,7 +11,7 @@ import onnx
 import pytest
 from onnx import numpy_helper
 
-from service.bundle import Bundle
+from service.bundle.loader import Bundle
 from service.filters import FilterSettings, SafetyFilter
 from service.latent import LatentModel
 from training.distill import (

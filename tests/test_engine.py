@@ -19,7 +19,7 @@ import pytest
 from benchmarks.step_latency import random_action, random_observation
 from service.aci import ACIConfig
 from service.audit import AuditLog, read_episode, segments
-from service.bundle import Bundle
+from service.bundle.loader import Bundle
 from service.engine import (
     CostModel,
     EngineConfig,

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from benchmarks.step_latency import random_action, random_observation
-from service.bundle import Bundle, FilterDefaults
+from service.bundle.loader import Bundle
+from service.bundle.manifest import FilterDefaults
 from service.filters import FilterSettings, SafetyFilter, StepInput
 from service.latent import LatentModel
 from tests.conftest import ROOT, TOY

@@ -13,7 +13,8 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from service.bundle import Bundle, BundleError, read_manifest
+from service.bundle.loader import Bundle
+from service.bundle.manifest import BundleError, read_manifest
 from training.export import (
     MLP,
     Affine,

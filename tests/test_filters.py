@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.bundle import Bundle
+from service.bundle.loader import Bundle
 from service.filters import FilterSettings, SafetyFilter
 from service.latent import LatentModel
 

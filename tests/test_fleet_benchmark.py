@@ -30,7 +30,7 @@ from benchmarks.fleet import (
     tick_schedule,
 )
 from clients.launch import ServiceProcess, free_port
-from service.bundle import read_manifest
+from service.bundle.manifest import read_manifest
 from service.protocol import MSGPACK_TYPE, parse_step_request
 from service.validation import check_step
 from tests.conftest import TOY, count_thread_starts

@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 from clients.launch import ServiceProcess, free_port
 from clients.transport.zenoh import ZenohTransport
 from service.audit import read_episode
-from service.bundle import read_manifest
+from service.bundle.manifest import read_manifest
 from service.runtime import body_limit
 from tests.conftest import TOY, step_body
 
@@ -178,7 +178,7 @@ KEY = TOY.parents[1] / "keys" / "skeptic-bundles.pub"
 def test_a_service_given_the_key_serves_the_signed_bundle_and_names_its_digest(
     make_client,  # type: ignore[no-untyped-def]
 ) -> None:
-    from service.bundle import bundle_digest
+    from service.bundle.manifest import bundle_digest
 
     client: TestClient = make_client(trusted_key=KEY)
     info = client.get("/model").json()

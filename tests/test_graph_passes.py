@@ -12,7 +12,7 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from service.bundle import Bundle
+from service.bundle.loader import Bundle
 from tests.conftest import COMMITTED_BUNDLES
 from training.graph_passes import (
     _affine_chain,

@@ -13,7 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from benchmarks.step_latency import random_action, random_observation
-from service.bundle import Bundle
+from service.bundle.loader import Bundle
 from service.filters import (
     FilterSettings,
     FilterState,

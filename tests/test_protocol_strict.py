@@ -412,7 +412,7 @@ def test_the_plain_action_path_accepts_and_refuses_exactly_as_the_general_one() 
     """Flat lists of finite in-bounds floats skip numpy in `StepChecker`; every other action
     (and every refusal) still goes the general way. Both must agree on every payload: the same
     array, or the same status, code, field and message."""
-    from service.bundle import read_manifest
+    from service.bundle.manifest import read_manifest
     from service.validation import StepChecker
     from tests.conftest import TOY
 

@@ -14,7 +14,7 @@ import pytest
 from benchmarks.bundle_agreement import compare, dubins_episodes
 from benchmarks.bundle_agreement import main as agreement_main
 from benchmarks.staleness_scores import load_frames, save_frames
-from service.bundle import Bundle
+from service.bundle.loader import Bundle
 from training.quantize import QuantizeConfig, quantize_bundle, wide_convs
 from training.quantize import main as quantize_main
 

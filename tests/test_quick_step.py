@@ -16,7 +16,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from service.bundle import Bundle, Manifest
+from service.bundle.loader import Bundle
+from service.bundle.manifest import Manifest
 from service.protocol import ProtocolError, StepRequest, parse_step_request
 from service.quick_step import QuickStep
 from service.validation import CheckedStep, StepChecker

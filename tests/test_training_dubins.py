@@ -14,7 +14,8 @@ import torch
 
 from benchmarks.pgd_gap import load_centres, parse_setting, run_pgd_gap
 from envs.dubins import DubinsConfig, DubinsEnv, in_slip_zone, nominal_action
-from service.bundle import Bundle, read_manifest
+from service.bundle.loader import Bundle
+from service.bundle.manifest import read_manifest
 from service.latent import LatentModel
 from tests.conftest import ROOT
 from training.analysis.pgd_states import main as pgd_states

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from benchmarks.pgd_gap import load_centres, parse_setting, run_pgd_gap
-from service.bundle import Bundle
+from service.bundle.loader import Bundle
 from tests.conftest import FRANKA_TINY_WM_STEPS, ROOT
 from training.analysis.latent_geometry import (
     errors_by_band,

@@ -29,8 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from service.bundle import Bundle, BundleError, Manifest
-from service.signature import MANIFEST_NAME, SIGNATURE_NAME
+from service.bundle.loader import Bundle
+from service.bundle.manifest import BundleError, Manifest
+from service.bundle.signature import MANIFEST_NAME, SIGNATURE_NAME
 from training.quality import trajectory_q_max
 from training.recordings import ReadOptions
 

@@ -57,7 +57,8 @@ import torch
 from onnx import numpy_helper
 from torch import Tensor, nn
 
-from service.bundle import MANIFEST_NAME, read_manifest
+from service.bundle.manifest import read_manifest
+from service.bundle.signature import MANIFEST_NAME
 from training.quantize import (
     load_rows,
     relative_errors,

@@ -24,12 +24,11 @@ import torch
 from pydantic import BaseModel
 from torch import Tensor, nn
 
-from service.bundle import (
+from service.bundle.loader import Bundle
+from service.bundle.manifest import (
     ALL_ROLES,
     BATCH,
-    MANIFEST_NAME,
     ActionSpec,
-    Bundle,
     BundleError,
     CalibrationRecord,
     FilterDefaults,
@@ -43,8 +42,8 @@ from service.bundle import (
     sha256_file,
     write_manifest,
 )
-from service.bundle_quality import QualityRecord
-from service.signature import SIGNATURE_NAME
+from service.bundle.quality import QualityRecord
+from service.bundle.signature import MANIFEST_NAME, SIGNATURE_NAME
 from training.graph_passes import optimize
 from training.value_graph import build_value_and_grad
 

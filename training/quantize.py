@@ -39,7 +39,8 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from service.bundle import MANIFEST_NAME, read_manifest
+from service.bundle.manifest import read_manifest
+from service.bundle.signature import MANIFEST_NAME
 from training.graph_passes import recorded_feeds
 
 SIGNATURE_NAME = "manifest.sig"

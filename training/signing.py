@@ -1,4 +1,5 @@
-"""The private half of bundle signing: ed25519 key pairs and manifest.sig (service/signature.py).
+"""The private half of bundle signing: ed25519 key pairs and manifest.sig
+(service/bundle/signature.py).
 
 `python -m training keygen --out DIR [--name skeptic-bundles]` writes NAME.pem (PKCS#8, mode
 0600, never overwritten) and NAME.pub (SubjectPublicKeyInfo PEM, the file to commit and to give
@@ -15,8 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from service.bundle import Bundle, BundleError, bundle_digest
-from service.signature import Signature, key_id, signed_message, write_signature
+from service.bundle.loader import Bundle
+from service.bundle.manifest import BundleError, bundle_digest
+from service.bundle.signature import Signature, key_id, signed_message, write_signature
 
 if TYPE_CHECKING:
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey

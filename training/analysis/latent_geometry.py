@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from service.aci import ACIConfig, episode_radii
-from service.bundle import read_manifest
+from service.bundle.manifest import read_manifest
 from training import franka_data
 from training.quality import auroc
 from training.rssm import RSSM

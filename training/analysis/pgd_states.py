@@ -33,7 +33,8 @@ import torch
 
 from envs.dubins import DubinsConfig, DubinsEnv, in_slip_zone, nominal_action
 from service.aci import episode_radii
-from service.bundle import Bundle, Manifest, SessionOptions, read_manifest
+from service.bundle.loader import Bundle, SessionOptions
+from service.bundle.manifest import Manifest, read_manifest
 from service.filters import FilterSettings, SafetyFilter
 from service.latent import LatentModel
 from service.protocol import FILTERS

@@ -4,9 +4,9 @@ with? For bundles exported by training/ and, above all, by world models trained 
 
 Checks, each printed PASS, FAIL, WARN or SKIP with what was found, exit code 1 on any FAIL:
 
-- manifest: manifest.json parses against the schema (service/bundle.py);
-- signature: manifest.sig verifies over the manifest's digest with --key (service/signature.py);
-  without --key a present signature is reported, not verified;
+- manifest: manifest.json parses against the schema (service/bundle/manifest.py);
+- signature: manifest.sig verifies over the manifest's digest with --key
+  (service/bundle/signature.py); without --key a present signature is reported, not verified;
 - files: every network file exists and has the manifest's sha256;
 - signatures: every ONNX file's inputs and outputs are the names, dtypes and shapes the layout
   implies, with a dynamic batch axis (the loader's own check);
@@ -17,7 +17,7 @@ Checks, each printed PASS, FAIL, WARN or SKIP with what was found, exit code 1 o
 - gradient: the value graphs' dV/dfeat agrees with central finite differences of V, and V is
   finite over the ball of radius q_max on the perturbed coordinates;
 - policy: safety actions are finite and inside the action bounds;
-- quality: the manifest's held-out quality verdict (service/bundle_quality.py). A weak bundle
+- quality: the manifest's held-out quality verdict (service/bundle/quality.py). A weak bundle
   FAILs, naming each metric, its value and its threshold; a bundle without the block is WARN
   (unknown: never judged, so not taken as good). `--allow-weak` turns a weak verdict into WARN,
   for an operator who serves it knowingly.
@@ -35,10 +35,16 @@ from pathlib import Path
 
 import numpy as np
 
-from service.bundle import Bundle, BundleError, Manifest, _read_manifest_bytes, read_manifest
-from service.bundle_quality import explain
-from service.signature import SIGNATURE_NAME, SignatureError, load_public_key, manifest_digest
-from service.signature import verify as verify_signature
+from service.bundle.loader import Bundle
+from service.bundle.manifest import BundleError, Manifest, read_manifest, read_manifest_bytes
+from service.bundle.quality import explain
+from service.bundle.signature import (
+    SIGNATURE_NAME,
+    SignatureError,
+    load_public_key,
+    manifest_digest,
+)
+from service.bundle.signature import verify as verify_signature
 
 FD_TOLERANCE = 0.05
 """Largest accepted |central differences - grad| / |central differences| at a latent state."""
@@ -265,7 +271,7 @@ def check(bundle_dir: Path, key: Path | None = None, seed: int = 0,
     r.add("manifest", True, f"{manifest.name} {manifest.version}: {len(manifest.networks)} "
           f"networks ({', '.join(manifest.networks)})")
     check_quality(manifest, r, allow_weak)
-    _, raw = _read_manifest_bytes(root)
+    _, raw = read_manifest_bytes(root)
     digest = manifest_digest(raw)
     if key is not None:
         try:
@@ -331,6 +337,3 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 f"FAIL ({failed} check(s) failed{tail})"))
     return 0 if report.ok else 1
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())
