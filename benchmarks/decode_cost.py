@@ -3,7 +3,7 @@
 `python -m benchmarks.decode_cost --bundle PATH [--reps 2000] [--seed 0] [--baseline REV]
 [--clock cpu|wall] [--hostile REPS] [--json OUT]`
 
-The strict decoder (service/protocol.py) adds checks to every body: encoding, nesting depth,
+The strict decoder (service/wire/codec.py) adds checks to every body: encoding, nesting depth,
 element count, integer range, duplicate keys. This times them where they run, on one valid
 random request of the bundle in four forms (JSON with base64-packed arrays, msgpack with raw
 bytes, and both with nested lists): `decode_body` (the parse and the structural checks),
@@ -12,7 +12,7 @@ before the filter runs), and what the service runs for it: `QuickStep`, the one-
 the common msgpack step, else the general path with the service's prebuilt `StepChecker`.
 All calls run interleaved, in a fresh seeded order every round, so
 machine noise and garbage collection land on all of them alike. With --baseline,
-service/protocol.py as of a git revision is timed in the same loop (its decode_body and
+the decoder as of a git revision is timed in the same loop (its decode_body and
 parse_step_request), so a change to the decoder is measured against the previous one under the
 same machine load. --hostile times 4 MB bodies of tiny items (the most work per byte), orjson
 alone against decode_body.
@@ -29,7 +29,7 @@ import subprocess
 import sys
 import time
 import types
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,17 +38,11 @@ import numpy as np
 
 from benchmarks.step_latency import random_action, random_observation, stats
 from service.bundle.manifest import Manifest, read_manifest
-from service.protocol import (
-    JSON_TYPE,
-    MAX_BODY_BYTES,
-    MSGPACK_TYPE,
-    decode_body,
-    encode_array,
-    encode_body,
-    parse_step_request,
-)
-from service.quick_step import QuickStep
-from service.validation import StepChecker, check_step
+from service.wire.codec import decode_body, encode_body
+from service.wire.names import JSON_TYPE, MSGPACK_TYPE
+from service.wire.quick_step import QuickStep
+from service.wire.schema import MAX_BODY_BYTES, encode_array, parse_step_request
+from service.wire.validation import StepChecker, check_step
 
 
 @dataclass(frozen=True)
@@ -57,21 +51,54 @@ class DecodeCostConfig:
     reps: int = 2000
     seed: int = 0
     baseline: str | None = None
-    """A git revision whose service/protocol.py is timed beside the current one."""
+    """A git revision whose decoder is timed beside the current one."""
     clock: str = "cpu"
     json_out: Path | None = None
 
 
 def protocol_at(rev: str) -> types.ModuleType:
-    """service/protocol.py as of a git revision, as a module of its own."""
+    """The decoder as of a git revision, as a module of its own with `decode_body` and
+    `parse_step_request`: service/protocol.py before the wire became a package, since then
+    service/wire/schema.py parsing with that revision's service/wire/codec.py."""
+    if _source_at(rev, "service/protocol.py") is not None:
+        # it imported its names from the module service/wire.py, now service.wire.names
+        with _module_as("service.wire", importlib.import_module("service.wire.names")):
+            return _module_at(rev, "service/protocol.py", "protocol")
+    codec = _module_at(rev, "service/wire/codec.py", "codec")
+    with _module_as("service.wire.codec", codec):  # the revision's schema imports its codec
+        return _module_at(rev, "service/wire/schema.py", "protocol")
+
+
+@contextlib.contextmanager
+def _module_as(name: str, module: types.ModuleType) -> Iterator[None]:
+    """`import name` gives `module` meanwhile (only while a revision's source is executed)."""
+    current = sys.modules.get(name)
+    sys.modules[name] = module
+    try:
+        yield
+    finally:
+        if current is None:
+            del sys.modules[name]
+        else:
+            sys.modules[name] = current
+
+
+def _source_at(rev: str, path: str) -> str | None:
     root = Path(__file__).resolve().parents[1]
-    src = subprocess.run(["git", "show", f"{rev}:service/protocol.py"], cwd=root, check=True,
-                         capture_output=True, text=True).stdout
-    spec = importlib.util.spec_from_loader(f"protocol_at_{rev}", loader=None)
+    r = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=root, capture_output=True,
+                       text=True)
+    return r.stdout if r.returncode == 0 else None
+
+
+def _module_at(rev: str, path: str, name: str) -> types.ModuleType:
+    src = _source_at(rev, path)
+    if src is None:
+        raise SystemExit(f"{rev} has no {path}")
+    spec = importlib.util.spec_from_loader(f"{name}_at_{rev}", loader=None)
     assert spec is not None
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod  # pydantic resolves the module's annotations through it
-    exec(compile(src, f"{rev}:service/protocol.py", "exec"), mod.__dict__)
+    exec(compile(src, f"{rev}:{path}", "exec"), mod.__dict__)
     return mod
 
 
@@ -165,7 +192,7 @@ def measure_hostile(reps: int, clock: Callable[[], float]) -> dict[str, dict[str
     """orjson.loads alone against decode_body (orjson plus the checks), ms, interleaved."""
     import orjson
 
-    from service.protocol import ProtocolError
+    from service.wire.errors import ProtocolError
 
     def decode(raw: bytes) -> None:
         with contextlib.suppress(ProtocolError):
@@ -189,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reps", type=int, default=DecodeCostConfig.reps)
     p.add_argument("--seed", type=int, default=DecodeCostConfig.seed)
     p.add_argument("--baseline", default=None, metavar="REV",
-                   help="also time service/protocol.py as of this git revision")
+                   help="also time the decoder as of this git revision")
     p.add_argument("--clock", choices=sorted(CLOCKS), default=DecodeCostConfig.clock,
                    help="cpu: process CPU time (default; robust to a shared machine); wall")
     p.add_argument("--hostile", type=int, default=0, metavar="REPS",

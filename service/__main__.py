@@ -31,9 +31,9 @@ from service.bundle.manifest import BundleError
 from service.filters import MAX_ERROR_STEPS
 from service.ops.collector import settle
 from service.ops.watchdog import Watchdog, WatchdogSettings, engine_probe
-from service.protocol import FILTERS, MAX_OBS_AGE
 from service.runtime import DEFAULT_ACI_WINDOW, Runtime, ServiceConfig
-from service.wire import ANY_ROBOT, ROBOT_PATTERN
+from service.wire.names import ANY_ROBOT, ROBOT_PATTERN
+from service.wire.schema import FILTERS, MAX_OBS_AGE
 
 if TYPE_CHECKING:
     from service.zenoh_endpoint import ZenohEndpoint

@@ -32,17 +32,12 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service.auth import bearer
 from service.engine import Answer, OverloadedError
 from service.http_server import FastRoute, Reply
-from service.openapi import complete
 from service.ops.logs import RateLimitedLog
 from service.ops.watchdog import Watchdog
-from service.protocol import (
-    EpisodeSummary,
-    ProtocolError,
-    StepResponse,
-    default_deadline,
-)
 from service.runtime import Runtime
-from service.wire import (
+from service.wire.codec import default_deadline
+from service.wire.errors import ProtocolError
+from service.wire.names import (
     EPISODE_HEADER,
     EPISODE_ID_PATTERN,
     HEALTH_PREFIX,
@@ -58,6 +53,8 @@ from service.wire import (
     ROUTE_STEP,
     SECRET_HEADER,
 )
+from service.wire.openapi import complete
+from service.wire.schema import EpisodeSummary, StepResponse
 
 log = logging.getLogger("skeptic.service")
 

@@ -39,8 +39,11 @@ from service.episodes import EpisodeStore, Plan
 from service.filters import NonFiniteOutputError, SafetyFilter, StepInput
 from service.ops.logs import RateLimitedLog
 from service.ops.metrics import Metrics
-from service.protocol import JSON_TYPE, ProtocolError, StepRequest, encode_body
-from service.validation import CheckedStep
+from service.wire.codec import encode_body
+from service.wire.errors import ProtocolError
+from service.wire.names import JSON_TYPE
+from service.wire.schema import StepRequest
+from service.wire.validation import CheckedStep
 
 log = logging.getLogger("skeptic.engine")
 

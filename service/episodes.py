@@ -26,7 +26,8 @@ import numpy as np
 
 from service.filters import FilterState, SafetyFilter
 from service.ops.metrics import Metrics
-from service.protocol import Fence, ProtocolError, StepRequest, encode_array
+from service.wire.errors import ProtocolError
+from service.wire.schema import Fence, StepRequest, encode_array
 
 
 @dataclass

@@ -13,8 +13,8 @@ networks produce NaN or infinity fails alone (`NonFiniteOutputError` in its plac
 of the batch are answered.
 
 The units are registered once, in `UNITS`: `SafetyFilter.available()`, the wire's filter names
-(`service.protocol.FILTERS`, checked against the registry at import) and the batched step all read
-it.
+(`service.wire.schema.FILTERS`, checked against the registry at import) and the batched step all
+read it.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from service.aci import ACIConfig, AdaptiveConformal
 from service.bundle.manifest import FilterDefaults
 from service.latent import LatentModel
 from service.pgd import PessimisticValue, PGDConfig
-from service.protocol import FILTERS, MAX_OBS_AGE
+from service.wire.schema import FILTERS, MAX_OBS_AGE
 
 MAX_ERROR_STEPS = 16
 """The longest k-step error a service computes (each step keeps k posteriors)."""

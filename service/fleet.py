@@ -36,7 +36,7 @@ from typing import Any
 import zenoh
 
 from service.shards import moves
-from service.wire import NUM_SHARDS, fleet_prefix
+from service.wire.names import NUM_SHARDS, fleet_prefix
 
 log = logging.getLogger("skeptic.fleet")
 

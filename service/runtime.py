@@ -27,10 +27,11 @@ from service.filters import FilterSettings, SafetyFilter, StepInput
 from service.latent import LatentModel
 from service.ops.collector import YOUNG_THRESHOLD
 from service.ops.metrics import Metrics
-from service.protocol import JSON_TYPE, MAX_OBS_AGE, ProtocolError, parse_step_request
-from service.quick_step import QuickStep
-from service.validation import StepChecker
-from service.wire import EPISODE_HEADER
+from service.wire.errors import ProtocolError
+from service.wire.names import EPISODE_HEADER, JSON_TYPE
+from service.wire.quick_step import QuickStep
+from service.wire.schema import MAX_OBS_AGE, parse_step_request
+from service.wire.validation import StepChecker
 
 log = logging.getLogger("skeptic.service")
 

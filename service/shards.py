@@ -1,6 +1,6 @@
 """Which worker owns which shard: rendezvous (highest random weight) hashing, pure functions.
 
-A robot's shard is `service.wire.shard_of(robot)` (a stable hash, fixed NUM_SHARDS). A shard's
+A robot's shard is `service.wire.names.shard_of(robot)` (a stable hash, fixed NUM_SHARDS). A shard's
 owner is, among the live workers, the one with the highest weight blake2b(shard, worker): every
 process that sees the same live set computes the same owner without talking to the others, and
 when one of N workers leaves only its own shards move (each to the worker with the next highest
@@ -19,7 +19,7 @@ import hashlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
-from service.wire import NUM_SHARDS
+from service.wire.names import NUM_SHARDS
 
 
 def weight(shard: int, worker: str) -> int:

@@ -15,7 +15,7 @@ In a fleet (`--fleet NAME`, docs/deploy.md) the same keys live under each robot'
 
     skeptic/fleet/<NAME>/shard/<k>/<robot>/{step,request,action,diagnostics,model,health,episodes}
 
-with k = service.wire.shard_of(robot), and a worker declares the queryables and the subscriber
+with k = service.wire.names.shard_of(robot), and a worker declares the queryables and the subscriber
 of the shards it owns only (service.fleet says how ownership moves). Why the shard in the key
 rather than every worker declaring skeptic/*/step and answering only its own robots: zenoh then
 routes each request to the one owner, with no fan-out to workers that would drop it, no worker
@@ -68,18 +68,19 @@ import zenoh
 from service.auth import bearer
 from service.engine import OverloadedError
 from service.ops.logs import RateLimitedLog
-from service.protocol import (
+from service.runtime import Runtime
+from service.wire.codec import content_type_of, decode_body, default_deadline, encode_body
+from service.wire.errors import ProtocolError
+from service.wire.names import (
     EPISODE_ID_PATTERN,
     JSON_TYPE,
+    KEY_ROOT,
     MSGPACK_TYPE,
-    ProtocolError,
-    content_type_of,
-    decode_body,
-    default_deadline,
-    encode_body,
+    Keys,
+    base_of,
+    fleet_prefix,
+    shard_in,
 )
-from service.runtime import Runtime
-from service.wire import KEY_ROOT, Keys, base_of, fleet_prefix, shard_in
 
 log = logging.getLogger("skeptic.zenoh")
 

@@ -1,6 +1,6 @@
 """The clients' layering: no import circle (imports inside functions count), and the transport a
 robot's controller installs alone needs nothing of the simulators, training or the service's
-runtime, and spells no wire name of its own (service.wire defines them once)."""
+runtime, and spells no wire name of its own (service.wire.names defines them once)."""
 
 from __future__ import annotations
 
@@ -104,7 +104,8 @@ def test_the_transport_imports_only_the_wire() -> None:
              "starlette", "mani_skill", "sapien", "envs", "training", "benchmarks"}
     assert sorted({m.split(".")[0] for m in loaded} & heavy) == []
     ours = {m for m in loaded if m.split(".")[0] in ("clients", "service")}
-    allowed = {"clients", "clients.http", "service", "service.protocol", "service.wire"}
+    allowed = {"clients", "clients.http", "service", "service.wire", "service.wire.names",
+               "service.wire.errors", "service.wire.schema", "service.wire.codec"}
     assert sorted(m for m in ours if m not in allowed
                   and not m.startswith("clients.transport")) == []
 

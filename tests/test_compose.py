@@ -148,8 +148,8 @@ def test_dockerfiles_and_what_they_copy_exist(compose: dict[str, Any]) -> None:
 
 
 def test_an_image_carries_what_its_python_files_import(compose: dict[str, Any]) -> None:
-    """An image that copies single files of a package (the sim images take service/protocol.py,
-    not the runtime) must copy every module of ours that those files import."""
+    """An image that copies single files of a package (the sim images take the client's side of
+    service/wire/, not the runtime) must copy every module of ours that those files import."""
     ours = ("service", "clients", "envs", "training", "benchmarks")
     for name, svc in services(compose).items():
         if "build" not in svc:

@@ -2,10 +2,10 @@
 
     t = ZenohTransport("tcp/127.0.0.1:7447", robot="robot", path="pubsub")
 
-The key expressions are service.wire.Keys (skeptic/<robot>/...), the service's own. With
+The key expressions are service.wire.names.Keys (skeptic/<robot>/...), the service's own. With
 `fleet="NAME"` they are the robot's keys in that sharded fleet
-(skeptic/fleet/NAME/shard/<k>/<robot>/..., k = service.wire.shard_of(robot)): zenoh routes each
-request to whichever worker owns the shard now, so the client needs no list of workers.
+(skeptic/fleet/NAME/shard/<k>/<robot>/..., k = service.wire.names.shard_of(robot)): zenoh routes
+each request to whichever worker owns the shard now, so the client needs no list of workers.
 
 `path="query"` sends each step as a get on skeptic/<robot>/step: one request, one reply (or an
 error reply), finalised by the service. `path="pubsub"` publishes on skeptic/<robot>/request and
@@ -33,9 +33,10 @@ import zenoh
 
 from clients.http import ServiceError
 from clients.transport.base import Pending, Transport, TransportError, wire_request
-from service.protocol import ProtocolError, decode_body, encode_body
-from service.protocol import content_type_of as protocol_content_type
-from service.wire import JSON_TYPE, MSGPACK_TYPE, Keys
+from service.wire.codec import content_type_of as protocol_content_type
+from service.wire.codec import decode_body, encode_body
+from service.wire.errors import ProtocolError
+from service.wire.names import JSON_TYPE, MSGPACK_TYPE, Keys
 
 PATHS: tuple[str, ...] = ("pubsub", "query")
 STEP_CONGESTION = zenoh.CongestionControl.DROP

@@ -2,15 +2,15 @@
 
 Why a second path: the event loop parses every admitted step of a fleet, and the general path
 (`parse_step_request`: msgpack, the tree walk that bounds any body, pydantic's validation; then
-`StepChecker`) costs about 50 us a Franka step on a quiet core and three times that while the
-engine's batches share the caches. Most steps are alike: a msgpack map with the episode id, t,
-one packed array (dtype, shape, bytes) per observation input and a flat list of floats as the
-nominal action. `QuickStep` accepts such a body only when every field has exactly the type and
-range the general path accepts, and builds the same `StepRequest` (pydantic's `model_construct`
-on values already checked) and the same arrays. Anything else (JSON, base64 or nested-list
-arrays, an integer-valued float for t, an unknown key, a value out of range) returns None and
-takes the general path, which gives the exact error. tests/test_quick_step.py compares the two
-paths on valid and broken bodies.
+`StepChecker`) is costly there, costlier still while the engine's batches share the caches
+(benchmarks/decode_cost.py measures both paths). Most steps are alike: a msgpack map with the
+episode id, t, one packed array (dtype, shape, bytes) per observation input and a flat list of
+floats as the nominal action. `QuickStep` accepts such a body only when every field has exactly
+the type and range the general path accepts, and builds the same `StepRequest` (pydantic's
+`model_construct` on values already checked) and the same arrays. Anything else (JSON, base64 or
+nested-list arrays, an integer-valued float for t, an unknown key, a value out of range) returns
+None and takes the general path, which gives the exact error. tests/test_quick_step.py compares
+the two paths on valid and broken bodies.
 """
 
 from __future__ import annotations
@@ -22,19 +22,18 @@ from typing import Any
 import numpy as np
 
 from service.bundle.manifest import Manifest
-from service.protocol import (
+from service.wire.codec import INT64_MAX, _msgpack_loads
+from service.wire.names import EPISODE_ID_PATTERN, MSGPACK_TYPE
+from service.wire.schema import (
     _WIRE_DTYPES,
     EPISODE_SECRET_PATTERN,
     FILTERS,
-    INT64_MAX,
     MAX_OBS_AGE,
     MIN_DEADLINE_MS,
     EncodedArray,
     StepRequest,
-    _msgpack_loads,
 )
-from service.validation import CheckedStep, _plain_action
-from service.wire import EPISODE_ID_PATTERN, MSGPACK_TYPE
+from service.wire.validation import CheckedStep, _plain_action
 
 _ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
 _FIELDS = frozenset(StepRequest.model_fields)
@@ -48,7 +47,7 @@ MAX_DEADLINE_MS = 60_000.0
 
 def _construct(cls: type[Any], values: dict[str, Any], fields_set: set[str]) -> Any:
     """`cls.model_construct(_fields_set=fields_set, **values)` for values that name every
-    field: pydantic's own fills defaults field by field in Python, 5 us a model. The four
+    field: pydantic's own fills defaults field by field in Python, on every model. The four
     slots are BaseModel's; the tests compare the result with `model_validate`'s."""
     obj = cls.__new__(cls)
     object.__setattr__(obj, "__dict__", values)
@@ -59,8 +58,8 @@ def _construct(cls: type[Any], values: dict[str, Any], fields_set: set[str]) -> 
 
 
 SMALL = 64
-"""Arrays up to this size are checked as Python floats: three numpy reductions on 11 floats
-cost 8 us, the same checks on a list 1."""
+"""Arrays up to this size are checked as Python floats: on a few floats three numpy reductions
+cost several times the same checks on a list."""
 
 
 def _finite_within(arr: np.ndarray, low: float | None, high: float | None) -> bool:

@@ -15,14 +15,8 @@ import math
 from typing import Any
 
 from service.bundle.manifest import Manifest
-from service.protocol import (
-    EPISODE_SECRET_PATTERN,
-    INT64_MAX,
-    MAX_OBS_AGE,
-    MIN_DEADLINE_MS,
-    StepResponse,
-)
-from service.wire import (
+from service.wire.codec import INT64_MAX
+from service.wire.names import (
     EPISODE_ID_PATTERN,
     HEALTH_PREFIX,
     JSON_TYPE,
@@ -35,6 +29,7 @@ from service.wire import (
     ROUTE_READY,
     ROUTE_STEP,
 )
+from service.wire.schema import EPISODE_SECRET_PATTERN, MAX_OBS_AGE, MIN_DEADLINE_MS, StepResponse
 
 ERROR_SCHEMA: dict[str, Any] = {
     "type": "object",

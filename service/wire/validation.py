@@ -11,7 +11,8 @@ from math import isfinite
 import numpy as np
 
 from service.bundle.manifest import ActionSpec, Manifest, ObservationInput
-from service.protocol import ProtocolError, StepRequest, decode_array
+from service.wire.errors import ProtocolError
+from service.wire.schema import StepRequest, decode_array
 
 
 @dataclass(frozen=True)
@@ -88,9 +89,9 @@ def _observation(payload: object, spec: ObservationInput, field: str) -> np.ndar
 
 def _plain_action(payload: object, bounds: list[tuple[float, float]] | None) -> np.ndarray | None:
     """The common action, a flat list of finite floats within bounds, accepted without numpy's
-    per-call cost (a Franka step's checks on the event loop: 25 to 18 us); None for anything
-    else, which the rest of `_action` then accepts or refuses with its exact error. The same
-    float64 comparisons and the same float32 array."""
+    per-call cost (a step's checks run on the event loop); None for anything else, which the
+    rest of `_action` then accepts or refuses with its exact error. The same float64
+    comparisons and the same float32 array."""
     if bounds is None or type(payload) is not list or len(payload) != len(bounds):
         return None
     for x, (lo, hi) in zip(payload, bounds, strict=True):
