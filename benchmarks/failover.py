@@ -63,7 +63,7 @@ from clients.transport import (
     ZenohTransport,
 )
 from service.audit import counted, double_writes, read_episode
-from service.wire import fleet_prefix
+from service.wire.names import fleet_prefix
 
 TRANSPORTS = ("zenoh", "http")
 FIRST_TRIES = 10

@@ -84,8 +84,16 @@ import orjson
 
 from benchmarks.step_latency import machine_info, random_action, random_observation
 from service.bundle.manifest import Manifest, read_manifest
-from service.protocol import FILTERS, MSGPACK_TYPE, encode_array
-from service.wire import EPISODE_HEADER, KEY_ROOT, ROUTE_STEP, Keys, episode_route, shard_base
+from service.wire.names import (
+    EPISODE_HEADER,
+    KEY_ROOT,
+    MSGPACK_TYPE,
+    ROUTE_STEP,
+    Keys,
+    episode_route,
+    shard_base,
+)
+from service.wire.schema import FILTERS, encode_array
 
 TRANSPORTS: tuple[str, ...] = ("http", "zenoh")
 ZENOH_PATHS: tuple[str, ...] = ("query", "pubsub")

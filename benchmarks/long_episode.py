@@ -26,8 +26,9 @@ import numpy as np
 import psutil
 
 from benchmarks.step_latency import machine_info
-from service.protocol import MSGPACK_TYPE, encode_body
 from service.runtime import Runtime, ServiceConfig
+from service.wire.codec import encode_body
+from service.wire.names import MSGPACK_TYPE
 
 CHECKPOINTS = (100, 1_000, 10_000, 100_000, 1_000_000)
 

@@ -40,7 +40,7 @@ from clients.transport import (
     TransportError,
     latency_summary,
 )
-from service.protocol import FILTERS
+from service.wire.schema import FILTERS
 
 
 def open_transport(kind: str, svc: ServiceProcess, zenoh_endpoint: str, path: str) -> Transport:

@@ -28,7 +28,7 @@ from benchmarks.step_latency import machine_info, random_action, random_observat
 from service.bundle.loader import Bundle, SessionOptions
 from service.filters import FilterSettings, SafetyFilter, StepInput
 from service.latent import LatentModel
-from service.protocol import FILTERS
+from service.wire.schema import FILTERS
 
 STAGES = ("embed", "dynamics", "posterior", "value_and_grad", "policy", "margin", "critic", "ood",
           "unisafe_value")

@@ -42,7 +42,7 @@ from service.bundle.loader import Bundle, SessionOptions
 from service.bundle.manifest import Manifest
 from service.filters import FilterSettings, FilterState, SafetyFilter
 from service.latent import LatentModel
-from service.protocol import FILTERS
+from service.wire.schema import FILTERS
 
 __all__ = [
     "TARGETS",
@@ -342,8 +342,10 @@ def profile_wire(
     """The serialisation work around a step, alone: client encode, server parse + validate,
     response encode, audit line. Separates what HTTP adds in Python from transport and framework.
     """
-    from service.protocol import MSGPACK_TYPE, encode_array, encode_body, parse_step_request
-    from service.validation import check_step
+    from service.wire.codec import encode_body
+    from service.wire.names import MSGPACK_TYPE
+    from service.wire.schema import encode_array, parse_step_request
+    from service.wire.validation import check_step
 
     rng = np.random.default_rng(seed + 11)
     obs = random_observation(manifest, rng)

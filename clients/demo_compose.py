@@ -22,8 +22,8 @@ from clients import drive
 from clients.launch import ServiceProcess, free_port
 from clients.options import ZENOH_PATHS
 from clients.transport import FALLBACKS, TransportError
-from service.protocol import FILTERS
-from service.wire import KEY_ROOT
+from service.wire.names import KEY_ROOT
+from service.wire.schema import FILTERS
 
 DEFAULT_BUNDLE = Path("exported_models/dubins")
 

@@ -41,8 +41,15 @@ from clients.http import HttpClient
 from clients.launch import ServiceProcess
 from clients.transport.base import wire_request
 from service.audit import read_episode
-from service.protocol import JSON_TYPE, decode_body, encode_body
-from service.wire import EPISODE_HEADER, ROUTE_STEP, UPSTREAM_HEADER, Keys, fleet_prefix
+from service.wire.codec import decode_body, encode_body
+from service.wire.names import (
+    EPISODE_HEADER,
+    JSON_TYPE,
+    ROUTE_STEP,
+    UPSTREAM_HEADER,
+    Keys,
+    fleet_prefix,
+)
 
 TRANSPORTS: tuple[str, ...] = ("zenoh", "http")
 
@@ -297,7 +304,7 @@ class DemoConfig:
 def wait_for_owners(sender: ZenohSender, robots: int, timeout: float = 20.0) -> list[str]:
     """Every robot's shard served, by the owner the live set says (the moves have settled)."""
     from service.shards import assignment
-    from service.wire import shard_of
+    from service.wire.names import shard_of
 
     deadline = time.monotonic() + timeout
     names: list[str | None] = []

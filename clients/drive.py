@@ -68,7 +68,7 @@ from clients.records import (
     write_json,
 )
 from clients.rerun_view import RerunRecorder, add_rerun_args, rerun_config
-from service.protocol import FILTERS
+from service.wire.schema import FILTERS
 
 __all__ = [
     "ADAPTERS", "CLIENT_ERRORS", "OUTCOMES", "ZENOH_MODES", "ZENOH_PATHS", "Client", "DriveError",

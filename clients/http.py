@@ -1,5 +1,5 @@
-"""A thin HTTP client of the service: the wire schema from `service.protocol` and the routes from
-`service.wire`, nothing else.
+"""A thin HTTP client of the service: the wire schema from `service.wire.schema` and the routes from
+`service.wire.names`, nothing else.
 
 Like openpi's client package, it knows the protocol and not the filter: a controller sends its
 observation and nominal action and gets back the action to execute.
@@ -14,8 +14,8 @@ from typing import Any
 import httpx
 import numpy as np
 
-from service.protocol import decode_body, encode_array, encode_body
-from service.wire import (
+from service.wire.codec import decode_body, encode_body
+from service.wire.names import (
     EPISODE_HEADER,
     JSON_TYPE,
     MSGPACK_TYPE,
@@ -25,6 +25,7 @@ from service.wire import (
     ROUTE_STEP,
     episode_route,
 )
+from service.wire.schema import encode_array
 
 
 class ServiceError(RuntimeError):

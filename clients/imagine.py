@@ -25,7 +25,7 @@ from clients.adapters import ADAPTERS, close_adapter, make_adapter
 from clients.http import HttpClient
 from clients.launch import ServiceProcess
 from clients.options import CLIENT_ERRORS, DriveError, client_error_line
-from service.protocol import FILTERS, decode_array
+from service.wire.schema import FILTERS, decode_array
 
 
 def drive_until_intervention(http: HttpClient, adapter: Any, filter: str, seed: int,

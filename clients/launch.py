@@ -17,7 +17,7 @@ from pathlib import Path
 
 import httpx
 
-from service.wire import ROUTE_READY
+from service.wire.names import ROUTE_READY
 
 
 def _die_with_parent() -> None:

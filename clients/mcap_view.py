@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from clients.rerun_view import IMAGINATION_MODES
-from service.protocol import decode_array
+from service.wire.schema import decode_array
 
 if TYPE_CHECKING:
     from clients.records import EpisodeResult, StepRecord

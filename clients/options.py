@@ -20,7 +20,7 @@ from clients.http import HttpClient, ServiceError
 from clients.launch import ServiceProcess
 from clients.records import EnvStep
 from clients.transport import FALLBACKS, HttpTransport, Transport, TransportError
-from service.wire import ROBOT_PATTERN
+from service.wire.names import ROBOT_PATTERN
 
 ZENOH_MODES: tuple[str, ...] = ("peer", "client")
 ZENOH_PATHS: tuple[str, ...] = ("pubsub", "query")

@@ -52,7 +52,7 @@ from clients.options import (
 )
 from clients.records import write_json
 from clients.transport import Transport
-from service.protocol import FILTERS
+from service.wire.schema import FILTERS
 
 DEFAULT_SET = Path(__file__).resolve().parent / "replays" / "franka"
 

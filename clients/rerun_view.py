@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from service.protocol import decode_array
+from service.wire.schema import decode_array
 
 if TYPE_CHECKING:
     import rerun as rr

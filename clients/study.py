@@ -40,7 +40,7 @@ from clients.options import (
     shift_kwargs,
 )
 from clients.records import EpisodeResult, RunResult, format_loop, format_table, write_json
-from service.protocol import FILTERS
+from service.wire.schema import FILTERS
 
 CSV_FIELDS = (
     "env", "filter", "condition", "slip_factor", "episodes", "success", "failure",

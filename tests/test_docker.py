@@ -24,7 +24,7 @@ import httpx
 import pytest
 import yaml
 
-from service.wire import NUM_SHARDS
+from service.wire.names import NUM_SHARDS
 from tests.conftest import ROOT
 
 pytestmark = pytest.mark.docker

@@ -18,7 +18,7 @@ from clients import drive, study
 from clients.http import HttpClient
 from clients.launch import ServiceProcess, free_port
 from envs.dubins import DubinsConfig, DubinsEnv, step_dynamics
-from service.protocol import FILTERS, Diagnostics
+from service.wire.schema import FILTERS, Diagnostics
 from tests.conftest import ROOT, TOY
 
 pytestmark = pytest.mark.sim

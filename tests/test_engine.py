@@ -32,9 +32,10 @@ from service.episodes import EpisodeStore, StoreConfig
 from service.filters import FilterSettings, NonFiniteOutputError, SafetyFilter, StepInput
 from service.latent import LatentModel
 from service.ops.metrics import Metrics
-from service.protocol import ProtocolError, StepRequest
 from service.runtime import Runtime, ServiceConfig
-from service.validation import CheckedStep, check_step
+from service.wire.errors import ProtocolError
+from service.wire.schema import StepRequest
+from service.wire.validation import CheckedStep, check_step
 from tests.conftest import TOY
 
 

@@ -203,9 +203,9 @@ def test_the_model_info_of_a_k_step_bundle_encodes_for_every_transport(tmp_path:
     import json
     import shutil
 
-    from service.protocol import decode_body, encode_body
     from service.runtime import Runtime, ServiceConfig
-    from service.wire import JSON_TYPE, MSGPACK_TYPE
+    from service.wire.codec import decode_body, encode_body
+    from service.wire.names import JSON_TYPE, MSGPACK_TYPE
 
     b = tmp_path / "dubins_k"
     shutil.copytree(DUBINS, b)

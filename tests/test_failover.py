@@ -21,7 +21,7 @@ from clients.transport.loop import RateLoop
 from service.audit import counted, double_writes
 from service.episodes import _stale, new_epoch
 from service.ops.watchdog import Watchdog, WatchdogSettings
-from service.protocol import Fence, StepRequest
+from service.wire.schema import Fence, StepRequest
 
 BUNDLE = Path(__file__).resolve().parents[1] / "exported_models" / "toy"
 
@@ -111,7 +111,7 @@ def test_failover_docker_kill(tmp_path: Path) -> None:
     from clients.transport import HttpTransport, ZenohTransport
     from service.audit import read_episode
     from service.shards import assignment
-    from service.wire import NUM_SHARDS, shard_of
+    from service.wire.names import NUM_SHARDS, shard_of
 
     if not _daemon_answers():
         pytest.skip("no Docker daemon answers")
@@ -319,8 +319,8 @@ def test_step_whose_header_names_another_episode_is_refused() -> None:
     """The proxy routed it by the header: it may have reached a worker that does not own it."""
     import json
 
-    from service.protocol import ProtocolError
     from service.runtime import Runtime, ServiceConfig
+    from service.wire.errors import ProtocolError
 
     rt = Runtime(ServiceConfig(bundle=BUNDLE))
     rt.warm_up()
@@ -369,7 +369,7 @@ def test_serving_a_shard_starts_no_thread(monkeypatch: pytest.MonkeyPatch) -> No
     the thread that also answers the worker's other robots while it takes over a third of 64."""
     import zenoh
 
-    from service.wire import Keys
+    from service.wire.names import Keys
     from service.zenoh_endpoint import ZenohEndpoint, ZenohSettings, session_config
     from tests.conftest import count_thread_starts
 

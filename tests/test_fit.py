@@ -14,8 +14,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.bundle.loader import Bundle
-from service.protocol import encode_array
-from service.wire import ROUTE_MODEL
+from service.wire.names import ROUTE_MODEL
+from service.wire.schema import encode_array
 from training.cli import WEAK_EXIT
 from training.cli import main as training_main
 from training.recordings import ReadOptions, RecordingError, read

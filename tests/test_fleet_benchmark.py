@@ -31,8 +31,9 @@ from benchmarks.fleet import (
 )
 from clients.launch import ServiceProcess, free_port
 from service.bundle.manifest import read_manifest
-from service.protocol import MSGPACK_TYPE, parse_step_request
-from service.validation import check_step
+from service.wire.names import MSGPACK_TYPE
+from service.wire.schema import parse_step_request
+from service.wire.validation import check_step
 from tests.conftest import TOY, count_thread_starts
 
 T_VALUES = (0, 1, 127, 128, 255, 65535, 65536, 123456789, 2**32 - 1)

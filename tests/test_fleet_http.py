@@ -16,7 +16,7 @@ from clients.demo_fleet import Answer, FleetProcesses, HttpSender
 from clients.http import HttpClient
 from clients.proxy import TEMPLATE, nginx_binary, render
 from service.audit import read_episode
-from service.protocol import encode_body
+from service.wire.codec import encode_body
 from tests.conftest import TOY, step_body
 
 

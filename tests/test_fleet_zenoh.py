@@ -18,9 +18,9 @@ from clients.http import HttpClient
 from clients.launch import ServiceProcess
 from service.audit import read_episode
 from service.fleet import FleetSettings, ShardController
-from service.protocol import encode_body
 from service.shards import assignment
-from service.wire import NUM_SHARDS, shard_of
+from service.wire.codec import encode_body
+from service.wire.names import NUM_SHARDS, shard_of
 from tests.conftest import TOY, step_body
 
 FLEET = "t"

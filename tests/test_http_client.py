@@ -7,8 +7,8 @@ import httpx
 import pytest
 
 from clients.http import HttpClient, ServiceError
-from service.protocol import encode_body
-from service.wire import JSON_TYPE
+from service.wire.codec import encode_body
+from service.wire.names import JSON_TYPE
 
 
 def _client(statuses: list[int], retries: int) -> tuple[HttpClient, list[int]]:

@@ -10,7 +10,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from envs.dubins import DubinsConfig, render_state
-from service.protocol import decode_array, encode_array
+from service.wire.schema import decode_array, encode_array
 from tests.conftest import step_body
 
 pytestmark = pytest.mark.sim

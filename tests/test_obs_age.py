@@ -22,7 +22,7 @@ from service.filters import (
     StepInput,
 )
 from service.latent import LatentModel
-from service.protocol import MAX_OBS_AGE
+from service.wire.schema import MAX_OBS_AGE
 from tests.conftest import ROOT, TOY, step_body
 
 DUBINS = ROOT / "exported_models" / "dubins"

@@ -15,20 +15,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.protocol import (
-    JSON_TYPE,
-    MAX_DEPTH,
-    MAX_ELEMENTS,
-    MAX_RANK,
-    MSGPACK_TYPE,
-    ProtocolError,
-    StepRequest,
-    decode_array,
-    decode_body,
-    encode_array,
-    encode_body,
-    parse_step_request,
-)
+from service.wire.codec import MAX_DEPTH, MAX_ELEMENTS, MAX_RANK, decode_body, encode_body
+from service.wire.errors import ProtocolError
+from service.wire.names import JSON_TYPE, MSGPACK_TYPE
+from service.wire.schema import StepRequest, decode_array, encode_array, parse_step_request
 from tests.conftest import step_body
 
 J, M = JSON_TYPE, MSGPACK_TYPE
@@ -413,7 +403,7 @@ def test_the_plain_action_path_accepts_and_refuses_exactly_as_the_general_one() 
     (and every refusal) still goes the general way. Both must agree on every payload: the same
     array, or the same status, code, field and message."""
     from service.bundle.manifest import read_manifest
-    from service.validation import StepChecker
+    from service.wire.validation import StepChecker
     from tests.conftest import TOY
 
     manifest = read_manifest(TOY)

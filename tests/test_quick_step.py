@@ -18,10 +18,11 @@ import pytest
 
 from service.bundle.loader import Bundle
 from service.bundle.manifest import Manifest
-from service.protocol import ProtocolError, StepRequest, parse_step_request
-from service.quick_step import QuickStep
-from service.validation import CheckedStep, StepChecker
-from service.wire import JSON_TYPE, MSGPACK_TYPE
+from service.wire.errors import ProtocolError
+from service.wire.names import JSON_TYPE, MSGPACK_TYPE
+from service.wire.quick_step import QuickStep
+from service.wire.schema import StepRequest, parse_step_request
+from service.wire.validation import CheckedStep, StepChecker
 from tests.conftest import ROOT
 
 BUNDLES = ["toy", "franka_int8"]

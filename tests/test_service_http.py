@@ -19,15 +19,11 @@ from service.app import create_app
 from service.audit import read_episode
 from service.engine import OverloadedError
 from service.http_server import Reply
-from service.protocol import (
-    JSON_TYPE,
-    ProtocolError,
-    StepResponse,
-    decode_body,
-    encode_array,
-    encode_body,
-)
 from service.runtime import Runtime, ServiceConfig
+from service.wire.codec import decode_body, encode_body
+from service.wire.errors import ProtocolError
+from service.wire.names import JSON_TYPE
+from service.wire.schema import StepResponse, encode_array
 from tests.conftest import TOY, step_body
 
 

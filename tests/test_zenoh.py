@@ -30,7 +30,8 @@ from clients.transport import Pending, RateLoop, Transport, TransportError
 from clients.transport.zenoh import ZenohTransport, client_config
 from clients.transport.zenoh import content_type_of as client_content_type
 from service import __main__ as service_cli
-from service.protocol import JSON_TYPE, MSGPACK_TYPE, Diagnostics, StepResponse
+from service.wire.names import JSON_TYPE, MSGPACK_TYPE
+from service.wire.schema import Diagnostics, StepResponse
 from service.zenoh_endpoint import content_type_of
 from tests.conftest import ROOT, TOY, count_thread_starts, step_body
 

@@ -11,7 +11,7 @@ from typing import Any, Self
 
 import numpy as np
 
-from service.protocol import encode_array
+from service.wire.schema import encode_array
 
 
 class TransportError(RuntimeError):
@@ -111,7 +111,7 @@ def wire_value(x: Any, packed: bool, binary: bool) -> Any:
 
 
 def wire_request(request: Mapping[str, Any], *, packed: bool, binary: bool) -> dict[str, Any]:
-    """A StepRequest with numpy arrays turned into what service.protocol accepts."""
+    """A StepRequest with numpy arrays turned into what service.wire.schema accepts."""
     body: dict[str, Any] = {
         "episode_id": request["episode_id"],
         "t": int(request["t"]),

@@ -37,7 +37,7 @@ from service.bundle.loader import Bundle, SessionOptions
 from service.bundle.manifest import Manifest, read_manifest
 from service.filters import FilterSettings, SafetyFilter
 from service.latent import LatentModel
-from service.protocol import FILTERS
+from service.wire.schema import FILTERS
 from training import franka_data
 from training.rssm import DynamicsRole
 from training.tasks import franka
