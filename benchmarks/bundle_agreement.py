@@ -31,8 +31,10 @@ from benchmarks.staleness_scores import DEFAULT_SET, load_frames, render, save_f
 from clients.records import write_json
 from clients.replay import ReplayEpisode
 from service.bundle.loader import Bundle
-from service.filters import FilterSettings, SafetyFilter, StepInput
-from service.latent import LatentModel
+from service.core.filters import SafetyFilter
+from service.core.latent import LatentModel
+from service.core.settings import FilterSettings
+from service.core.state import StepInput
 from service.runtime import DEFAULT_ACI_WINDOW
 
 

@@ -7,7 +7,7 @@
 PGD only ever finds an upper bound of min V over the ball, so a cheap setting is safe only as far
 as its V_bar stays close to the true minimum. This records the (feat', r) pairs of an in-process
 `pessimistic` run (random valid observations and nominal actions, as in step_latency) and solves
-each again with `service.pgd.PessimisticValue` under several settings and under a reference
+each again with `service.core.pgd.PessimisticValue` under several settings and under a reference
 (100 steps, 16 restarts, its own random starts). Two radius sets: the ACI radius the filter used
 (about q_max here, since random observations make large prediction errors) and r uniform in
 (0, q_max], both times --radius-scale. Reported per setting: V_bar - V_bar_ref (positive: less
@@ -31,8 +31,8 @@ from typing import Any
 import numpy as np
 
 from benchmarks.step_latency import load_filter, random_action, random_observation
-from service.filters import SafetyFilter
-from service.pgd import PessimisticValue, PGDConfig
+from service.core.filters import SafetyFilter
+from service.core.pgd import PessimisticValue, PGDConfig
 
 __all__ = ["REFERENCE", "Setting", "load_centres", "main", "parse_setting", "record_steps",
            "render_markdown", "run_pgd_gap", "settings_for"]

@@ -26,8 +26,10 @@ import numpy as np
 
 from benchmarks.step_latency import machine_info, random_action, random_observation
 from service.bundle.loader import Bundle, SessionOptions
-from service.filters import FilterSettings, SafetyFilter, StepInput
-from service.latent import LatentModel
+from service.core.filters import SafetyFilter
+from service.core.latent import LatentModel
+from service.core.settings import FilterSettings
+from service.core.state import StepInput
 from service.wire.schema import FILTERS
 
 STAGES = ("embed", "dynamics", "posterior", "value_and_grad", "policy", "margin", "critic", "ood",

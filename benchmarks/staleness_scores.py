@@ -9,7 +9,7 @@ lag only where the command changed between a_{t-1-L} and a_{t-1}. A k-step error
 posterior at t with the prior rolled open loop k steps from the posterior at t - k through the
 executed actions, so it accumulates k steps of the lag. This renders the recorded replay set
 (clients/replays/franka, the frames the replays send; cached in --frames), runs the bundle's
-networks (service.latent, no service process) along each episode fresh (L = 0) and at each lag,
+networks (service.core.latent, no service process) along each episode fresh (L = 0) and at each lag,
 and reports per score the AUROC of stale against fresh on the same transitions (every score on
 the steps t >= max k, so each sees the same ones), plus a window score (the mean of the last
 --window one-step errors).
@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from service.bundle.loader import Bundle
-from service.latent import LatentModel
+from service.core.latent import LatentModel
 
 DEFAULT_SET = Path(__file__).resolve().parents[1] / "clients" / "replays" / "franka"
 

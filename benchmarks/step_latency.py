@@ -40,8 +40,10 @@ import numpy as np
 
 from service.bundle.loader import Bundle, SessionOptions
 from service.bundle.manifest import Manifest
-from service.filters import FilterSettings, FilterState, SafetyFilter
-from service.latent import LatentModel
+from service.core.filters import SafetyFilter
+from service.core.latent import LatentModel
+from service.core.settings import FilterSettings
+from service.core.state import FilterState
 from service.wire.schema import FILTERS
 
 __all__ = [

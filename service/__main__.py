@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 
 from service.app import create_app
 from service.bundle.manifest import BundleError
-from service.filters import MAX_ERROR_STEPS
+from service.core.settings import MAX_ERROR_STEPS
 from service.ops.collector import settle
 from service.ops.watchdog import Watchdog, WatchdogSettings, engine_probe
 from service.runtime import DEFAULT_ACI_WINDOW, Runtime, ServiceConfig

@@ -35,8 +35,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from service.audit import AuditLog
+from service.core.filters import SafetyFilter
+from service.core.state import NonFiniteOutputError, StepInput
 from service.episodes import EpisodeStore, Plan
-from service.filters import NonFiniteOutputError, SafetyFilter, StepInput
 from service.ops.logs import RateLimitedLog
 from service.ops.metrics import Metrics
 from service.wire.codec import encode_body

@@ -24,7 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from service.filters import FilterState, SafetyFilter
+from service.core.filters import SafetyFilter
+from service.core.state import FilterState
 from service.ops.metrics import Metrics
 from service.wire.errors import ProtocolError
 from service.wire.schema import Fence, StepRequest, encode_array

@@ -21,10 +21,12 @@ from service.auth import Tokens
 from service.bundle.loader import Bundle, SessionOptions
 from service.bundle.manifest import BundleError, Manifest
 from service.bundle.quality import explain
+from service.core.filters import SafetyFilter
+from service.core.latent import LatentModel
+from service.core.settings import FilterSettings
+from service.core.state import StepInput
 from service.engine import Answer, EngineConfig, StepEngine
 from service.episodes import EpisodeStore, StoreConfig
-from service.filters import FilterSettings, SafetyFilter, StepInput
-from service.latent import LatentModel
 from service.ops.collector import YOUNG_THRESHOLD
 from service.ops.metrics import Metrics
 from service.wire.errors import ProtocolError

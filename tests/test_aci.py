@@ -1,4 +1,4 @@
-"""Tests for service.aci: exact agreement with a plain reference ACI, the coverage bound, edges."""
+"""service.core.aci: exact agreement with a plain reference ACI, the coverage bound, edges."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from typing import Any, Protocol
 
 import pytest
 
-from service.aci import (
+from service.core.aci import (
     ACIConfig,
     ACIUpdate,
     AdaptiveConformal,

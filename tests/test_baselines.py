@@ -12,8 +12,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.bundle.loader import Bundle
-from service.filters import FilterSettings, SafetyFilter
-from service.latent import LatentModel
+from service.core.filters import SafetyFilter
+from service.core.latent import LatentModel
+from service.core.settings import FilterSettings
 from tests.conftest import TOY, step_body
 
 G = Bundle.load(TOY).manifest.filter.gamma

@@ -134,7 +134,7 @@ def test_the_docs_export_script_writes_a_bundle_that_passes(tmp_path: Path) -> N
     checker passes and the service steps."""
     import re
 
-    from service.latent import LatentModel
+    from service.core.latent import LatentModel
 
     doc = (ROOT / "docs" / "bundle.md").read_text()
     section = doc.split("## Exporting a world model trained elsewhere", 1)[1]

@@ -12,8 +12,9 @@ import pytest
 from onnx import numpy_helper
 
 from service.bundle.loader import Bundle
-from service.filters import FilterSettings, SafetyFilter
-from service.latent import LatentModel
+from service.core.filters import SafetyFilter
+from service.core.latent import LatentModel
+from service.core.settings import FilterSettings
 from training.distill import (
     DistillConfig,
     distill_bundle,

@@ -17,9 +17,13 @@ import numpy as np
 import pytest
 
 from benchmarks.step_latency import random_action, random_observation
-from service.aci import ACIConfig
 from service.audit import AuditLog, read_episode, segments
 from service.bundle.loader import Bundle
+from service.core.aci import ACIConfig
+from service.core.filters import SafetyFilter
+from service.core.latent import LatentModel
+from service.core.settings import FilterSettings
+from service.core.state import NonFiniteOutputError, StepInput
 from service.engine import (
     CostModel,
     EngineConfig,
@@ -29,8 +33,6 @@ from service.engine import (
     _Job,
 )
 from service.episodes import EpisodeStore, StoreConfig
-from service.filters import FilterSettings, NonFiniteOutputError, SafetyFilter, StepInput
-from service.latent import LatentModel
 from service.ops.metrics import Metrics
 from service.runtime import Runtime, ServiceConfig
 from service.wire.errors import ProtocolError

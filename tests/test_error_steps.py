@@ -17,8 +17,10 @@ import pytest
 from benchmarks.step_latency import random_action, random_observation
 from service.bundle.loader import Bundle
 from service.bundle.manifest import FilterDefaults
-from service.filters import FilterSettings, SafetyFilter, StepInput
-from service.latent import LatentModel
+from service.core.filters import SafetyFilter
+from service.core.latent import LatentModel
+from service.core.settings import FilterSettings
+from service.core.state import StepInput
 from tests.conftest import ROOT, TOY
 
 DUBINS = ROOT / "exported_models" / "dubins"

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from service.bundle.loader import Bundle
-from service.filters import FilterSettings, SafetyFilter
-from service.latent import LatentModel
+from service.core.filters import SafetyFilter
+from service.core.latent import LatentModel
+from service.core.settings import FilterSettings
 
 
 @pytest.fixture(scope="module")

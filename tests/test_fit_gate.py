@@ -41,7 +41,7 @@ def _recording(lengths: list[int], failing: set[int]) -> Recording:
 
 
 def test_scores_needed_is_the_services_order_statistic() -> None:
-    from service.aci import conformal_quantile
+    from service.core.aci import conformal_quantile
 
     for alpha in (0.05, 0.1, 0.2, 0.25, 0.5):
         n = scores_needed(alpha)

@@ -14,14 +14,10 @@ from fastapi.testclient import TestClient
 
 from benchmarks.step_latency import random_action, random_observation
 from service.bundle.loader import Bundle
-from service.filters import (
-    FilterSettings,
-    FilterState,
-    NonFiniteOutputError,
-    SafetyFilter,
-    StepInput,
-)
-from service.latent import LatentModel
+from service.core.filters import SafetyFilter
+from service.core.latent import LatentModel
+from service.core.settings import FilterSettings
+from service.core.state import FilterState, NonFiniteOutputError, StepInput
 from service.wire.schema import MAX_OBS_AGE
 from tests.conftest import ROOT, TOY, step_body
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from service.bundle.loader import Bundle
-from service.latent import LatentModel
-from service.pgd import PessimisticValue, PGDConfig
+from service.core.latent import LatentModel
+from service.core.pgd import PessimisticValue, PGDConfig
 
 
 @pytest.fixture(scope="module")

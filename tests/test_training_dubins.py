@@ -16,7 +16,7 @@ from benchmarks.pgd_gap import load_centres, parse_setting, run_pgd_gap
 from envs.dubins import DubinsConfig, DubinsEnv, in_slip_zone, nominal_action
 from service.bundle.loader import Bundle
 from service.bundle.manifest import read_manifest
-from service.latent import LatentModel
+from service.core.latent import LatentModel
 from tests.conftest import ROOT
 from training.analysis.pgd_states import main as pgd_states
 from training.quality import auroc, binary_scores

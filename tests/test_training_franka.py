@@ -15,6 +15,7 @@ import torch
 
 from benchmarks.pgd_gap import load_centres, parse_setting, run_pgd_gap
 from service.bundle.loader import Bundle
+from service.core.settings import aci_config
 from tests.conftest import FRANKA_TINY_WM_STEPS, ROOT
 from training.analysis.latent_geometry import (
     errors_by_band,
@@ -289,7 +290,7 @@ def test_latent_geometry_diagnostics_on_the_tiny_work_folder(franka_tiny_bundle:
         assert row["steady"]["transitions"] + row["changed"]["transitions"] == transitions
         for g in (row["steady"], row["changed"]):
             assert g["transitions"] == 0 or np.isfinite(g["e_fresh"])
-    aci = Bundle.load(franka_tiny_bundle).manifest.filter.aci()
+    aci = aci_config(Bundle.load(franka_tiny_bundle).manifest.filter)
     fresh, stale = staleness_coverage(work, model, aci, lags=(0, 2))
     frames = int(sum(test.episode_frames))
     assert fresh["all"]["steps"] == stale["all"]["steps"] == frames

@@ -279,7 +279,7 @@ def baselines_stage(
     episodes), the JRD threshold on the held-out ones, UNISafe's value (work/value_unisafe.pt,
     trained on work/bank.pt with the OOD margin), and ACoFi's q cap from its scores along the
     calibration episodes (trajectory-level conformal, as q_max)."""
-    from service.aci import conformal_quantile
+    from service.core.aci import conformal_quantile
     from training.quality import trajectory_q_max
     from training.value import train_value
 

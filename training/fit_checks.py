@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.aci import conformal_quantile
+from service.core.aci import conformal_quantile
 from training.recordings import Recording, RecordingError
 
 

@@ -26,7 +26,6 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from service.aci import ACIConfig, AdaptiveConformal
 from service.bundle.quality import (
     EpisodeTrace,
     QualityMetric,
@@ -36,7 +35,8 @@ from service.bundle.quality import (
     safe_intervention_rate,
     value_auroc,
 )
-from service.pgd import PessimisticValue, PGDConfig
+from service.core.aci import ACIConfig, AdaptiveConformal
+from service.core.pgd import PessimisticValue, PGDConfig
 from training.quality import filter_means
 from training.rssm import RSSM
 

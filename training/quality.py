@@ -134,7 +134,7 @@ def trajectory_q_max(errors: list[np.ndarray], alpha_traj: float,
     """Trajectory-level conformal calibration (docs/design.md, Calibrating q_max), shared by
     q_max and ACoFi's cap: Q_i = the (1 - alpha_traj) quantile of each trajectory's scores, the
     cap = the ceil((N + 1)(1 - alpha_cal))-th smallest Q_i. Returns (cap, Q_i)."""
-    from service.aci import conformal_quantile
+    from service.core.aci import conformal_quantile
 
     q_i = [conformal_quantile(e.tolist(), alpha_traj) for e in errors if len(e)]
     return conformal_quantile(q_i, alpha_cal), q_i

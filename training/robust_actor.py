@@ -12,7 +12,7 @@ Here the actor maximises, with V and the world model frozen,
     (1 - w) V(z'(pi(z))) + w min_{||d|| <= r} V(z'(pi(z)) + d),   z' the prior-mean successor,
 
 the second term being the very quantity the filter checks (d on the stochastic coordinates, the
-bundle's perturbed ones; found, as in service/pgd.py, by
+bundle's perturbed ones; found, as in service/core/pgd.py, by
 normalised-gradient PGD with projection; its gradient reaches the action through z' with the
 minimiser held fixed), r drawn per state from [radius_low, radius_high] x q_max. A small penalty
 on the free action dimensions makes the policy slow rather than arbitrary where even that is flat.

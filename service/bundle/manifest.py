@@ -36,7 +36,6 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from service.aci import ACIConfig
 from service.bundle.quality import QualityRecord, Verdict, verdict_of
 from service.bundle.signature import MANIFEST_NAME, manifest_digest
 
@@ -188,11 +187,6 @@ class FilterDefaults(_Model):
         if not math.isfinite(v):
             raise ValueError("q_max must be finite")
         return v
-
-    def aci(self, q_max: float | None = None) -> ACIConfig:
-        """ACI as the bundle sets it, capped at the filter's q_max or another cap (ACoFi's)."""
-        return ACIConfig(alpha=self.aci_alpha, lam=self.aci_lambda, window=self.window,
-                         q_max=self.q_max if q_max is None else q_max)
 
 
 class CalibrationRecord(_Model):

@@ -23,8 +23,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from service.aci import ACIConfig, episode_radii
 from service.bundle.manifest import read_manifest
+from service.core.aci import ACIConfig, episode_radii
+from service.core.settings import aci_config
 from training import franka_data
 from training.quality import auroc
 from training.rssm import RSSM
@@ -113,7 +114,7 @@ def staleness_coverage(work: Path, model: RSSM, aci: ACIConfig, lags: tuple[int,
     mean) lags the one fresh observations give by L steps of motion; the ACI radius grows only
     with the one-step error e_t. On the nominal test episodes: the belief gap
     ||s_t(stale) - s_t(fresh)|| on the perturbed coordinates against the radius the service
-    would hold (service.aci on the stale e_t, the bundle's alpha, lambda and q_max), over all
+    would hold (service.core.aci on the stale e_t, the bundle's alpha, lambda and q_max), over all
     steps and over the steps within `near` metres of the vase."""
     d = franka_data.load_split(franka.test_dir(work, 0.1), "calib")
     clr = franka.vase_clearance(d)
@@ -169,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             ap.error(f"{a.work / f} does not exist (run python -m training franka first)")
     if not (a.bundle / "manifest.json").is_file():
         ap.error(f"{a.bundle / 'manifest.json'} does not exist")
-    res = geometry(a.work, read_manifest(a.bundle).filter.aci(), a.per_band, a.seed)
+    res = geometry(a.work, aci_config(read_manifest(a.bundle).filter), a.per_band, a.seed)
     print(f"{res['failed_states']} failed states; perturbed coordinates: {res['perturbed_dims']}, "
           f"median norm {res['norm_p50']:.2f}")
     print("| clearance (m) | states | nearest recorded failure p10 / p50 / p90 |")

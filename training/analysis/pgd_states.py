@@ -8,7 +8,7 @@ step, so `pgd_gap --whole-episodes` runs warm starts as the service does):
 
 - Franka, from a trained work folder: along each held-out nominal-policy episode, the filter's
   prediction feat' = (h', prior mean of s') under the recorded action, and the ACI radius
-  (service.aci, the bundle's alpha, lambda and q_max) the filter would have used.
+  (service.core.aci, the bundle's alpha, lambda and q_max) the filter would have used.
 - Dubins, from the bundle alone (its work folder is not kept): episodes driven in envs.dubins by
   the nominal controller through the bundle's own filter in process (the service's code and
   defaults), without the slippery zone and with it (where the errors, and so the radius, grow),
@@ -32,11 +32,12 @@ import numpy as np
 import torch
 
 from envs.dubins import DubinsConfig, DubinsEnv, in_slip_zone, nominal_action
-from service.aci import episode_radii
 from service.bundle.loader import Bundle, SessionOptions
 from service.bundle.manifest import Manifest, read_manifest
-from service.filters import FilterSettings, SafetyFilter
-from service.latent import LatentModel
+from service.core.aci import episode_radii
+from service.core.filters import SafetyFilter
+from service.core.latent import LatentModel
+from service.core.settings import FilterSettings, aci_config
 from service.wire.schema import FILTERS
 from training import franka_data
 from training.rssm import DynamicsRole
@@ -49,7 +50,7 @@ def franka_states(work: Path, manifest: Manifest, split: str = "calib") -> dict[
     model = load_world_model(work / "world_model.pt")
     model.eval()
     d = franka_data.load_split(work / "data", split)
-    cfg = manifest.filter.aci()
+    cfg = aci_config(manifest.filter)
     centres, radii, starts = [], [], []
     for sl in franka.episodes(d):
         h, post, prior = franka.filtered(model, d, sl)

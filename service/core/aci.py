@@ -169,8 +169,8 @@ class AdaptiveConformal:
         self._errors = 0
         # Arrival order (for window eviction and snapshots) and a sorted copy (for the quantile),
         # as float64 arrays, which hold no Python objects for the garbage collector to walk: a
-        # deque and a list of 1,024 floats per episode (copied every step) were most of what each
-        # young-generation collection walked, about 1 ms a collection in a service of 32 robots.
+        # deque and a list of a window of floats per episode (copied every step) were most of
+        # what each young-generation collection walked, a pause of every thread.
         self._arrivals = array("d")
         self._sorted = array("d")
 
@@ -237,7 +237,7 @@ class AdaptiveConformal:
         """An independent copy (the filter updates a copy and commits it only on success).
 
         Copies the two score arrays directly (a memcpy each): ``copy.deepcopy`` walked every
-        float and cost 2.7 ms at 9,000 scores, ten minutes of an episode at 15 Hz.
+        float, a cost that grew with the episode's length.
         """
         new = AdaptiveConformal.__new__(AdaptiveConformal)
         new.__dict__.update(self.__dict__)
