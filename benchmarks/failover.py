@@ -21,7 +21,7 @@ marking it DOWN), per moved robot the time until it executed an answer again and
 (the longest time between two executed answers), deadline misses per moved robot and of the
 unmoved ones, acknowledged steps missing from every audit log, answers of a replaced owner
 executed (epoch below one already executed), and the steps written by two owners with which
-record counted (service.audit.counted) and whether that is the one the robot executed.
+record counted (service.engine.audit.counted) and whether that is the one the robot executed.
 Misses are also counted in a window from the fault and in one as long before it (warm-up to
 fault), with their causes (a refusal's code, `transport`, `fenced`, `late`): on a host that
 other jobs load, the robots miss deadlines without any fault, and only the difference is the
@@ -62,7 +62,7 @@ from clients.transport import (
     TransportError,
     ZenohTransport,
 )
-from service.audit import counted, double_writes, read_episode
+from service.engine.audit import counted, double_writes, read_episode
 from service.wire.names import fleet_prefix
 
 TRANSPORTS = ("zenoh", "http")
@@ -461,10 +461,10 @@ def _owner_at(robot: Robot, at: float) -> str | None:
 
 def audit_check(robot: Robot, records: list[dict[str, Any]], q_max: float) -> dict[str, int]:
     """What the audit says of one robot's episode against what the robot executed: `lost`,
-    executed steps whose counted record (service.audit.counted) is missing or another owner's;
-    `executed_stale`, answers executed with an epoch below one executed before; `twice`, steps
-    written by two owners, and `twice_right` of them whose counted record is the executed one;
-    `restarts`, and `restarts_at_q_max` of them at radius q_max."""
+    executed steps whose counted record (service.engine.audit.counted) is missing or another
+    owner's; `executed_stale`, answers executed with an epoch below one executed before;
+    `twice`, steps written by two owners, and `twice_right` of them whose counted record is the
+    executed one; `restarts`, and `restarts_at_q_max` of them at radius q_max."""
     out = dict.fromkeys(("lost", "executed_stale", "twice", "twice_right", "restarts",
                          "restarts_at_q_max"), 0)
     best = counted(records)

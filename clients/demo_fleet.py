@@ -40,7 +40,7 @@ import numpy as np
 from clients.http import HttpClient
 from clients.launch import ServiceProcess
 from clients.transport.base import wire_request
-from service.audit import read_episode
+from service.engine.audit import read_episode
 from service.wire.codec import decode_body, encode_body
 from service.wire.names import (
     EPISODE_HEADER,

@@ -30,7 +30,8 @@ from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.auth import bearer
-from service.engine import Answer, OverloadedError
+from service.engine.admission import OverloadedError
+from service.engine.runner import Answer
 from service.http_server import FastRoute, Reply
 from service.ops.logs import RateLimitedLog
 from service.ops.watchdog import Watchdog

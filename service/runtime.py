@@ -16,7 +16,6 @@ from typing import Any
 
 import numpy as np
 
-from service.audit import DEFAULT_SEGMENT_BYTES, AuditLog
 from service.auth import Tokens
 from service.bundle.loader import Bundle, SessionOptions
 from service.bundle.manifest import BundleError, Manifest
@@ -25,8 +24,11 @@ from service.core.filters import SafetyFilter
 from service.core.latent import LatentModel
 from service.core.settings import FilterSettings
 from service.core.state import StepInput
-from service.engine import Answer, EngineConfig, StepEngine
-from service.episodes import EpisodeStore, StoreConfig
+from service.engine.audit import DEFAULT_SEGMENT_BYTES, AuditLog
+from service.engine.config import EngineConfig
+from service.engine.episodes import EpisodeStore, StoreConfig
+from service.engine.runner import Answer
+from service.engine.scheduler import StepEngine
 from service.ops.collector import YOUNG_THRESHOLD
 from service.ops.metrics import Metrics
 from service.wire.errors import ProtocolError
@@ -85,7 +87,7 @@ class ServiceConfig:
     """The encoder is most of a batched step and gains from a second core; the small networks
     do not."""
     linger_ms: float = EngineConfig.linger_ms
-    """Under load, how long a batch may wait for more steps (service.engine.EngineConfig)."""
+    """Under load, how long a batch may wait for more steps (service.engine.config.EngineConfig)."""
     slack_ms: float = EngineConfig.slack_ms
     """Of each deadline, what admission keeps for what its prediction misses (EngineConfig)."""
     cost_quantile: float = EngineConfig.cost_quantile

@@ -66,7 +66,7 @@ from typing import Any, NamedTuple
 import zenoh
 
 from service.auth import bearer
-from service.engine import OverloadedError
+from service.engine.admission import OverloadedError
 from service.ops.logs import RateLimitedLog
 from service.runtime import Runtime
 from service.wire.codec import content_type_of, decode_body, default_deadline, encode_body

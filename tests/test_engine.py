@@ -17,22 +17,19 @@ import numpy as np
 import pytest
 
 from benchmarks.step_latency import random_action, random_observation
-from service.audit import AuditLog, read_episode, segments
 from service.bundle.loader import Bundle
 from service.core.aci import ACIConfig
 from service.core.filters import SafetyFilter
 from service.core.latent import LatentModel
 from service.core.settings import FilterSettings
 from service.core.state import NonFiniteOutputError, StepInput
-from service.engine import (
-    CostModel,
-    EngineConfig,
-    LateGuard,
-    OverloadedError,
-    StepEngine,
-    _Job,
-)
-from service.episodes import EpisodeStore, StoreConfig
+from service.engine.admission import OverloadedError
+from service.engine.audit import AuditLog, read_episode, segments
+from service.engine.config import EngineConfig
+from service.engine.cost import CostModel, LateGuard
+from service.engine.episodes import EpisodeStore, StoreConfig
+from service.engine.runner import Job
+from service.engine.scheduler import StepEngine
 from service.ops.metrics import Metrics
 from service.runtime import Runtime, ServiceConfig
 from service.wire.errors import ProtocolError
@@ -744,7 +741,7 @@ def test_a_lone_robot_never_waits_for_a_batch_to_gather() -> None:
     try:
         now = eng.clock()
         req, checked = _req("lone", 0)
-        job = _Job(req, checked, now, "application/json", None, deadline=now + 0.0667)
+        job = Job(req, checked, now, "application/json", None, deadline=now + 0.0667)
         eng._ready.append(job)
         eng._rate, eng._rate_at = 15.0, now  # one robot at 15 Hz: 0.75 arrivals in 50 ms
         assert eng._linger(now) == 0.0
@@ -777,7 +774,7 @@ def test_a_lone_client_stepping_as_fast_as_it_is_answered_is_never_waited_for() 
         eng._overlap_at = eng.clock()  # ...and steps seen overlapping: wait again
         req, checked = _req("fast", 40)
         now = eng.clock()
-        eng._ready.append(_Job(req, checked, now, "application/json", None,
+        eng._ready.append(Job(req, checked, now, "application/json", None,
                                deadline=now + 120.0))
         eng._busy["fast"] = collections.deque()
         assert eng._linger(now) > 1.0

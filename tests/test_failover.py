@@ -18,8 +18,8 @@ import pytest
 from benchmarks.failover import FailoverConfig, can_drop, run
 from clients.proxy import haproxy_binary
 from clients.transport.loop import RateLoop
-from service.audit import counted, double_writes
-from service.episodes import _stale, new_epoch
+from service.engine.audit import counted, double_writes
+from service.engine.episodes import _stale, new_epoch
 from service.ops.watchdog import Watchdog, WatchdogSettings
 from service.wire.schema import Fence, StepRequest
 
@@ -109,7 +109,7 @@ def test_failover_docker_kill(tmp_path: Path) -> None:
 
     from benchmarks.failover import Robot, audit_check, build_request, drive
     from clients.transport import HttpTransport, ZenohTransport
-    from service.audit import read_episode
+    from service.engine.audit import read_episode
     from service.shards import assignment
     from service.wire.names import NUM_SHARDS, shard_of
 
@@ -231,7 +231,7 @@ def test_failover_docker_kill(tmp_path: Path) -> None:
 
 def test_fence_newer_than_state_restarts() -> None:
     """A worker holding an episode at epoch e restarts it on a fence above e, never below."""
-    from service.episodes import Episode
+    from service.engine.episodes import Episode
 
     ep = Episode(id="e", filter="pessimistic", created=0.0, last_seen=0.0, epoch=100)
     assert _stale(ep, Fence(owner="w1", epoch=101))

@@ -15,7 +15,7 @@ import pytest
 from clients.demo_fleet import Answer, FleetProcesses, HttpSender
 from clients.http import HttpClient
 from clients.proxy import TEMPLATE, nginx_binary, render
-from service.audit import read_episode
+from service.engine.audit import read_episode
 from service.wire.codec import encode_body
 from tests.conftest import TOY, step_body
 

@@ -14,8 +14,8 @@ from fastapi.testclient import TestClient
 
 from clients.launch import ServiceProcess, free_port
 from clients.transport.zenoh import ZenohTransport
-from service.audit import read_episode
 from service.bundle.manifest import read_manifest
+from service.engine.audit import read_episode
 from service.runtime import body_limit
 from tests.conftest import TOY, step_body
 

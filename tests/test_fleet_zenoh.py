@@ -16,7 +16,7 @@ import pytest
 from clients.demo_fleet import Answer, FleetProcesses, ZenohSender, wait_for_owners
 from clients.http import HttpClient
 from clients.launch import ServiceProcess
-from service.audit import read_episode
+from service.engine.audit import read_episode
 from service.fleet import FleetSettings, ShardController
 from service.shards import assignment
 from service.wire.codec import encode_body

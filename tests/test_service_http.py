@@ -16,8 +16,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
-from service.audit import read_episode
-from service.engine import OverloadedError
+from service.engine.admission import OverloadedError
+from service.engine.audit import read_episode
 from service.http_server import Reply
 from service.runtime import Runtime, ServiceConfig
 from service.wire.codec import decode_body, encode_body

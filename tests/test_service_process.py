@@ -13,7 +13,7 @@ import pytest
 
 from clients.http import HttpClient, ServiceError
 from clients.launch import ServiceProcess
-from service.audit import read_episode
+from service.engine.audit import read_episode
 from tests.conftest import ROOT, TOY
 
 

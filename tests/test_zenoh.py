@@ -721,7 +721,7 @@ def test_an_overloaded_zenoh_step_is_refused_before_the_busy_worker(
         in_process: tuple[Any, Any, zenoh.Session], monkeypatch: pytest.MonkeyPatch) -> None:
     """The refusal comes from the callback's screen while the worker is still held: it does not
     wait behind the answers the worker is sending. Nothing was queued, no place is held."""
-    from service.engine import OverloadedError
+    from service.engine.admission import OverloadedError
 
     rt, ep, session = in_process
     blocker = _Blocker()

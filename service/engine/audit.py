@@ -120,7 +120,7 @@ def counted(records: Iterable[dict[str, Any]]) -> dict[int, dict[str, Any]]:
     """For each t of one episode, the record that counts among every worker's lines of it.
 
     When an episode moves, its new owner starts it at a higher epoch than any the robot
-    accepted (service.episodes.new_epoch), and the robot never executes an answer whose epoch
+    accepted (service.engine.episodes.new_epoch), and the robot never executes an answer whose epoch
     is below the last one it executed. So of two records of one (episode_id, t), written by
     two workers (a step committed by a worker whose answer never left, then retried elsewhere;
     a worker that woke from a pause and answered a step it no longer owned), the one of the
