@@ -215,17 +215,23 @@ def test_skipped_frames_tell_the_model_one_step_passed_where_two_did() -> None:
 
 
 def test_a_hopeless_dataset_is_refused_by_the_gate(tmp_path: Path) -> None:
-    """Failure labels shuffled across frames: nothing in the observations predicts them, so V
-    cannot foresee a failure; fit writes the bundle marked weak, exits non-zero, and the checker
-    names the value metric."""
+    """Failure labels drawn independently of everything observed: which episodes fail, and
+    from which step on, is a coin and a die, so nothing in the frames (not where an episode
+    starts, not how long it has run) predicts them and V cannot foresee a failure; fit writes
+    the bundle marked weak, exits non-zero, and the checker names the value metric. (Labels
+    shuffled within each failing episode would not do: the failing episodes are still the ones
+    heading for the obstacle, and a linear margin learns that.)"""
     from tests.test_fit import _episodes, write_maniskill
     from training.cli import WEAK_EXIT
     from training.cli import main as training_main
 
-    eps = _episodes(n=16, steps=14, seed=3)
+    eps = _episodes(n=20, steps=14, seed=3)
     rng = np.random.default_rng(0)
     for e in eps:
-        e["fail"] = rng.permutation(e["fail"]) if e["fail"].any() else e["fail"]
+        fail = np.zeros(len(e["fail"]), dtype=bool)
+        if rng.random() < 0.5:
+            fail[rng.integers(3, len(fail)) :] = True
+        e["fail"] = fail
     data = write_maniskill(tmp_path / "hopeless.h5", eps)
     out = tmp_path / "bundle"
     code = training_main(["fit", "--data", str(data), "--out", str(out), "--preset", "tiny",
