@@ -35,7 +35,7 @@ from service.core.filters import SafetyFilter
 from service.core.latent import LatentModel
 from service.core.settings import FilterSettings
 from service.core.state import StepInput
-from service.runtime import DEFAULT_ACI_WINDOW
+from service.fronts.runtime import DEFAULT_ACI_WINDOW
 
 
 @dataclass(frozen=True)

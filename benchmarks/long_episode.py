@@ -26,7 +26,7 @@ import numpy as np
 import psutil
 
 from benchmarks.step_latency import machine_info
-from service.runtime import Runtime, ServiceConfig
+from service.fronts.runtime import Runtime, ServiceConfig
 from service.wire.codec import encode_body
 from service.wire.names import MSGPACK_TYPE
 

@@ -303,7 +303,7 @@ class DemoConfig:
 
 def wait_for_owners(sender: ZenohSender, robots: int, timeout: float = 20.0) -> list[str]:
     """Every robot's shard served, by the owner the live set says (the moves have settled)."""
-    from service.shards import assignment
+    from service.fronts.shards import assignment
     from service.wire.names import shard_of
 
     deadline = time.monotonic() + timeout

@@ -26,17 +26,17 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING
 
-from service.app import create_app
 from service.bundle.manifest import BundleError
 from service.core.settings import MAX_ERROR_STEPS
+from service.fronts.app import create_app
+from service.fronts.runtime import DEFAULT_ACI_WINDOW, Runtime, ServiceConfig
 from service.ops.collector import settle
 from service.ops.watchdog import Watchdog, WatchdogSettings, engine_probe
-from service.runtime import DEFAULT_ACI_WINDOW, Runtime, ServiceConfig
 from service.wire.names import ANY_ROBOT, ROBOT_PATTERN
 from service.wire.schema import FILTERS, MAX_OBS_AGE
 
 if TYPE_CHECKING:
-    from service.zenoh_endpoint import ZenohEndpoint
+    from service.fronts.zenoh_endpoint import ZenohEndpoint
 
 _ENDPOINT = re.compile(r"^(?P<proto>[a-z][a-z0-9+-]*)/(?P<addr>\S+)$")
 
@@ -331,7 +331,8 @@ def main(argv: list[str] | None = None) -> int:
     runtime.warm_up()
     endpoint = None
     if config.zenoh:
-        from service.zenoh_endpoint import ZenohEndpoint, ZenohSettings
+        from service.fronts.zenoh_endpoint import ZenohEndpoint
+        from service.fronts.zenoh_session import ZenohSettings
 
         settings = ZenohSettings(listen=config.zenoh_listen, connect=config.zenoh_connect,
                                  robot=config.robot, mode=config.zenoh_mode,
@@ -366,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
     watchdog.start()  # after start-up's own long pauses (the collector's settle above)
     try:
         if app is not None:
-            from service.http_server import HttpSettings, serve
+            from service.fronts.http_server import HttpSettings, serve
 
             print(f"skeptic: serving bundle {runtime.bundle.name} {runtime.bundle.version} on "
                   f"http://{config.host}:{config.port} "

@@ -17,8 +17,8 @@ import pytest
 from _pytest.mark.expression import Expression
 from fastapi.testclient import TestClient
 
-from service.app import create_app
-from service.runtime import Runtime, ServiceConfig
+from service.fronts.app import create_app
+from service.fronts.runtime import Runtime, ServiceConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 TOY = ROOT / "exported_models" / "toy"

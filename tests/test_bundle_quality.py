@@ -18,7 +18,7 @@ from fastapi.testclient import TestClient
 from service.bundle.check import check
 from service.bundle.manifest import BundleError
 from service.bundle.quality import QualityMetric, QualityRecord, explain
-from service.runtime import Runtime, ServiceConfig
+from service.fronts.runtime import Runtime, ServiceConfig
 from tests.conftest import ROOT, TOY, step_body
 
 

@@ -96,7 +96,8 @@ def test_the_demo_services_and_the_franka_profile(compose: dict[str, Any]) -> No
         elif "clients.drive" in argv(svc):
             assert "token:/run/skeptic:ro" in svc["volumes"], name
     entry = (ROOT / "docker" / "service-entrypoint.sh").read_text()
-    assert "service.auth --generate \"$SKEPTIC_TOKEN_FILE\"" in entry and 'exec "$@"' in entry
+    assert "service.fronts.auth --generate \"$SKEPTIC_TOKEN_FILE\"" in entry
+    assert 'exec "$@"' in entry
     assert 'ENTRYPOINT ["skeptic-entrypoint"]' in (ROOT / "docker" / "Dockerfile.service"
                                                   ).read_text()
 
@@ -199,8 +200,8 @@ def test_modules_exist_and_flags_parse(compose: dict[str, Any], monkeypatch: pyt
         assert (path / "__main__.py").is_file() or path.with_suffix(".py").is_file(), module
         top = module.split(".")[0]
         assert f"COPY {top}/" in dockerfile(svc).read_text(), f"{name}: {top}/ not in the image"
-        if module == "service.auth":
-            from service import auth
+        if module == "service.fronts.auth":
+            from service.fronts import auth
 
             assert "token:/run/skeptic" in svc["volumes"]
             with pytest.raises(SystemExit):  # the real parser: --generate is required

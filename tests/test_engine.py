@@ -30,8 +30,8 @@ from service.engine.cost import CostModel, LateGuard
 from service.engine.episodes import EpisodeStore, StoreConfig
 from service.engine.runner import Job
 from service.engine.scheduler import StepEngine
+from service.fronts.runtime import Runtime, ServiceConfig
 from service.ops.metrics import Metrics
-from service.runtime import Runtime, ServiceConfig
 from service.wire.errors import ProtocolError
 from service.wire.schema import StepRequest
 from service.wire.validation import CheckedStep, check_step

@@ -205,7 +205,7 @@ def test_the_model_info_of_a_k_step_bundle_encodes_for_every_transport(tmp_path:
     import json
     import shutil
 
-    from service.runtime import Runtime, ServiceConfig
+    from service.fronts.runtime import Runtime, ServiceConfig
     from service.wire.codec import decode_body, encode_body
     from service.wire.names import JSON_TYPE, MSGPACK_TYPE
 

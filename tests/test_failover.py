@@ -110,7 +110,7 @@ def test_failover_docker_kill(tmp_path: Path) -> None:
     from benchmarks.failover import Robot, audit_check, build_request, drive
     from clients.transport import HttpTransport, ZenohTransport
     from service.engine.audit import read_episode
-    from service.shards import assignment
+    from service.fronts.shards import assignment
     from service.wire.names import NUM_SHARDS, shard_of
 
     if not _daemon_answers():
@@ -319,7 +319,7 @@ def test_step_whose_header_names_another_episode_is_refused() -> None:
     """The proxy routed it by the header: it may have reached a worker that does not own it."""
     import json
 
-    from service.runtime import Runtime, ServiceConfig
+    from service.fronts.runtime import Runtime, ServiceConfig
     from service.wire.errors import ProtocolError
 
     rt = Runtime(ServiceConfig(bundle=BUNDLE))
@@ -341,7 +341,7 @@ def test_step_whose_header_names_another_episode_is_refused() -> None:
 
 def test_a_claim_is_due_when_it_has_stood_its_settle_time() -> None:
     """The ticker wakes at `due_at`, so a hand-over waits the settle time, not up to a tick more."""
-    from service.fleet import FleetSettings, ShardController
+    from service.fronts.fleet import FleetSettings, ShardController
 
     class Members:
         me, settings = "a", FleetSettings("f", shards=4, settle=0.1)
@@ -369,8 +369,9 @@ def test_serving_a_shard_starts_no_thread(monkeypatch: pytest.MonkeyPatch) -> No
     the thread that also answers the worker's other robots while it takes over a third of 64."""
     import zenoh
 
+    from service.fronts.zenoh_endpoint import ZenohEndpoint
+    from service.fronts.zenoh_session import ZenohSettings, session_config
     from service.wire.names import Keys
-    from service.zenoh_endpoint import ZenohEndpoint, ZenohSettings, session_config
     from tests.conftest import count_thread_starts
 
     session = zenoh.open(session_config(ZenohSettings()))

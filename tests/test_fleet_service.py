@@ -16,7 +16,7 @@ from clients.launch import ServiceProcess, free_port
 from clients.transport.zenoh import ZenohTransport
 from service.bundle.manifest import read_manifest
 from service.engine.audit import read_episode
-from service.runtime import body_limit
+from service.fronts.runtime import body_limit
 from tests.conftest import TOY, step_body
 
 pytestmark = pytest.mark.timeout(120)
@@ -254,7 +254,7 @@ def test_tokens_name_clients_that_own_their_episodes(make_client, tmp_path: Path
 
 
 def test_a_bad_token_file_is_refused_with_its_line(tmp_path: Path) -> None:
-    from service.auth import Tokens
+    from service.fronts.auth import Tokens
 
     f = tmp_path / "t"
     for text, why in (("", "empty"), ("a b c\n", ":1"), ("bad/name tok\n", "client name"),

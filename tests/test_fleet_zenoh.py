@@ -17,8 +17,8 @@ from clients.demo_fleet import Answer, FleetProcesses, ZenohSender, wait_for_own
 from clients.http import HttpClient
 from clients.launch import ServiceProcess
 from service.engine.audit import read_episode
-from service.fleet import FleetSettings, ShardController
-from service.shards import assignment
+from service.fronts.fleet import FleetSettings, ShardController
+from service.fronts.shards import assignment
 from service.wire.codec import encode_body
 from service.wire.names import NUM_SHARDS, shard_of
 from tests.conftest import TOY, step_body

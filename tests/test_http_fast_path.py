@@ -16,7 +16,7 @@ import msgpack
 import pytest
 
 from clients.launch import ServiceProcess
-from service.app import INLINE_PARSE_BYTES
+from service.fronts.step_route import INLINE_PARSE_BYTES
 from tests.conftest import TOY, step_body
 
 pytestmark = pytest.mark.timeout(120)

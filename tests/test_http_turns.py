@@ -18,7 +18,7 @@ from typing import Any
 import pytest
 import uvloop
 
-from service.http_server import _Intake, _Outbox
+from service.fronts.http_turns import Intake, Outbox
 
 LOOPS: dict[str, Callable[[], asyncio.AbstractEventLoop]] = {
     "asyncio": asyncio.new_event_loop, "uvloop": uvloop.new_event_loop}
@@ -70,7 +70,7 @@ def _burst(make_loop: Callable[[], asyncio.AbstractEventLoop],
 def _answers(per_turn: int, n: int) -> Callable[[asyncio.AbstractEventLoop, Work], None]:
     """A batch of n futures resolved together, their answers written through an outbox."""
     def start(loop: asyncio.AbstractEventLoop, work: Work) -> None:
-        box = _Outbox(loop, per_turn)
+        box = Outbox(loop, per_turn)
         futures: list[Future[int]] = [Future() for _ in range(n)]
         for f in futures:
             f.add_done_callback(lambda f: box.put(lambda _c, f: work(f.result()), None, f))
@@ -83,7 +83,7 @@ def _parses(budget: float, n: int) -> Callable[[asyncio.AbstractEventLoop, Work]
     """n screened steps put in an intake at once, each costing one unit of its fake clock."""
     def start(loop: asyncio.AbstractEventLoop, work: Work) -> None:
         units = [0.0]
-        intake = _Intake(loop, budget, clock=lambda: units[0])
+        intake = Intake(loop, budget, clock=lambda: units[0])
 
         def run(i: int, later: object) -> None:
             units[0] += 1.0
@@ -133,7 +133,7 @@ def test_answers_put_from_other_threads_all_arrive_in_each_threads_order() -> No
     got: list[tuple[int, int]] = []
     total = 4 * 500
     try:
-        box = _Outbox(loop, 4)
+        box = Outbox(loop, 4)
 
         def done(cycle: tuple[int, int], fut: Future[None]) -> None:
             got.append(cycle)

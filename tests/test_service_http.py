@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.app import create_app
 from service.engine.admission import OverloadedError
 from service.engine.audit import read_episode
-from service.http_server import Reply
-from service.runtime import Runtime, ServiceConfig
+from service.fronts.app import create_app
+from service.fronts.http_protocol import Reply
+from service.fronts.runtime import Runtime, ServiceConfig
 from service.wire.codec import decode_body, encode_body
 from service.wire.errors import ProtocolError
 from service.wire.names import JSON_TYPE
@@ -356,7 +356,7 @@ def test_refused_and_invalid_steps_leave_no_cycle_for_the_collector() -> None:
                 with _cyclic_garbage() as found:
                     for t in range(50):
                         out = route._fast(headers, body(100 + t), 0.0)
-                        if not isinstance(out, Reply | Future):  # parsed later (_Intake)
+                        if not isinstance(out, Reply | Future):  # parsed later (Intake)
                             out = out()
                         if isinstance(out, Future):
                             wait([out], timeout=10)

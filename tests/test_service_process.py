@@ -107,9 +107,9 @@ def test_cli_refuses_a_tampered_bundle(tmp_path: Path) -> None:
 def test_service_process_never_imports_torch() -> None:
     code = (
         "import sys, numpy as np\n"
-        "import service.__main__, service.app\n"
-        "from service.app import create_app\n"
-        "from service.runtime import Runtime, ServiceConfig\n"
+        "import service.__main__, service.fronts.app\n"
+        "from service.fronts.app import create_app\n"
+        "from service.fronts.runtime import Runtime, ServiceConfig\n"
         "from fastapi.testclient import TestClient\n"
         f"rt = Runtime(ServiceConfig(bundle={str(TOY)!r}))\n"
         "with TestClient(create_app(rt)) as c:\n"

@@ -12,8 +12,8 @@ import httpx
 from prometheus_client.parser import text_string_to_metric_families
 
 from clients.demo_fleet import FleetProcesses
+from service.fronts.shards import assignment
 from service.ops.metrics import Metrics
-from service.shards import assignment
 from service.wire.names import NUM_SHARDS
 from tests.conftest import TOY
 

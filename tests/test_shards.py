@@ -6,7 +6,7 @@ import random
 
 import pytest
 
-from service.shards import assignment, moves, owned, weight, winner
+from service.fronts.shards import assignment, moves, owned, weight, winner
 from service.wire.names import NUM_SHARDS, Keys, base_of, robot_of, shard_in, shard_of
 
 WORKERS = [f"w{i}" for i in range(5)]

@@ -30,9 +30,9 @@ from clients.transport import Pending, RateLoop, Transport, TransportError
 from clients.transport.zenoh import ZenohTransport, client_config
 from clients.transport.zenoh import content_type_of as client_content_type
 from service import __main__ as service_cli
+from service.wire.codec import content_type_of
 from service.wire.names import JSON_TYPE, MSGPACK_TYPE
 from service.wire.schema import Diagnostics, StepResponse
-from service.zenoh_endpoint import content_type_of
 from tests.conftest import ROOT, TOY, count_thread_starts, step_body
 
 pytestmark = pytest.mark.timeout(120)
@@ -689,8 +689,9 @@ class _Blocker:
 
 @pytest.fixture
 def in_process() -> Iterator[tuple[Any, Any, zenoh.Session]]:
-    from service.runtime import Runtime, ServiceConfig
-    from service.zenoh_endpoint import ZenohEndpoint, ZenohSettings
+    from service.fronts.runtime import Runtime, ServiceConfig
+    from service.fronts.zenoh_endpoint import ZenohEndpoint
+    from service.fronts.zenoh_session import ZenohSettings
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     rt = Runtime(ServiceConfig(bundle=TOY))

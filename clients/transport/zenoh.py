@@ -73,7 +73,7 @@ def client_config(connect: Sequence[str], *, mode: str = "peer", listen: Sequenc
                    '{"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}')
     if mode == "client":
         c.insert_json5("connect/timeout_ms", str(int(connect_timeout * 1000)))
-    # as the service's (service.zenoh_endpoint.ZenohSettings): a link that cannot take a
+    # as the service's (service.fronts.zenoh_session.ZenohSettings): a link that cannot take a
     # message that may not be dropped for 1 s is closed (zenoh's default: 5 s); a droppable one
     # (a step) waits 1 ms for room at most
     congestion = "transport/link/tx/queue/congestion_control"

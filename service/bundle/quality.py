@@ -4,7 +4,7 @@ the thresholds they were judged against, and the verdict that follows.
 The method stands on two signals a fit can get wrong without its loss showing it: the one-step
 prediction error e_t must rise when the world is not what the model imagined, and V must fall
 before a failure. `training` measures both on episodes the fit never trained on and writes this
-block; the checker (service/bundle/check.py) and the service (service/runtime.py) read it. A
+block; the checker (service/bundle/check.py) and the service (service/fronts/runtime.py) read it. A
 weak bundle is refused unless the operator allows it, and then every surface says so. A bundle
 written before the block existed has no verdict: it is *unknown*, never taken as good.
 """

@@ -88,11 +88,11 @@ def generate(path: Path) -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m service.auth --generate FILE`: a token file for a deployment (compose's init
-    container shares it with the service and the robots through a volume)."""
+    """`python -m service.fronts.auth --generate FILE`: a token file for a deployment
+    (compose's init container shares it with the service and the robots through a volume)."""
     import argparse
 
-    p = argparse.ArgumentParser(prog="python -m service.auth", description=main.__doc__)
+    p = argparse.ArgumentParser(prog="python -m service.fronts.auth", description=main.__doc__)
     p.add_argument("--generate", type=Path, required=True, metavar="FILE")
     p.add_argument("--mode", type=lambda s: int(s, 8), default=None,
                    help="file mode to set afterwards, octal (e.g. 0644 for a shared volume)")

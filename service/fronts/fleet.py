@@ -11,7 +11,7 @@ machine lost without a FIN: after the zenoh lease, `transport/link/tx/lease`).
 
 Why claims as well as members: a shard must never be served by two workers at once, or one
 robot's consecutive steps could alternate between two episode states. Rendezvous hashing over
-the members (`service.shards`) says who should own a shard, but two workers' views of the
+the members (`service.fronts.shards`) says who should own a shard, but two workers' views of the
 members can differ for a moment. So a worker serves shard k only after it claimed k while nobody
 else did and `settle` seconds passed without an out-weighing rival claim; and a worker that
 stops owning k first stops taking k's steps, answers the ones it admitted, forgets their
@@ -35,7 +35,7 @@ from typing import Any
 
 import zenoh
 
-from service.shards import moves
+from service.fronts.shards import moves
 from service.wire.names import NUM_SHARDS, fleet_prefix
 
 log = logging.getLogger("skeptic.fleet")

@@ -8,9 +8,10 @@ weight), about 1/N of them; a worker that joins takes about 1/(N+1), from every 
 little. That minimal movement is why rendezvous hashing rather than shard = hash % N.
 
 Views of the live set can differ for a moment (liveliness news travels), so owning is a claim
-(`service.fleet`): a worker serves a shard only once it holds the shard's claim and no other live
-worker does. `moves` says what to claim and release given one worker's view; conflicting claims
-are settled by the same weight (`winner`), which needs no agreement on the live set.
+(`service.fronts.fleet`): a worker serves a shard only once it holds the shard's claim and no
+other live worker does. `moves` says what to claim and release given one worker's view;
+conflicting claims are settled by the same weight (`winner`), which needs no agreement on the live
+set.
 """
 
 from __future__ import annotations

@@ -1,7 +1,9 @@
-"""The runtime both faces serve: the verified bundle, the filter, the episodes and the engine.
+"""The runtime both fronts serve: the verified bundle, the filter, the episodes and the engine.
 
-`service.app` (HTTP) and `service.zenoh_endpoint` build on one `Runtime`, so an episode can step
-over either transport and every step goes through the one step engine.
+`service.fronts.app` (HTTP) and `service.fronts.zenoh_endpoint` build on one `Runtime`, so an
+episode can step over either transport and every step goes through the one step engine. It is
+the fronts' shared part (it parses and checks a step's body, checks a token, answers /model and
+/health), so it lives with them: the engine below it knows nothing of bodies or tokens.
 """
 
 from __future__ import annotations
@@ -16,7 +18,6 @@ from typing import Any
 
 import numpy as np
 
-from service.auth import Tokens
 from service.bundle.loader import Bundle, SessionOptions
 from service.bundle.manifest import BundleError, Manifest
 from service.bundle.quality import explain
@@ -29,6 +30,7 @@ from service.engine.config import EngineConfig
 from service.engine.episodes import EpisodeStore, StoreConfig
 from service.engine.runner import Answer
 from service.engine.scheduler import StepEngine
+from service.fronts.auth import Tokens
 from service.ops.collector import YOUNG_THRESHOLD
 from service.ops.metrics import Metrics
 from service.wire.errors import ProtocolError
@@ -111,11 +113,12 @@ class ServiceConfig:
     http: bool = True
     """Serve HTTP (uvicorn); off with --no-http for a zenoh-only service."""
     fast_path: bool = True
-    """Small POST /step requests answered from the HTTP parser's callbacks (service.http_server)."""
+    """Small POST /step requests answered from the HTTP parser's callbacks
+    (service.fronts.http_protocol)."""
     answers_per_turn: int = 4
-    """Fast-path answers written per turn of the event loop (service.http_server._Outbox)."""
+    """Fast-path answers written per turn of the event loop (service.fronts.http_turns.Outbox)."""
     parse_ms_per_turn: float = 1.0
-    """Milliseconds a turn of the event loop parsing fast-path steps (_Intake)."""
+    """Milliseconds a turn of the event loop parsing fast-path steps (Intake)."""
     gc_freeze: bool = True
     """Freeze what start-up built out of the garbage collector's scans (service.ops.collector)."""
     gc_young_threshold: int = YOUNG_THRESHOLD
@@ -127,15 +130,16 @@ class ServiceConfig:
     robot: str = "robot"
     """The zenoh key space is skeptic/<robot>/...; '*' serves every robot's."""
     fleet: str | None = None
-    """Join this zenoh fleet: serve the shards this worker owns (service.fleet)."""
+    """Join this zenoh fleet: serve the shards this worker owns (service.fronts.fleet)."""
     fleet_worker: str | None = None
     """This worker's name in the fleet and in every answer's `owner` (None: its zenoh
     session id in a fleet, else HOST:PORT)."""
     zenoh_lease_ms: int = 1000
     """zenoh's lease: how long the router waits on a silent session before it drops it and
-    its tokens (service.zenoh_endpoint.ZenohSettings.lease_ms)."""
+    its tokens (service.fronts.zenoh_session.ZenohSettings.lease_ms)."""
     fleet_settle: float = 0.15
-    """Seconds a fresh shard claim stands unchallenged before it is served (service.fleet)."""
+    """Seconds a fresh shard claim stands unchallenged before it is served
+    (service.fronts.fleet)."""
     stall_timeout: float = 0.3
     """Seconds without progress, work waiting, before the watchdog withdraws the worker."""
     rejoin_after: float = 2.0
