@@ -31,8 +31,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from service.bundle.quality import EpisodeTrace, auroc, value_auroc
-from training.fit_quality import skip_frame_errors
+from service.bundle.quality import auroc
+from training.fit_quality import margin_auroc, skip_frame_errors
 from training.latent_norm import NORM_KINDS, fold, residual_whitening
 from training.margin import MarginFitConfig, fit_linear_margin, fit_margin
 from training.pipeline import (
@@ -83,16 +83,12 @@ def ablate(t: RecordedTask, raw: RSSM) -> list[dict[str, Any]]:
     return rows
 
 
-@torch.no_grad()
-def _margin_auroc(model: RSSM, head: nn.Module, t: RecordedTask, split: Recording,
-                  horizon: int) -> float:
-    traces = []
-    for (h, post, _), fail in zip(filtered_episodes(model, t, split), t.failures(split),
-                                  strict=True):
-        lz = head(torch.cat([h, post], -1)).squeeze(-1).numpy()
-        z = np.zeros(len(lz))
-        traces.append(EpisodeTrace(errors=z, value=lz, intervened=z.astype(bool), fail=fail))
-    return value_auroc(traces, horizon)
+def _auroc(model: RSSM, head: nn.Module, t: RecordedTask, split: Recording) -> float:
+    keep, model.margin_head = model.margin_head, head
+    try:
+        return margin_auroc(model, t.episode_inputs(split), t.failures(split), t.p.gate.horizon)
+    finally:
+        model.margin_head = keep
 
 
 def margin_heads(t: RecordedTask, model: RSSM, test: Recording | None) -> list[dict[str, Any]]:
@@ -115,11 +111,10 @@ def margin_heads(t: RecordedTask, model: RSSM, test: Recording | None) -> list[d
             stats = fit_margin(head, x, y, cfg, progress=False)
         row: dict[str, Any] = {"head": kind, "train_mae": stats["mae"],
                                "ridge": stats.get("ridge", ""),
-                               "auroc validation": _margin_auroc(model, head, t,
-                                                                 t.recordings["validation"],
-                                                                 p.gate.horizon)}
+                               "auroc validation": _auroc(model, head, t,
+                                                          t.recordings["validation"])}
         if test is not None:
-            row["auroc test"] = _margin_auroc(model, head, t, test, p.gate.horizon)
+            row["auroc test"] = _auroc(model, head, t, test)
         rows.append(row)
     return rows
 

@@ -163,6 +163,21 @@ def replay(model: RSSM, value: nn.Module, episode: EpisodeInputs, fail: np.ndarr
     return Replay(intervened=intervened, fail=np.asarray(fail[:T], dtype=bool), **out)
 
 
+@torch.no_grad()
+def margin_auroc(model: RSSM, episodes: Iterable[EpisodeInputs], fails: Iterable[np.ndarray],
+                 horizon: int) -> float:
+    """value_auroc with the margin l at the posterior features in place of V: what the value's
+    backups start from, so a V below it says the value lost what the margin knew."""
+    traces = []
+    for (image, proprio, action), fail in zip(episodes, fails, strict=True):
+        h, post, _ = filter_means(model, image, proprio, action)
+        lz = model.margin_head(torch.cat([h, post], -1)).squeeze(-1).numpy()
+        z = np.zeros(len(lz))
+        traces.append(EpisodeTrace(errors=z, value=lz, intervened=z.astype(bool),
+                                   fail=np.asarray(fail[: len(lz)], dtype=bool)))
+    return value_auroc(traces, horizon)
+
+
 def _nan_to_none(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 

@@ -48,7 +48,7 @@ class MarginFitConfig:
     episodes, which an MLP memorises: on PushCube's held-out episodes the MLP head ranked the
     frames before failures at AUROC 0.61, the cross-validated linear one at 0.80
     (docs/results/fit.md)."""
-    ridge: tuple[float, ...] = (1.0, 10.0, 100.0, 1000.0, 10000.0)
+    ridge: tuple[float, ...] = (1.0, 10.0, 100.0, 1e3, 1e4, 1e5)
     """Ridge penalties tried (on standardised features, per sample weight summing to N)."""
     folds: int = 5
 

@@ -44,6 +44,7 @@ from training.fit_quality import (
     GateThresholds,
     calibrated_delta,
     gate,
+    margin_auroc,
     replay,
     skip_frame_errors,
 )
@@ -341,6 +342,9 @@ class RecordedTask(Task):
         res: dict[str, Any] = {"transitions": len(e_nom), "e_nominal_mean": float(e_nom.mean()),
                                "e_nominal_p90": float(np.quantile(e_nom, 0.9)), **figures,
                                "intervention_threshold": delta_record,
+                               "margin_auroc": margin_auroc(model, self.episode_inputs(val),
+                                                            self.failures(val),
+                                                            p.gate.horizon),
                                "verdict": record.verdict}
         self.log("quality: " + json.dumps(res, default=float))
         return res
