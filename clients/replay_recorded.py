@@ -12,8 +12,10 @@ with an intervention in the `--horizon` steps before them.
         --data runs/push_cube/data/test_*.h5 --shift runs/push_cube/data/shift_*.h5 \
         --json docs/results/push_cube_heldout.json
 
-The reader is `fit`'s own (numpy and h5py only, no torch), so the frames and the failure labels
-are exactly the ones a fit of the same files would see.
+The reader is `fit`'s own (numpy and h5py only, no torch), with the keys the bundle was fitted
+on (its manifest's `training.metrics.read`: which cameras, which state arrays), so the frames and
+the failure labels are exactly the ones a fit of the same files would see. `--traces OUT.npz`
+keeps every step's e_t, V and decision for a closer look.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import argparse
 import json
 import sys
 import uuid
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -84,6 +86,17 @@ def skip_recording(rec: Recording, every: int) -> Recording:
                      episode_ids=list(rec.episode_ids))
 
 
+def fitted_read_options(manifest: dict[str, Any]) -> ReadOptions:
+    """How the bundle's `fit` read its recordings (cameras, state keys, action, failure); a
+    bundle without that record was read with the defaults."""
+    read_record = (manifest.get("training", {}).get("metrics", {}) or {}).get("read") or {}
+    known = {f for f in ReadOptions.__dataclass_fields__ if f not in ("progress", "privileged",
+                                                                       "distance")}
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in read_record.items()
+          if k in known}
+    return ReadOptions(progress=False, **kw)
+
+
 def _observation(rec: Recording, k: int) -> dict[str, Any]:
     obs: dict[str, Any] = {name: frames[k] for name, frames in rec.cameras.items()}
     obs["state"] = rec.state[k].astype(np.float32)
@@ -115,10 +128,12 @@ def replay_episodes(client: HttpClient, rec: Recording, filter_name: str,
 
 
 def measure(client: HttpClient, nominal: Recording, shift: Recording, filter_name: str,
-            horizon: int) -> HeldOut:
+            horizon: int, traces_out: Path | None = None) -> HeldOut:
     bundle = client.model()
     traces = replay_episodes(client, nominal, filter_name, "heldout")
     shifted = replay_episodes(client, shift, filter_name, "shift")
+    if traces_out is not None:
+        save_traces(traces_out, traces, shifted)
     return HeldOut(
         episodes=len(traces), failing=sum(t.first_failure is not None for t in traces),
         shift_episodes=len(shifted), steps=sum(len(t.value) for t in traces + shifted),
@@ -147,13 +162,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=int, default=10)
     p.add_argument("--allow-weak-bundle", action="store_true",
                    help="start the service on a weak bundle (to measure it)")
+    p.add_argument("--state", nargs="+", default=None, metavar="KEY",
+                   help="state keys (default: the ones the bundle was fitted on)")
     p.add_argument("--json", type=Path, default=None, help="write the figures here")
+    p.add_argument("--traces", type=Path, default=None,
+                   help="every step's e_t, V, decision and failure label (.npz)")
     return p
+
+
+def save_traces(path: Path, nominal: list[EpisodeTrace], shifted: list[EpisodeTrace]) -> None:
+    """The replays, flat, with each step's episode and time index."""
+    out: dict[str, np.ndarray] = {}
+    for name, traces in (("nominal", nominal), ("shift", shifted)):
+        if not traces:
+            continue
+        out[f"{name}_episode"] = np.concatenate([np.full(len(t.value), i)
+                                                 for i, t in enumerate(traces)])
+        out[f"{name}_t"] = np.concatenate([np.arange(len(t.value)) for t in traces])
+        for field_name in ("errors", "value", "intervened", "fail"):
+            out[f"{name}_{field_name}"] = np.concatenate([getattr(t, field_name)
+                                                          for t in traces])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **out)
 
 
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     opts = ReadOptions(progress=False)
+    if a.bundle is not None:
+        opts = fitted_read_options(json.loads((a.bundle / "manifest.json").read_text()))
+    if a.state:
+        opts = replace(opts, state=tuple(a.state))
     nominal = concat([read(p, opts) for p in a.data])
     if a.skip_frames is not None and a.skip_frames < 2:
         raise SystemExit(f"error: --skip-frames must be >= 2, got {a.skip_frames}")
@@ -165,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
                              if a.allow_weak_bundle else []).start()
     try:
         with HttpClient(svc.url if svc else a.url, timeout=30.0, packed_arrays=True) as c:
-            res = measure(c, nominal, shift, a.filter, a.horizon)
+            res = measure(c, nominal, shift, a.filter, a.horizon, a.traces)
     except ServiceError as e:
         print(f"error: the service refused a step: {e}", file=sys.stderr)
         return 1

@@ -361,8 +361,13 @@ def test_the_gate_measures_what_the_service_answers(tmp_path: Path) -> None:
         {"pos": e["pos"][::2], "rgb": e["rgb"][::2], "actions": e["actions"][::2],
          "fail": e["fail"][1::2]} for e in (eps[i] for i in val_idx)])
     code = replay_main(["--bundle", str(out), "--data", str(held), "--shift", str(shifted),
-                        "--allow-weak-bundle", "--json", str(tmp_path / "h.json")])
+                        "--allow-weak-bundle", "--json", str(tmp_path / "h.json"),
+                        "--traces", str(tmp_path / "h.npz")])
     got = json.loads((tmp_path / "h.json").read_text())
+    traces = np.load(tmp_path / "h.npz")
+    assert len(traces["nominal_value"]) + len(traces["shift_value"]) == got["steps"]
+    assert traces["nominal_episode"].max() + 1 == got["episodes"]
+    assert traces["nominal_fail"].dtype == bool
     assert code == (0 if all(got["pass"].values()) else 3)
     assert got["episodes"] == len(val_idx) and got["steps"] > 0
     gate = {x.name: x.value for x in m.quality.metrics}
@@ -373,6 +378,20 @@ def test_the_gate_measures_what_the_service_answers(tmp_path: Path) -> None:
             assert got[name] == pytest.approx(gate[name], abs=0.1), name
     # the synthetic shift fit gates on is the frames-skipped file replayed here
     assert got["error_auroc"] == pytest.approx(gate["error_auroc"], abs=0.05)
+
+
+def test_the_replay_reads_recordings_with_the_keys_the_bundle_was_fitted_on() -> None:
+    """A bundle fitted on two state arrays is replayed with both, not the reader's default."""
+    from clients.replay_recorded import fitted_read_options
+
+    manifest = {"training": {"metrics": {"read": {
+        "cameras": ["base_camera"], "state": ["obs/agent/qpos", "obs/agent/qvel"],
+        "action": "", "failure": "fail", "distance": "d", "privileged": ["p"]}}}}
+    opts = fitted_read_options(manifest)
+    assert opts.state == ("obs/agent/qpos", "obs/agent/qvel")
+    assert opts.cameras == ("base_camera",) and opts.failure == "fail"
+    assert opts.distance is None and opts.privileged == ()  # training targets, not inputs
+    assert fitted_read_options({"training": {}}).state is None  # older bundles: the defaults
 
 
 @pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="needs a CUDA device")
