@@ -10,7 +10,8 @@
 # the simulator does and Compose v1's --abort-on-container-exit stops the stack only at its end. `docker compose --profile franka up` adds the Franka
 # pair once exported_models/franka exists. Every zenoh endpoint is explicit (tcp/zenoh:7447):
 # multicast scouting is off everywhere, since container networks drop multicast. The service and
-# the simulators are zenoh clients of the router (--zenoh-mode client). Without Docker, the same
+# the simulators are zenoh clients of the router (--zenoh-mode client; the services share
+# docker/skeptic/stack.toml, mounted and passed with --config). Without Docker, the same
 # scenario is one command: python -m clients.demo_compose --bundle exported_models/dubins
 #
 # `docker compose --profile fleet up` adds a fleet (docs/deploy.md): two workers sharing robots by
@@ -58,29 +59,20 @@ services:
       - python
       - -m
       - service
+      - --config
+      - /etc/skeptic/stack.toml
       - --bundle
       - exported_models/dubins
-      - --trusted-key
-      - keys/skeptic-bundles.pub
-      - --host
-      - 0.0.0.0
-      - --port
-      - "8000"
-      - --zenoh-connect
-      - tcp/zenoh:7447
-      - --zenoh-mode
-      - client
       - --robot
       - dubins
       - --log-dir
       - /data/audit
-      - --token-file
-      - /run/skeptic/token
     ports:
       - "127.0.0.1:8080:8000"   # HTTP: http://127.0.0.1:8080/docs
     volumes:
       - audit:/data/audit
       - token:/run/skeptic   # writes the token on first start
+      - ./docker/skeptic/stack.toml:/etc/skeptic/stack.toml:ro
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health/ready', timeout=2)"]
       interval: 5s
@@ -149,29 +141,20 @@ services:
       - python
       - -m
       - service
+      - --config
+      - /etc/skeptic/stack.toml
       - --bundle
       - exported_models/franka
-      - --trusted-key
-      - keys/skeptic-bundles.pub
-      - --host
-      - 0.0.0.0
-      - --port
-      - "8000"
-      - --zenoh-connect
-      - tcp/zenoh:7447
-      - --zenoh-mode
-      - client
       - --robot
       - franka
       - --log-dir
       - /data/audit
-      - --token-file
-      - /run/skeptic/token
     ports:
       - "127.0.0.1:8081:8000"
     volumes:
       - audit:/data/audit
       - token:/run/skeptic   # writes the token on first start
+      - ./docker/skeptic/stack.toml:/etc/skeptic/stack.toml:ro
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health/ready', timeout=2)"]
       interval: 5s
@@ -239,29 +222,20 @@ services:
       - python
       - -m
       - service
+      - --config
+      - /etc/skeptic/stack.toml
       - --bundle
       - exported_models/dubins
-      - --trusted-key
-      - keys/skeptic-bundles.pub
-      - --host
-      - 0.0.0.0
-      - --port
-      - "8000"
-      - --zenoh-connect
-      - tcp/zenoh:7447
-      - --zenoh-mode
-      - client
       - --fleet
       - dubins
       - --fleet-worker
       - worker-1
       - --log-dir
       - /data/audit/worker-1
-      - --token-file
-      - /run/skeptic/token
     volumes:
       - audit:/data/audit
       - token:/run/skeptic   # writes the token on first start
+      - ./docker/skeptic/stack.toml:/etc/skeptic/stack.toml:ro
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health/ready', timeout=2)"]
       interval: 5s
@@ -285,29 +259,20 @@ services:
       - python
       - -m
       - service
+      - --config
+      - /etc/skeptic/stack.toml
       - --bundle
       - exported_models/dubins
-      - --trusted-key
-      - keys/skeptic-bundles.pub
-      - --host
-      - 0.0.0.0
-      - --port
-      - "8000"
-      - --zenoh-connect
-      - tcp/zenoh:7447
-      - --zenoh-mode
-      - client
       - --fleet
       - dubins
       - --fleet-worker
       - worker-2
       - --log-dir
       - /data/audit/worker-2
-      - --token-file
-      - /run/skeptic/token
     volumes:
       - audit:/data/audit
       - token:/run/skeptic   # writes the token on first start
+      - ./docker/skeptic/stack.toml:/etc/skeptic/stack.toml:ro
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health/ready', timeout=2)"]
       interval: 5s

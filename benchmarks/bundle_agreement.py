@@ -33,9 +33,8 @@ from clients.replay import ReplayEpisode
 from service.bundle.loader import Bundle
 from service.core.filters import SafetyFilter
 from service.core.latent import LatentModel
-from service.core.settings import FilterSettings
+from service.core.settings import DEFAULT_ACI_WINDOW, FilterSettings
 from service.core.state import StepInput
-from service.fronts.runtime import DEFAULT_ACI_WINDOW
 
 
 @dataclass(frozen=True)

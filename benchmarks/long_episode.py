@@ -26,7 +26,8 @@ import numpy as np
 import psutil
 
 from benchmarks.step_latency import machine_info
-from service.fronts.runtime import Runtime, ServiceConfig
+from service.fronts.runtime import Runtime
+from service.fronts.settings_sources import settings_of
 from service.wire.codec import encode_body
 from service.wire.names import MSGPACK_TYPE
 
@@ -35,8 +36,8 @@ CHECKPOINTS = (100, 1_000, 10_000, 100_000, 1_000_000)
 
 def run(bundle: Path, steps: int, log_dir: Path | None, window: int,
         pgd: tuple[int | None, int | None] = (None, None)) -> dict[str, Any]:
-    rt = Runtime(ServiceConfig(bundle=bundle, log_dir=log_dir, aci_window=window,
-                               pgd_steps=pgd[0], pgd_restarts=pgd[1]))
+    rt = Runtime(settings_of(bundle=bundle, log_dir=log_dir, aci_window=window,
+                             pgd_steps=pgd[0], pgd_restarts=pgd[1]))
     rt.warm_up()
     m = rt.bundle.manifest
     if [o.name for o in m.observation] != ["state"]:

@@ -18,7 +18,8 @@ from _pytest.mark.expression import Expression
 from fastapi.testclient import TestClient
 
 from service.fronts.app import create_app
-from service.fronts.runtime import Runtime, ServiceConfig
+from service.fronts.runtime import Runtime
+from service.fronts.settings_sources import settings_of
 
 ROOT = Path(__file__).resolve().parents[1]
 TOY = ROOT / "exported_models" / "toy"
@@ -66,13 +67,13 @@ def toy_bundle() -> Path:
 
 @pytest.fixture
 def make_client(tmp_path: Path) -> Iterator[Callable[..., TestClient]]:
-    """Build a TestClient over a fresh Runtime; keyword arguments go to ServiceConfig."""
+    """Build a TestClient over a fresh Runtime; keyword arguments: flat settings (settings_of)."""
     clients: list[TestClient] = []
 
     def make(**kw: object) -> TestClient:
         kw.setdefault("bundle", TOY)
         kw.setdefault("log_dir", tmp_path / "audit")
-        runtime = Runtime(ServiceConfig(**kw))  # type: ignore[arg-type]
+        runtime = Runtime(settings_of(**kw))  # type: ignore[arg-type]
         c = TestClient(create_app(runtime), raise_server_exceptions=False)
         c.__enter__()
         clients.append(c)

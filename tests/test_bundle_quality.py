@@ -18,7 +18,8 @@ from fastapi.testclient import TestClient
 from service.bundle.check import check
 from service.bundle.manifest import BundleError
 from service.bundle.quality import QualityMetric, QualityRecord, explain
-from service.fronts.runtime import Runtime, ServiceConfig
+from service.fronts.runtime import Runtime
+from service.fronts.settings_sources import settings_of
 from tests.conftest import ROOT, TOY, step_body
 
 
@@ -81,7 +82,7 @@ def test_the_checker_passes_a_usable_bundle_and_warns_on_an_unknown_one(tmp_path
 def test_the_service_refuses_a_weak_bundle_without_the_operators_word(tmp_path: Path) -> None:
     b = _with_quality(tmp_path, WEAK)
     with pytest.raises(BundleError, match="--allow-weak-bundle") as e:
-        Runtime(ServiceConfig(bundle=b))
+        Runtime(settings_of(bundle=b))
     assert "error_auroc = 0.53" in str(e.value)
 
 

@@ -44,9 +44,9 @@ def test_freezing_moves_what_is_alive_out_of_the_scans(unfrozen: None) -> None:
 
 def test_the_service_freezes_by_default_and_can_be_told_not_to() -> None:
     d = parse_args(["--bundle", TOY])
-    assert d.gc_freeze is True and d.gc_young_threshold == YOUNG_THRESHOLD > 700
+    assert d.process.gc_freeze is True and d.process.gc_young_threshold == YOUNG_THRESHOLD > 700
     c = parse_args(["--bundle", TOY, "--no-gc-freeze", "--gc-young-threshold", "0"])
-    assert c.gc_freeze is False and c.gc_young_threshold == 0
+    assert c.process.gc_freeze is False and c.process.gc_young_threshold == 0
     with pytest.raises(SystemExit):
         parse_args(["--bundle", TOY, "--gc-young-threshold", "-1"])
 

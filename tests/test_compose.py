@@ -20,6 +20,7 @@ import zenoh
 
 from clients import drive
 from service import __main__ as service_cli
+from service.fronts.settings import ServiceSettings
 from tests.conftest import ROOT
 
 COMPOSE = ROOT / "docker-compose.yml"
@@ -208,16 +209,18 @@ def test_modules_exist_and_flags_parse(compose: dict[str, Any], monkeypatch: pyt
                 auth.main([])
             continue
         if module == "service":
-            i = args.index("--token-file")  # the volume exists only in the stack
-            assert args[i + 1] == "/run/skeptic/token", f"{name} serves without the token"
-            args = [*args[:i + 1], str(token_file), *args[i + 2:]]
-            c = service_cli.parse_args(args)
-            assert c.host == "0.0.0.0" and c.http and c.zenoh_connect == (ROUTER,)
-            assert not c.zenoh_multicast and not c.zenoh_listen and c.zenoh_mode == "client"
+            c = service_settings(svc, token_file)
+            assert c.http.host == "0.0.0.0" and c.http.enabled
+            z = c.zenoh
+            assert z.connect == (ROUTER,) and not z.multicast and not z.listen
+            assert z.mode == "client"
+            assert c.bundle.trusted_key == Path("keys/skeptic-bundles.pub")
+            assert (ROOT / c.bundle.trusted_key).is_file()
             if not in_profile(svc):
-                assert (ROOT / c.bundle / "manifest.json").is_file(), c.bundle
+                assert c.bundle.path is not None
+                assert (ROOT / c.bundle.path / "manifest.json").is_file(), c.bundle.path
             test = " ".join(svc["healthcheck"]["test"])
-            assert f"127.0.0.1:{c.port}/health/ready" in test
+            assert f"127.0.0.1:{c.http.port}/health/ready" in test
         elif module == "clients.drive":
             if in_profile(svc):
                 # an env not registered yet (franka): check every other flag today
@@ -246,6 +249,26 @@ def test_modules_exist_and_flags_parse(compose: dict[str, Any], monkeypatch: pyt
     assert {"service", "clients.drive"} <= seen
 
 
+def service_settings(svc: dict[str, Any], token_file: Path) -> ServiceSettings:
+    """A service container's settings as the process resolves them: its command line, its
+    environment and the config file it mounts (the host's copy), with the stack's token volume
+    replaced by `token_file` (it exists only in the stack)."""
+    run = python_module(argv(svc))
+    assert run is not None and run[0] == "service"
+    args = list(run[1])
+    env = {k: str(v) for k, v in svc.get("environment", {}).items()}
+    assert env.get("SKEPTIC_TOKEN_FILE") == "/run/skeptic/token", "serves without the token"
+    env["SKEPTIC_TOKEN_FILE"] = str(token_file)
+    mounts = {m.split(":")[1]: m.split(":")[0] for m in svc.get("volumes", [])
+              if m.startswith("./")}
+    i = args.index("--config")
+    assert args[i + 1] in mounts, f"--config {args[i + 1]} is not mounted"
+    args[i + 1] = str(ROOT / mounts[args[i + 1]])
+    c = service_cli.parse_args(args, env)
+    assert c.access.token_file == token_file
+    return c
+
+
 def _fleet_of(compose: dict[str, Any], name: str) -> str | None:
     run = python_module(argv(services(compose)[name]))
     assert run is not None
@@ -271,21 +294,18 @@ def test_the_fleet_profile_and_its_proxy_configuration(compose: dict[str, Any],
     assert fleet == ["worker-1", "worker-2", "proxy", "sim-fleet-1", "sim-fleet-2"]
     workers = {}
     for n in ("worker-1", "worker-2"):
-        run = python_module(argv(s[n]))
-        assert run is not None and run[0] == "service"
-        args = run[1]
-        i = args.index("--token-file")
-        c = service_cli.parse_args([*args[:i + 1], str(tmp_path / "token"), *args[i + 2:]])
-        assert c.fleet == "dubins" and c.zenoh_connect == (ROUTER,)
+        c = service_settings(s[n], tmp_path / "token")
+        assert c.zenoh.fleet == "dubins" and c.zenoh.connect == (ROUTER,)
         workers[n] = c
-    assert len({c.fleet_worker for c in workers.values()}) == 2
-    assert len({c.log_dir for c in workers.values()}) == 2  # one audit folder per process
+    assert len({c.zenoh.fleet_worker for c in workers.values()}) == 2
+    assert len({c.audit.log_dir for c in workers.values()}) == 2  # one audit folder a process
     assert set(s["proxy"]["depends_on"]) == set(workers)
     assert any(p.endswith(f":{PROXY_PORT}") for p in s["proxy"]["ports"])
     df = dockerfile(s["proxy"])
     assert "apt-get install" in df.read_text() and "haproxy" in df.read_text()
     conf, errors = copies(df)
-    want = compose_haproxy([f"{n}:{c.port}" for n, c in workers.items()], port=PROXY_PORT)
+    want = compose_haproxy([f"{n}:{c.http.port}" for n, c in workers.items()],
+                          port=PROXY_PORT)
     assert (ROOT / conf).read_text() == want
     assert f"/etc/haproxy/skeptic/{Path(errors).name}" in want  # the errorfile it names
     assert "/etc/haproxy/skeptic/skeptic.cfg" in df.read_text()

@@ -30,7 +30,8 @@ from service.engine.cost import CostModel, LateGuard
 from service.engine.episodes import EpisodeStore, StoreConfig
 from service.engine.runner import Job
 from service.engine.scheduler import StepEngine
-from service.fronts.runtime import Runtime, ServiceConfig
+from service.fronts.runtime import Runtime
+from service.fronts.settings_sources import settings_of
 from service.ops.metrics import Metrics
 from service.wire.errors import ProtocolError
 from service.wire.schema import StepRequest
@@ -537,7 +538,7 @@ def test_a_screened_step_naming_its_own_deadline_is_checked_on_it() -> None:
 
 
 def test_an_invalid_screened_body_gives_its_place_back() -> None:
-    rt = Runtime(ServiceConfig(bundle=TOY))
+    rt = Runtime(settings_of(bundle=TOY))
     try:
         assert rt.engine.precheck(hold=True) is None and rt.engine._screened == 1
         with pytest.raises(ProtocolError):
@@ -693,7 +694,7 @@ def test_aci_window_bounds_the_episode_state() -> None:
         Bundle.load(TOY).manifest.filter.model_copy(update={"window": 8}), max_window=16)
     assert small.aci.window == 8
     assert ACIConfig(window=16).window == 16
-    with pytest.raises(ValueError, match="max_window"):
+    with pytest.raises(ValueError, match="aci_window"):
         FilterSettings.from_defaults(Bundle.load(TOY).manifest.filter, max_window=0)
 
 
@@ -836,11 +837,13 @@ def test_the_cli_sets_the_late_guard_the_parse_budget_and_the_keep_alive() -> No
     from service.__main__ import parse_args
 
     default = parse_args(["--bundle", str(TOY)])
-    assert default.late_target == EngineConfig.late_target and default.parse_ms_per_turn == 1.0
-    assert default.late_quiet_s == 1.0 and default.keep_alive == 5.0
+    assert default.engine.late_target == EngineConfig.late_target
+    assert default.http.parse_ms_per_turn == 1.0
+    assert default.engine.late_quiet_s == 1.0 and default.http.keep_alive == 5.0
     c = parse_args(["--bundle", str(TOY), "--late-target", "0.01", "--parse-ms-per-turn", "0.5",
                     "--late-cap-ms", "30", "--late-quiet-s", "2", "--keep-alive", "2"])
-    assert c.late_target == 0.01 and c.parse_ms_per_turn == 0.5 and c.keep_alive == 2.0
+    assert c.engine.late_target == 0.01 and c.http.parse_ms_per_turn == 0.5
+    assert c.http.keep_alive == 2.0
     rt = Runtime(c)
     try:
         late = rt.engine.late

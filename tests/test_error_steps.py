@@ -205,7 +205,8 @@ def test_the_model_info_of_a_k_step_bundle_encodes_for_every_transport(tmp_path:
     import json
     import shutil
 
-    from service.fronts.runtime import Runtime, ServiceConfig
+    from service.fronts.runtime import Runtime
+    from service.fronts.settings_sources import settings_of
     from service.wire.codec import decode_body, encode_body
     from service.wire.names import JSON_TYPE, MSGPACK_TYPE
 
@@ -215,7 +216,7 @@ def test_the_model_info_of_a_k_step_bundle_encodes_for_every_transport(tmp_path:
     doc["filter"]["k_step_q_max"] = {"3": 0.3}
     (b / "manifest.json").write_text(json.dumps(doc))
     (b / "manifest.sig").unlink()
-    rt = Runtime(ServiceConfig(bundle=b, error_steps=3, log_dir=tmp_path / "audit"))
+    rt = Runtime(settings_of(bundle=b, error_steps=3, log_dir=tmp_path / "audit"))
     info = rt.model_info()
     sent = decode_body(encode_body(info), JSON_TYPE)
     assert sent["filter_defaults"]["k_step_q_max"] == {"3": 0.3}

@@ -319,10 +319,11 @@ def test_step_whose_header_names_another_episode_is_refused() -> None:
     """The proxy routed it by the header: it may have reached a worker that does not own it."""
     import json
 
-    from service.fronts.runtime import Runtime, ServiceConfig
+    from service.fronts.runtime import Runtime
+    from service.fronts.settings_sources import settings_of
     from service.wire.errors import ProtocolError
 
-    rt = Runtime(ServiceConfig(bundle=BUNDLE))
+    rt = Runtime(settings_of(bundle=BUNDLE))
     rt.warm_up()
     try:
         model = rt.model_info()

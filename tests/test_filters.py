@@ -131,6 +131,6 @@ def test_service_cli_warm_start_is_tri_state(toy_bundle: Path) -> None:
     from service.__main__ import parse_args
 
     base = ["--bundle", str(toy_bundle)]
-    assert parse_args(base).warm_start is None
-    assert parse_args([*base, "--warm-start"]).warm_start is True
-    assert parse_args([*base, "--no-warm-start"]).warm_start is False
+    assert parse_args(base).filter.warm_start is None
+    assert parse_args([*base, "--warm-start"]).filter.warm_start is True
+    assert parse_args([*base, "--no-warm-start"]).filter.warm_start is False

@@ -185,7 +185,7 @@ def test_a_service_given_the_key_serves_the_signed_bundle_and_names_its_digest(
     assert info["verified"] is True and info["digest"] == bundle_digest(TOY)
     r = client.post("/step", json=step_body("signed", 0)).json()
     assert r["bundle_digest"] == info["digest"]
-    audit = read_episode(client.app.state.runtime.config.log_dir, "signed")
+    audit = read_episode(client.app.state.runtime.config.audit.log_dir, "signed")
     assert audit[0]["response"]["bundle_digest"] == info["digest"]
 
 

@@ -19,7 +19,8 @@ from service.engine.admission import OverloadedError
 from service.engine.audit import read_episode
 from service.fronts.app import create_app
 from service.fronts.http_protocol import Reply
-from service.fronts.runtime import Runtime, ServiceConfig
+from service.fronts.runtime import Runtime
+from service.fronts.settings_sources import settings_of
 from service.wire.codec import decode_body, encode_body
 from service.wire.errors import ProtocolError
 from service.wire.names import JSON_TYPE
@@ -111,7 +112,7 @@ def test_end_reports_miscoverage(client: TestClient) -> None:
     s = r.json()
     assert s["steps"] == 30 and s["ended"]
     assert s["interventions"] == sum(x["intervened"] for x in steps)
-    audit = read_episode(client.app.state.runtime.config.log_dir, "ep-e")
+    audit = read_episode(client.app.state.runtime.config.audit.log_dir, "ep-e")
     errs = [a["err"] for a in audit if a["err"] is not None]
     assert s["miscoverage"] == pytest.approx(np.mean(errs))
     assert client.get("/episodes/ep-e").status_code == 404
@@ -252,7 +253,7 @@ def test_unknown_route_has_the_error_body(client: TestClient) -> None:
 
 
 def test_ttl_eviction_and_episode_cap(make_client: Callable[..., TestClient]) -> None:
-    c = make_client(max_episodes=2, ttl_seconds=10.0)
+    c = make_client(max_episodes=2, ttl=10.0)
     store = c.app.state.runtime.store
     now = [1000.0]
     store.clock = lambda: now[0]
@@ -308,7 +309,7 @@ def test_audit_log_has_every_answered_step(client: TestClient) -> None:
     steps = drive(client, "ep-audit", 5)
     post(client, step_body("ep-audit", 4))  # a retry is not a new step
     post(client, step_body("ep-audit", 1))  # refused
-    log = read_episode(client.app.state.runtime.config.log_dir, "ep-audit")
+    log = read_episode(client.app.state.runtime.config.audit.log_dir, "ep-audit")
     assert [x["t"] for x in log] == [0, 1, 2, 3, 4]
     assert [x["response"] for x in log] == steps
     assert log[0]["nominal_action"] == [1.0, 0.0]
@@ -335,7 +336,7 @@ def test_refused_and_invalid_steps_leave_no_cycle_for_the_collector() -> None:
     that only the cyclic collector freed: under overload, hundreds a second, and a young
     collection pausing every thread every second or two. Refusals, errors and answers must all
     be freed by reference counting alone."""
-    rt = Runtime(ServiceConfig(bundle=TOY))
+    rt = Runtime(settings_of(bundle=TOY))
     rt.warm_up()
     route = create_app(rt).step_route
     assert route is not None
@@ -374,7 +375,7 @@ def test_the_fast_route_answers_a_refusal_at_once_and_parses_the_rest_later() ->
     """In the loop turn that reads a step, the fast route only screens it (token, overload
     precheck): a refusal is its answer there and then, unparsed; a step that passes holds its
     place in admission and comes back as the rest of the work, which the loop runs later."""
-    rt = Runtime(ServiceConfig(bundle=TOY))
+    rt = Runtime(settings_of(bundle=TOY))
     rt.warm_up()
     route = create_app(rt).step_route
     assert route is not None

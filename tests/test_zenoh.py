@@ -562,10 +562,11 @@ def test_service_cli_takes_repeated_endpoints() -> None:
     c = service_cli.parse_args(["--bundle", str(TOY), "--zenoh-listen", "tcp/127.0.0.1:7447",
                                 "--zenoh-listen", "tcp/[::1]:7448", "--zenoh-connect",
                                 "tcp/zenoh:7447", "--robot", "dubins", "--no-http"])
-    assert c.zenoh_listen == ("tcp/127.0.0.1:7447", "tcp/[::1]:7448")
-    assert c.zenoh_connect == ("tcp/zenoh:7447",) and c.robot == "dubins"
-    assert c.zenoh and not c.http and not c.zenoh_multicast and c.zenoh_mode == "peer"
-    assert not service_cli.parse_args(["--bundle", str(TOY)]).zenoh
+    z = c.zenoh
+    assert z.listen == ("tcp/127.0.0.1:7447", "tcp/[::1]:7448")
+    assert z.connect == ("tcp/zenoh:7447",) and z.robot == "dubins"
+    assert z.on and not c.http.enabled and not z.multicast and z.mode == "peer"
+    assert not service_cli.parse_args(["--bundle", str(TOY)]).zenoh.on
 
 
 @pytest.mark.parametrize(
@@ -689,12 +690,13 @@ class _Blocker:
 
 @pytest.fixture
 def in_process() -> Iterator[tuple[Any, Any, zenoh.Session]]:
-    from service.fronts.runtime import Runtime, ServiceConfig
+    from service.fronts.runtime import Runtime
+    from service.fronts.settings_sources import settings_of
     from service.fronts.zenoh_endpoint import ZenohEndpoint
     from service.fronts.zenoh_session import ZenohSettings
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    rt = Runtime(ServiceConfig(bundle=TOY))
+    rt = Runtime(settings_of(bundle=TOY))
     rt.warm_up()
     ep = ZenohEndpoint(rt, ZenohSettings(listen=(endpoint,))).start()
     session = zenoh.open(client_config([endpoint], mode="peer"))

@@ -45,10 +45,11 @@ log = logging.getLogger("skeptic.fleet")
 class FleetSettings:
     name: str
     """The fleet (one key chunk): skeptic/fleet/<name>/..."""
-    shards: int = NUM_SHARDS
-    settle: float = 0.15
+    settle: float
     """Seconds a fresh claim must stand unchallenged before its shard is served (longer than
-    liveliness news takes to reach every worker through the routers)."""
+    liveliness news takes to reach every worker through the routers; the operator's setting:
+    `ZenohSettings.fleet_settle`)."""
+    shards: int = NUM_SHARDS
     tick: float = 0.05
     """Seconds between two looks at the membership (news wakes the controller earlier)."""
 

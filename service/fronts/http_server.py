@@ -16,12 +16,12 @@ from __future__ import annotations
 import asyncio
 import logging
 import resource
-from dataclasses import dataclass
 from typing import Any
 
 import uvicorn
 
 from service.fronts.http_protocol import FastRoute, make_protocol
+from service.fronts.settings import HttpSettings
 from service.ops.logs import RateLimitedLog
 
 log = logging.getLogger("skeptic.http")
@@ -29,22 +29,6 @@ log = logging.getLogger("skeptic.http")
 FD_RESERVE = 64
 """Descriptors kept for everything but client connections: bundle files, the audit log, zenoh,
 the event loop's own."""
-
-
-@dataclass(frozen=True)
-class HttpSettings:
-    host: str = "127.0.0.1"
-    port: int = 8000
-    header_timeout: float = 10.0
-    body_timeout: float = 10.0
-    keep_alive: float = 5.0
-    max_connections: int = 1024
-    backlog: int = 2048
-    answers_per_turn: int = 4
-    """Fast-path answers the event loop writes before it reads its sockets again (`Outbox`)."""
-    parse_ms_per_turn: float = 1.0
-    """Milliseconds a turn the loop spends parsing and submitting fast-path steps that passed
-    their screen, at least one step (`Intake`)."""
 
 
 def connection_cap(wanted: int) -> tuple[int, str | None]:
@@ -66,10 +50,12 @@ def connection_cap(wanted: int) -> tuple[int, str | None]:
     return wanted, None
 
 
-def serve(app: Any, settings: HttpSettings, fast: FastRoute | None = None) -> None:
-    """Run uvicorn on `app` until it is told to stop (SIGINT / SIGTERM); `fast`: a route
-    answered from the parser's callbacks (the module's docstring)."""
-    cap, warning = connection_cap(settings.max_connections)
+def serve(app: Any, settings: HttpSettings, connections: int,
+          fast: FastRoute | None = None) -> None:
+    """Run uvicorn on `app` until it is told to stop (SIGINT / SIGTERM); `connections`: wanted
+    at most (`ServiceSettings.connections`); `fast`: a route answered from the parser's
+    callbacks (the module's docstring)."""
+    cap, warning = connection_cap(connections)
     if warning:
         log.warning(warning)
     config = uvicorn.Config(

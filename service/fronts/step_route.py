@@ -234,7 +234,7 @@ class StepRoute:
     def _body_timeout(self) -> ProtocolError:
         """The one 408 of both routes, fast and ASGI."""
         return ProtocolError(408, "body_timeout", "the body did not arrive within "
-                             f"{self.runtime.config.body_timeout:g} s")
+                             f"{self.runtime.config.http.body_timeout:g} s")
 
     def _failed(self, e: BaseException) -> Reply:
         if not isinstance(e, ProtocolError):
@@ -244,7 +244,7 @@ class StepRoute:
         return error_reply(e)
 
     async def _read(self, receive: Receive, limit: int) -> bytes:
-        timeout = self.runtime.config.body_timeout
+        timeout = self.runtime.config.http.body_timeout
         chunks, size = [], 0
         try:
             async with asyncio.timeout(timeout):  # one timer per body (wait_for makes a Task)

@@ -20,7 +20,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 log = logging.getLogger("skeptic.watchdog")
 
@@ -30,14 +30,26 @@ Probe = Callable[[float], float]
 
 @dataclass(frozen=True)
 class WatchdogSettings:
-    stall: float = 0.3
+    stall: float = field(default=0.3, metadata={
+        "flag": "stall-timeout", "metavar": "S",
+        "help": "withdraw this worker (zenoh tokens and shards; /health/ready 503) when its "
+                "inference or zenoh loop made no progress this long with work waiting, or the "
+                "process was stopped"})
     """Seconds without progress (with work waiting) after which the worker withdraws. Above
     the longest batch the engine may run and the longest collector pause, well below the
     time a robot can go without answers."""
-    period: float = 0.02
+    period: float = field(default=0.02, metadata={
+        "flag": "watchdog-period", "metavar": "S", "help": "seconds between two looks"})
     """Seconds between two looks."""
-    rejoin_after: float = 2.0
+    rejoin_after: float = field(default=2.0, metadata={
+        "metavar": "S", "help": "seconds of progress after such a stall before the worker "
+                                "serves again"})
     """Seconds of progress after a stall before the worker serves again."""
+
+    def __post_init__(self) -> None:
+        for name in ("stall", "period", "rejoin_after"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
 
 class Watchdog:
