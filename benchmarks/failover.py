@@ -63,6 +63,7 @@ from clients.transport import (
     ZenohTransport,
 )
 from service.engine.audit import counted, double_writes, read_episode
+from service.fronts.settings_sources import write_config
 from service.wire.names import fleet_prefix
 
 TRANSPORTS = ("zenoh", "http")
@@ -124,18 +125,21 @@ class Fleet:
     def start(self) -> Fleet:
         cfg = self.cfg
         try:
-            common = ["--stall-timeout", str(cfg.stall), "--rejoin-after", str(cfg.rejoin_after)]
+            shared: dict[str, dict[str, Any]] = {
+                "watchdog": {"stall": cfg.stall, "rejoin_after": cfg.rejoin_after}}
             if cfg.transport == "zenoh":
                 from clients.router import RouterProcess
 
                 self.router = RouterProcess().start()
-                common += ["--zenoh-connect", self.router.endpoint, "--zenoh-mode", "client",
-                           "--fleet", cfg.fleet, "--zenoh-lease-ms", str(cfg.lease_ms),
-                           "--fleet-settle", str(cfg.settle)]
+                shared["zenoh"] = {"connect": [self.router.endpoint], "mode": "client",
+                                   "fleet": cfg.fleet, "lease_ms": cfg.lease_ms,
+                                   "fleet_settle": cfg.settle}
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            config = write_config(self.run_dir / "workers.toml", shared)
             for i, name in enumerate(self.names):
                 self.workers.append(ServiceProcess(
                     cfg.bundle, log_dir=self.audit_dir(i),
-                    extra_args=[*common, "--fleet-worker", name]).start())
+                    extra_args=["--config", str(config), "--fleet-worker", name]).start())
             if cfg.transport == "http":
                 from clients.proxy import HAProxyProcess, HealthChecks
 

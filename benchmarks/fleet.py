@@ -1160,15 +1160,14 @@ def start_service(config: FleetConfig) -> tuple[Service, Any]:
         return Service(config.url.rstrip("/"), pid, config.zenoh_endpoint, external=True), None
     from clients.launch import ServiceProcess, free_port
 
-    args = list(config.service_args)
-    if not any(a.split("=")[0] == "--max-episodes" for a in args):
-        args += ["--max-episodes", str(max(256, 2 * max(config.robots)))]
+    # the benchmark's own settings by environment: a --service-arg flag still wins over them
+    env = {"SKEPTIC_MAX_EPISODES": str(max(256, 2 * max(config.robots)))}
     endpoint = None
     if config.transport == "zenoh":
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         robot = FLEET_ROBOT if config.zenoh_keys == "per-robot" else config.zenoh_robot
-        args += ["--zenoh-listen", endpoint, "--robot", robot]
-    proc = ServiceProcess(config.bundle, extra_args=args).start()
+        env |= {"SKEPTIC_ZENOH_LISTEN": endpoint, "SKEPTIC_ROBOT": robot}
+    proc = ServiceProcess(config.bundle, extra_args=list(config.service_args), env=env).start()
     svc = Service(proc.url, proc.proc.pid if proc.proc else None, endpoint, cmd=proc.cmd)
     if proc.proc is not None and proc.proc.stdout is not None:
         threading.Thread(target=_drain_output, args=(proc.proc, svc.log_tail),
