@@ -1,21 +1,19 @@
-"""What the service's body decoder costs per request, alone: bytes in, checked StepRequest out.
+"""What the service's body decoder costs per request, alone: bytes in, checked step out.
 
 `python -m benchmarks.decode_cost --bundle PATH [--reps 2000] [--seed 0] [--baseline REV]
-[--clock cpu|wall] [--hostile REPS] [--json OUT]`
+[--forms packed|all] [--clock cpu|wall] [--hostile REPS] [--json OUT]`
 
-The strict decoder (service/wire/codec.py) adds checks to every body: encoding, nesting depth,
-element count, integer range, duplicate keys. This times them where they run, on one valid
-random request of the bundle in four forms (JSON with base64-packed arrays, msgpack with raw
-bytes, and both with nested lists): `decode_body` (the parse and the structural checks),
-`parse_step_request` (and the pydantic model), and that followed by `check_step` (everything
-before the filter runs), and what the service runs for it: `QuickStep`, the one-pass parse of
-the common msgpack step, else the general path with the service's prebuilt `StepChecker`.
-All calls run interleaved, in a fresh seeded order every round, so
-machine noise and garbage collection land on all of them alike. With --baseline,
-the decoder as of a git revision is timed in the same loop (its decode_body and
-parse_step_request), so a change to the decoder is measured against the previous one under the
-same machine load. --hostile times 4 MB bodies of tiny items (the most work per byte), orjson
-alone against decode_body.
+Times, on one valid random request of the bundle in four forms (JSON with base64-packed arrays,
+msgpack with raw bytes, and both with nested lists; `--forms packed`: the first two only):
+`decode_body` (the clients' strict untyped parse, service/wire/codec.py), `parse_step_request`
+(the service's msgspec decode into its structs, service/wire/step_codec.py), and what the
+service runs for a step: `StepCodec`, the decode and the bundle's checks. All calls run
+interleaved, in a fresh seeded order every round, so machine noise and garbage collection land
+on all of them alike. With --baseline, the service's step decoder as of a git revision is timed
+in the same loop (before the msgspec codec: `QuickStep`, else parse_step_request and
+`StepChecker`), so a change to the decoder is measured against the previous one under the same
+machine load. --hostile times 4 MB bodies of tiny items (the most work per byte), orjson alone
+against decode_body.
 """
 
 from __future__ import annotations
@@ -40,9 +38,8 @@ from benchmarks.step_latency import random_action, random_observation, stats
 from service.bundle.manifest import Manifest, read_manifest
 from service.wire.codec import decode_body, encode_body
 from service.wire.names import JSON_TYPE, MSGPACK_TYPE
-from service.wire.quick_step import QuickStep
-from service.wire.schema import MAX_BODY_BYTES, encode_array, parse_step_request
-from service.wire.validation import StepChecker, check_step
+from service.wire.schema import MAX_BODY_BYTES, encode_array
+from service.wire.step_codec import StepCodec, parse_step_request
 
 
 @dataclass(frozen=True)
@@ -54,19 +51,32 @@ class DecodeCostConfig:
     """A git revision whose decoder is timed beside the current one."""
     clock: str = "cpu"
     json_out: Path | None = None
+    forms: str = "all"
+    """all, or packed (the two forms with packed arrays: nested lists take milliseconds)."""
 
 
-def protocol_at(rev: str) -> types.ModuleType:
-    """The decoder as of a git revision, as a module of its own with `decode_body` and
-    `parse_step_request`: service/protocol.py before the wire became a package, since then
-    service/wire/schema.py parsing with that revision's service/wire/codec.py."""
-    if _source_at(rev, "service/protocol.py") is not None:
-        # it imported its names from the module service/wire.py, now service.wire.names
-        with _module_as("service.wire", importlib.import_module("service.wire.names")):
-            return _module_at(rev, "service/protocol.py", "protocol")
-    codec = _module_at(rev, "service/wire/codec.py", "codec")
-    with _module_as("service.wire.codec", codec):  # the revision's schema imports its codec
-        return _module_at(rev, "service/wire/schema.py", "protocol")
+def service_decoder_at(rev: str, manifest: Manifest) -> Callable[[bytes, str], object]:
+    """The service's step decoder as of a git revision, `(body, content type) -> checked step`,
+    from that revision's wire modules (each importing the others of its revision)."""
+    wire = "service/wire"
+    if _source_at(rev, f"{wire}/codec.py") is None:
+        raise SystemExit(f"{rev} has no {wire}/codec.py (a revision before the wire package)")
+    codec = _module_at(rev, f"{wire}/codec.py", "codec")
+    with _module_as("service.wire.codec", codec):
+        schema = _module_at(rev, f"{wire}/schema.py", "schema")
+        with _module_as("service.wire.schema", schema):
+            validation = _module_at(rev, f"{wire}/validation.py", "validation")
+            with _module_as("service.wire.validation", validation):
+                if _source_at(rev, f"{wire}/step_codec.py") is not None:
+                    return _module_at(rev, f"{wire}/step_codec.py", "step_codec").StepCodec(
+                        manifest, MAX_BODY_BYTES)
+                checker = validation.StepChecker(manifest)
+                if _source_at(rev, f"{wire}/quick_step.py") is None:
+                    return lambda raw, ctype: checker(schema.parse_step_request(raw, ctype))
+                quick = _module_at(rev, f"{wire}/quick_step.py", "quick_step").QuickStep(
+                    manifest)
+    return lambda raw, ctype: (quick(raw, ctype, MAX_BODY_BYTES)
+                               or checker(schema.parse_step_request(raw, ctype)))
 
 
 @contextlib.contextmanager
@@ -131,24 +141,19 @@ def measure(cfg: DecodeCostConfig) -> dict[str, Any]:
     manifest = read_manifest(cfg.bundle)
     forms = bodies(manifest, cfg.seed)
     calls: dict[str, Callable[[], object]] = {}
-    old = protocol_at(cfg.baseline) if cfg.baseline else None
-    quick, checker = QuickStep(manifest), StepChecker(manifest)
+    old = service_decoder_at(cfg.baseline, manifest) if cfg.baseline else None
+    codec = StepCodec(manifest, MAX_BODY_BYTES)
+    if cfg.forms == "packed":
+        forms = {form: v for form, v in forms.items() if "nested" not in form}
     for form, (raw, ctype) in forms.items():
         calls[f"decode_body ({form})"] = lambda raw=raw, ctype=ctype: decode_body(raw, ctype)
         calls[f"parse_step_request ({form})"] = (
             lambda raw=raw, ctype=ctype: parse_step_request(raw, ctype))
+        calls[f"the service's StepCodec ({form})"] = (
+            lambda raw=raw, ctype=ctype: codec(raw, ctype))
         if old is not None:
-            calls[f"decode_body at {cfg.baseline} ({form})"] = (
-                lambda raw=raw, ctype=ctype: old.decode_body(raw, ctype))
-            calls[f"parse_step_request at {cfg.baseline} ({form})"] = (
-                lambda raw=raw, ctype=ctype: old.parse_step_request(raw, ctype))
-        calls[f"parse + check_step ({form})"] = (
-            lambda raw=raw, ctype=ctype: check_step(parse_step_request(raw, ctype), manifest))
-        calls[f"parse + StepChecker ({form})"] = (
-            lambda raw=raw, ctype=ctype: checker(parse_step_request(raw, ctype)))
-        calls[f"the service's (QuickStep, else parse + StepChecker) ({form})"] = (
-            lambda raw=raw, ctype=ctype: quick(raw, ctype, MAX_BODY_BYTES)
-            or checker(parse_step_request(raw, ctype)))
+            calls[f"the service's at {cfg.baseline} ({form})"] = (
+                lambda raw=raw, ctype=ctype: old(raw, ctype))
     names = list(calls)
     times: dict[str, list[float]] = {n: [] for n in names}
     for fn in calls.values():
@@ -217,6 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=DecodeCostConfig.seed)
     p.add_argument("--baseline", default=None, metavar="REV",
                    help="also time the decoder as of this git revision")
+    p.add_argument("--forms", choices=("all", "packed"), default="all",
+                   help="packed: only the two forms with packed arrays")
     p.add_argument("--clock", choices=sorted(CLOCKS), default=DecodeCostConfig.clock,
                    help="cpu: process CPU time (default; robust to a shared machine); wall")
     p.add_argument("--hostile", type=int, default=0, metavar="REPS",
@@ -228,7 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     res = measure(DecodeCostConfig(bundle=a.bundle, reps=a.reps, seed=a.seed,
-                                   baseline=a.baseline, clock=a.clock, json_out=a.json_out))
+                                   baseline=a.baseline, clock=a.clock, json_out=a.json_out,
+                                   forms=a.forms))
     print(f"{res['bundle']}: {res['reps']} reps each, microseconds ({a.clock} time)")
     for form, n in res["body_bytes"].items():
         print(f"  body {form}: {n:,d} B")

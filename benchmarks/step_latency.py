@@ -346,7 +346,8 @@ def profile_wire(
     """
     from service.wire.codec import encode_body
     from service.wire.names import MSGPACK_TYPE
-    from service.wire.schema import encode_array, parse_step_request
+    from service.wire.schema import encode_array
+    from service.wire.step_codec import parse_step_request
     from service.wire.validation import check_step
 
     rng = np.random.default_rng(seed + 11)

@@ -55,7 +55,8 @@ def test_small_synthetic_bundle_loads_with_the_declared_layout(small_bundle: Pat
 @pytest.mark.train
 def test_random_inputs_are_valid_requests_for_the_manifest(small_bundle: Path) -> None:
     """What the benchmarks send must pass the service's own validation."""
-    from service.wire.schema import StepRequest, encode_array
+    from service.wire.schema import encode_array
+    from service.wire.step_codec import StepRequest
 
     m = Bundle.load(small_bundle).manifest
     rng = np.random.default_rng(0)

@@ -13,6 +13,7 @@ from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -34,7 +35,7 @@ from service.fronts.runtime import Runtime
 from service.fronts.settings_sources import settings_of
 from service.ops.metrics import Metrics
 from service.wire.errors import ProtocolError
-from service.wire.schema import StepRequest
+from service.wire.step_codec import StepRequest
 from service.wire.validation import CheckedStep, check_step
 from tests.conftest import TOY
 
@@ -196,9 +197,8 @@ def _engine(tmp_path: Path | None = None, **cfg: object) -> StepEngine:
 
 
 def _req(eid: str, t: int, x: float = -2.0, **extra: object) -> tuple[StepRequest, CheckedStep]:
-    req = StepRequest.model_validate({"episode_id": eid, "t": t,
-                                      "observation": {"state": [x, 0.1]},
-                                      "nominal_action": [1.0, 0.0], **extra})
+    req = msgspec.convert({"episode_id": eid, "t": t, "observation": {"state": [x, 0.1]},
+                           "nominal_action": [1.0, 0.0], **extra}, StepRequest, strict=True)
     return req, check_step(req, Bundle.load(TOY).manifest)
 
 

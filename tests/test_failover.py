@@ -13,6 +13,7 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
+import orjson
 import pytest
 
 from benchmarks.failover import FailoverConfig, can_drop, run
@@ -21,7 +22,9 @@ from clients.transport.loop import RateLoop
 from service.engine.audit import counted, double_writes
 from service.engine.episodes import _stale, new_epoch
 from service.ops.watchdog import Watchdog, WatchdogSettings
-from service.wire.schema import Fence, StepRequest
+from service.wire.errors import ProtocolError
+from service.wire.names import JSON_TYPE
+from service.wire.step_codec import Fence, parse_step_request
 
 BUNDLE = Path(__file__).resolve().parents[1] / "exported_models" / "toy"
 
@@ -243,11 +246,13 @@ def test_fence_newer_than_state_restarts() -> None:
 
 def test_step_request_fence_is_optional() -> None:
     base = {"episode_id": "e", "t": 3, "observation": {}, "nominal_action": [0.0]}
-    assert StepRequest.model_validate(base).fence is None
-    req = StepRequest.model_validate({**base, "fence": {"owner": "h:8000", "epoch": 7}})
+    assert parse_step_request(orjson.dumps(base), JSON_TYPE).fence is None
+    req = parse_step_request(orjson.dumps({**base, "fence": {"owner": "h:8000", "epoch": 7}}),
+                             JSON_TYPE)
     assert req.fence == Fence(owner="h:8000", epoch=7)
-    with pytest.raises(ValueError):
-        StepRequest.model_validate({**base, "fence": {"owner": "a/b", "epoch": 7}})
+    with pytest.raises(ProtocolError):
+        parse_step_request(orjson.dumps({**base, "fence": {"owner": "a/b", "epoch": 7}}),
+                           JSON_TYPE)
 
 
 def test_audit_counts_the_higher_epoch() -> None:

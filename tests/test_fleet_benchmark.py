@@ -32,7 +32,7 @@ from benchmarks.fleet import (
 from clients.launch import ServiceProcess, free_port
 from service.bundle.manifest import read_manifest
 from service.wire.names import MSGPACK_TYPE
-from service.wire.schema import parse_step_request
+from service.wire.step_codec import parse_step_request
 from service.wire.validation import check_step
 from tests.conftest import TOY, count_thread_starts
 

@@ -11,6 +11,7 @@ from collections.abc import Callable
 from typing import Any
 
 import msgpack
+import msgspec
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -18,7 +19,8 @@ from fastapi.testclient import TestClient
 from service.wire.codec import MAX_DEPTH, MAX_ELEMENTS, MAX_RANK, decode_body, encode_body
 from service.wire.errors import ProtocolError
 from service.wire.names import JSON_TYPE, MSGPACK_TYPE
-from service.wire.schema import StepRequest, decode_array, encode_array, parse_step_request
+from service.wire.schema import decode_array, encode_array
+from service.wire.step_codec import StepRequest, parse_step_request
 from tests.conftest import step_body
 
 J, M = JSON_TYPE, MSGPACK_TYPE
@@ -327,7 +329,7 @@ def test_well_formed_requests_parse_to_the_same_step_request(name: str) -> None:
     for how, (raw, ctype) in _encodings(doc).items():
         want_doc = json.loads(raw) if ctype == J else msgpack.unpackb(raw)
         got = parse_step_request(raw, ctype)
-        assert got == StepRequest.model_validate(want_doc), how
+        assert got == msgspec.convert(want_doc, StepRequest, strict=True), how
         assert decode_body(raw, ctype) == want_doc, how
 
 
@@ -438,8 +440,8 @@ def test_the_plain_action_path_accepts_and_refuses_exactly_as_the_general_one() 
         for extra in ({}, {"executed_action": a}):
             body = {**step_body("ep-plain", 0), "nominal_action": a, **extra}
             try:
-                req = StepRequest.model_validate(body)
-            except Exception:  # refused before the checker: not this test's concern
+                req = msgspec.convert(body, StepRequest, strict=True)
+            except msgspec.ValidationError:  # refused before the checker: not this test's concern
                 continue
             got, want = _checked_or_error(fast, req), _checked_or_error(slow, req)
             assert got == want, a

@@ -178,6 +178,23 @@ def test_uvicorn_is_pinned_to_the_installed_version() -> None:
         f"pyproject.toml pins {pins}, {installed} is installed")
 
 
+def test_msgspec_is_held_to_the_minor_version_whose_error_texts_are_read() -> None:
+    """service/wire/step_codec.py reads msgspec's error texts (not its API): the minor version
+    is bounded in pyproject.toml, and the installed one is inside the bound."""
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    service = project["optional-dependencies"]["service"]
+    pins = [r for r in service if re.match(r"msgspec\b", r)]
+    assert len(pins) == 1, service
+    m = re.fullmatch(r"msgspec>=(\d+)\.(\d+),<(\d+)\.(\d+)", pins[0])
+    assert m, pins
+    low, high = (int(m[1]), int(m[2])), (int(m[3]), int(m[4]))
+    assert high == (low[0], low[1] + 1), f"one minor version only: {pins[0]}"
+    installed = tuple(int(x) for x in importlib.metadata.version("msgspec").split(".")[:2])
+    assert low <= installed < high, (pins[0], installed)
+    doc = ast.get_docstring(ast.parse((SERVICE / "wire" / "step_codec.py").read_text())) or ""
+    assert "pinned in pyproject.toml" in doc
+
+
 def uvicorn_internals(path: Path) -> set[str]:
     """The uvicorn submodules a source file imports (anything but the top-level package)."""
     found = set()

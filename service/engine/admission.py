@@ -23,7 +23,7 @@ from service.engine.runner import Answer, Job, encode_answer
 from service.ops.metrics import Metrics
 from service.wire.errors import ProtocolError
 from service.wire.names import JSON_TYPE
-from service.wire.schema import StepRequest
+from service.wire.step_codec import StepRequest
 from service.wire.validation import CheckedStep
 
 

@@ -28,7 +28,8 @@ from service.core.filters import SafetyFilter
 from service.core.state import FilterState
 from service.ops.metrics import Metrics
 from service.wire.errors import ProtocolError
-from service.wire.schema import Fence, StepRequest, encode_array
+from service.wire.schema import encode_array
+from service.wire.step_codec import Fence, StepRequest
 
 
 @dataclass

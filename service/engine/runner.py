@@ -24,7 +24,7 @@ from service.engine.episodes import EpisodeStore, Plan
 from service.ops.metrics import Metrics
 from service.wire.codec import encode_body
 from service.wire.errors import ProtocolError
-from service.wire.schema import StepRequest
+from service.wire.step_codec import StepRequest
 from service.wire.validation import CheckedStep
 
 

@@ -169,17 +169,18 @@ def _msgpack_loads(body: bytes) -> Any:
         raise ProtocolError(400, "malformed_body", f"body is not valid msgpack: {e}") from None
 
 
-def _check_tree(root: Any, *, json_floats: bool) -> tuple[int, bool]:
+def _check_tree(root: Any, *, json_floats: bool, depth: int = 1) -> tuple[int, bool]:
     """Bound what a parser built, iteratively (no recursion to exhaust): depth, value count,
     int64 range, finite floats, known leaf types. Returns the number of object members and
     whether a float beyond int64 was seen (json_floats: orjson turns integer literals beyond
-    64 bits into floats, so such a float may have been an integer)."""
+    64 bits into floats, so such a float may have been an integer). `depth`: the root's, for
+    a part of a body (service/wire/step_codec.py)."""
     members = values = 0
     big = False
     t = type(root)
     if t is not dict and t is not list:
         return 0, _check_leaf(root, t, None, json_floats)
-    stack: list[tuple[Any, int, str | None]] = [(root, 1, None)]
+    stack: list[tuple[Any, int, str | None]] = [(root, depth, None)]
     while stack:
         node, depth, field = stack.pop()
         if depth > MAX_DEPTH:

@@ -6,7 +6,9 @@ nested list of numbers, or the `{dtype, shape, data}` form), the action bounds c
 component, the filters this bundle can run, the episode id pattern, both media types (JSON and
 msgpack), every error response with its body (and Retry-After on 503), and the bearer scheme when
 the service has a token. A client generator or a fuzzer (schemathesis runs in the test suite) can
-then produce valid steps from the document alone.
+then produce valid steps from the document alone. The request's part is written here, from the
+bundle, with the constants of the structs that decode it (service/wire/step_codec.py), not
+generated from them: they know nothing of a bundle's inputs and bounds.
 """
 
 from __future__ import annotations
@@ -29,7 +31,14 @@ from service.wire.names import (
     ROUTE_READY,
     ROUTE_STEP,
 )
-from service.wire.schema import EPISODE_SECRET_PATTERN, MAX_OBS_AGE, MIN_DEADLINE_MS, StepResponse
+from service.wire.schema import (
+    EPISODE_SECRET_PATTERN,
+    MAX_DEADLINE_MS,
+    MAX_OBS_AGE,
+    MIN_DEADLINE_MS,
+    OWNER_PATTERN,
+    StepResponse,
+)
 
 ERROR_SCHEMA: dict[str, Any] = {
     "type": "object",
@@ -159,9 +168,16 @@ def step_request_schema(manifest: Manifest, filters: list[str],
                 "description": "on the first step, binds the episode to its robot: later steps "
                                "and GET/end must present it"},
             "deadline_ms": {"oneOf": [
-                {"type": "number", "minimum": MIN_DEADLINE_MS, "maximum": 60000},
+                {"type": "number", "minimum": MIN_DEADLINE_MS, "maximum": MAX_DEADLINE_MS},
                 {"type": "null"}],
                 "description": "refused at once (503 overloaded) if it cannot be met"},
+            "fence": {"oneOf": [{
+                "type": "object", "required": ["owner", "epoch"], "additionalProperties": False,
+                "properties": {"owner": {"type": "string", "pattern": OWNER_PATTERN},
+                               "epoch": {"type": "integer", "minimum": 0,
+                                         "maximum": INT64_MAX}}}, {"type": "null"}],
+                "description": "the owner and epoch of the last answer the robot accepted "
+                               "(docs/deploy.md, Fencing)"},
         },
     }
 

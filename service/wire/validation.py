@@ -1,18 +1,24 @@
 """A step request checked against the bundle's manifest: names, shapes, dtypes, ranges, bounds.
 
 Everything here runs before any episode state is touched, so a refused request changes nothing.
+The common step (raw-byte arrays of the input's own dtype and shape, flat float actions) is
+accepted without numpy's per-call costs where it can be (a step's checks run on the event
+loop); anything else, and every refusal, goes the general way, which words the error.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from math import isfinite
+from typing import Any
 
 import numpy as np
 
 from service.bundle.manifest import ActionSpec, Manifest, ObservationInput
 from service.wire.errors import ProtocolError
-from service.wire.schema import StepRequest, decode_array
+from service.wire.schema import _WIRE_DTYPES, decode_array
 
 
 @dataclass(frozen=True)
@@ -36,8 +42,18 @@ class StepChecker:
         self.bounds = (list(zip(manifest.action.low, manifest.action.high, strict=True))
                        if len(manifest.action.shape) == 1 else None)
         """Per-component (low, high) of a flat action, for `_plain_action`."""
+        self.raw = {}
+        """Per input: what `_raw` accepts (shape, the wire dtypes with the bytes they take)."""
+        for spec in manifest.observation:
+            names = ("uint8",) if spec.dtype == "uint8" else ("float32", "float64")
+            size = math.prod(spec.shape)
+            wire = {n: (np.dtype(_WIRE_DTYPES[n]), size * np.dtype(_WIRE_DTYPES[n]).itemsize)
+                    for n in names}
+            self.raw[spec.name] = (list(spec.shape), tuple(spec.shape), wire,
+                                   spec.dtype == "uint8", spec.low, spec.high)
 
-    def __call__(self, req: StepRequest) -> CheckedStep:
+    def __call__(self, req: Any) -> CheckedStep:
+        """`req`: a service.wire.step_codec.StepRequest (its arrays nested lists or packed)."""
         if req.observation.keys() != self.names:
             given = set(req.observation)
             missing = sorted(self.names - given)
@@ -47,8 +63,11 @@ class StepChecker:
                                     "observation")
             raise ProtocolError(422, "unknown_observation", f"unknown inputs {unknown}",
                                 "observation")
-        obs = {name: _observation(req.observation[name], spec, self.fields[name])
-               for name, spec in self.wanted.items()}
+        obs = {}
+        for name, spec in self.wanted.items():
+            payload = req.observation[name]
+            arr = self._raw(payload, self.raw[name])
+            obs[name] = arr if arr is not None else _observation(payload, spec, self.fields[name])
         nominal = _action(req.nominal_action, self.action, "nominal_action", self.low, self.high,
                           self.bounds)
         executed = None
@@ -57,10 +76,52 @@ class StepChecker:
                                self.high, self.bounds)
         return CheckedStep(obs, nominal, executed)
 
+    @staticmethod
+    def _raw(payload: Any, raw: tuple[Any, ...]) -> np.ndarray | None:
+        """A packed array of raw bytes with the input's dtype and shape, finite and in range,
+        as the general path would make it; None for anything else."""
+        if type(payload) is list or isinstance(payload, Mapping):
+            return None
+        shape, dims, wire, is_uint8, low, high = raw
+        kind = wire.get(payload.dtype)
+        data = payload.data
+        if (kind is None or payload.shape != shape or type(data) is not bytes
+                or len(data) != kind[1]):
+            return None
+        arr = np.frombuffer(data, dtype=kind[0]).reshape(dims)
+        if is_uint8:
+            return arr
+        if not _finite_within(arr, low, high):
+            return None
+        return arr.astype(np.float32, copy=False)
 
-def check_step(req: StepRequest, manifest: Manifest) -> CheckedStep:
+
+def check_step(req: Any, manifest: Manifest) -> CheckedStep:
     """A step checked against the manifest (names, shapes, dtypes, ranges, action bounds)."""
     return StepChecker(manifest)(req)
+
+
+SMALL = 64
+"""Arrays up to this size are checked as Python floats: on a few floats three numpy reductions
+cost several times the same checks on a list."""
+
+
+def _finite_within(arr: np.ndarray, low: float | None, high: float | None) -> bool:
+    """All finite and within [low, high]. A small array's values compare as doubles, where
+    numpy may compare in float32: a float32 value within the double bound is within its
+    rounding too, so this never accepts what `_observation` refuses."""
+    if arr.size <= SMALL:
+        vals = arr.ravel().tolist()
+        if not all(map(math.isfinite, vals)):
+            return False
+        if vals and low is not None and min(vals) < low:
+            return False
+        return not (vals and high is not None and max(vals) > high)
+    if not np.isfinite(arr).all():
+        return False
+    if low is not None and arr.min(initial=low) < low:
+        return False
+    return not (high is not None and arr.max(initial=high) > high)
 
 
 def _observation(payload: object, spec: ObservationInput, field: str) -> np.ndarray:

@@ -1,15 +1,16 @@
-"""QuickStep, the one-pass parse of a common msgpack step, against the general path
-(parse_step_request, then StepChecker) on valid and broken bodies of the toy and Franka bundles:
-whatever it accepts, the general path accepts as the same request and the same arrays; whatever
-the general path refuses, it leaves to the general path (None)."""
+"""The step codec (service/wire/step_codec.py) on valid and broken bodies of the toy and Franka
+bundles, as msgpack and as JSON: the same outcome in both (the same arrays, or the same status,
+code and field), the common step taken by msgspec's pass itself (not by the exact path that
+words refusals), msgspec's error texts worded as the wire's, and the structs' fields those of
+the OpenAPI document."""
 
 from __future__ import annotations
 
 import base64
 import copy
+import json
 import math
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -18,11 +19,11 @@ import pytest
 
 from service.bundle.loader import Bundle
 from service.bundle.manifest import Manifest
+from service.wire import step_codec
 from service.wire.errors import ProtocolError
 from service.wire.names import JSON_TYPE, MSGPACK_TYPE
-from service.wire.quick_step import QuickStep
-from service.wire.schema import StepRequest, parse_step_request
-from service.wire.validation import CheckedStep, StepChecker
+from service.wire.openapi import step_request_schema
+from service.wire.step_codec import FIELDS, StepCodec, parse_step_request
 from tests.conftest import ROOT
 
 BUNDLES = ["toy", "franka_int8"]
@@ -194,103 +195,124 @@ MUTATIONS: dict[str, Mutation] = {
 ACCEPTED = {"as is", "t zero", "t int64 max", "action at bound", "executed", "executed null",
             "obs_age", "filter", "filter null", "secret", "deadline float", "deadline int",
             "float64 input"}
-"""Mutations the quick path must take itself (not leave to the general path): a test that
-passed because QuickStep always said None would prove nothing."""
+"""Mutations msgspec's pass must take itself, without the exact path."""
+ALSO_ACCEPTED = {"t float", "data base64", "nested lists", "action int", "shape with bool"}
+"""Accepted too, as before the codec (an integral float is an integer; base64 or nested lists
+in msgpack), some by the exact path."""
 
 
-def _general(body: bytes, ctype: str, checker: StepChecker
-             ) -> tuple[StepRequest, CheckedStep] | ProtocolError:
+
+
+def _outcome(codec: StepCodec, body: bytes, ctype: str) -> tuple[Any, ...]:
     try:
-        req = parse_step_request(body, ctype, max_bytes=MAX)
-        return req, checker(req)
+        req, c = codec(body, ctype)
     except ProtocolError as e:
-        return e
+        assert e.message
+        return ("refused", e.status, e.code, e.field)
+    return ("ok", req.t, {k: (v.dtype.str, v.shape, v.tobytes()) for k, v in c.observation.items()},
+            c.nominal.tobytes(), None if c.executed is None else c.executed.tobytes())
 
 
-def _same_arrays(a: np.ndarray | None, b: np.ndarray | None) -> bool:
-    if a is None or b is None:
-        return a is b
-    return a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
-
-
-def _agree(quick: tuple[StepRequest, CheckedStep], general: tuple[StepRequest, CheckedStep]
-           ) -> None:
-    (qr, qc), (gr, gc) = quick, general
-    assert qr == gr
-    assert qr.__dict__ == gr.__dict__ and list(qr.__dict__) == list(gr.__dict__)
-    assert qr.model_fields_set == gr.model_fields_set
-    assert qr.model_dump() == gr.model_dump()
-    assert type(qr.observation[next(iter(qr.observation))]) is type(
-        gr.observation[next(iter(gr.observation))])
-    assert qc.observation.keys() == gc.observation.keys()
-    for name in gc.observation:
-        assert _same_arrays(qc.observation[name], gc.observation[name]), name
-    assert _same_arrays(qc.nominal, gc.nominal)
-    assert _same_arrays(qc.executed, gc.executed)
+def _json_doc(d: dict[str, Any]) -> dict[str, Any]:
+    d = copy.deepcopy(d)
+    for v in (d.get("observation") if isinstance(d.get("observation"), dict) else {}).values():
+        if isinstance(v, dict) and isinstance(v.get("data"), bytes):
+            v["data"] = base64.b64encode(v["data"]).decode()
+    return d
 
 
 @pytest.mark.parametrize("bundle", BUNDLES)
 @pytest.mark.parametrize("mutation", sorted(MUTATIONS))
-def test_the_quick_path_takes_only_what_the_general_path_takes_and_builds_the_same(
-        bundle: str, mutation: str) -> None:
+def test_msgpack_and_json_bodies_meet_the_same_outcome(bundle: str, mutation: str,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     m = _manifest(bundle)
-    quick, checker = QuickStep(m), StepChecker(m)
+    codec = StepCodec(m, MAX)
+
+    def no_exact(body: bytes, kind: str) -> Any:
+        raise AssertionError("took the exact path")
+
     for seed in range(3):
         data = _valid(m, np.random.default_rng(seed))
         MUTATIONS[mutation](data, m)
         try:
             body = msgpack.packb(data, use_bin_type=True)
+            text = json.dumps(_json_doc(data), allow_nan=False).encode()
         except (OverflowError, ValueError):
             continue
-        general = _general(body, MSGPACK_TYPE, checker)
-        try:
-            fast = quick(body, MSGPACK_TYPE, MAX)
-        except ProtocolError as e:  # only what msgpack itself refuses, as the general path does
-            assert isinstance(general, ProtocolError) and general.code == e.code
-            continue
-        if isinstance(general, ProtocolError):
-            assert fast is None, (mutation, general.code)
-            continue
-        if mutation in ACCEPTED:
-            assert fast is not None, mutation
-        if fast is not None:
-            _agree(fast, general)
+        with monkeypatch.context() as mp:
+            if mutation in ACCEPTED:  # msgspec's pass alone takes the common msgpack step
+                mp.setattr(step_codec, "_exact", no_exact)
+            got = _outcome(codec, body, MSGPACK_TYPE)
+        if mutation in ACCEPTED | ALSO_ACCEPTED:
+            assert got[0] == "ok", (mutation, got)
+        else:
+            assert got[0] == "refused", mutation
+        if "base64" not in mutation:  # JSON has no raw bytes: base64 is its packed form
+            assert _outcome(codec, text, JSON_TYPE) == got, mutation
 
 
-def test_what_is_not_a_plain_msgpack_step_is_left_to_the_general_path() -> None:
+def test_keys_twice_are_refused_in_either_form() -> None:
     m = _manifest("toy")
-    quick = QuickStep(m)
-    data = _valid(m, np.random.default_rng(0))
-    body = msgpack.packb(data, use_bin_type=True)
-    assert quick(body, MSGPACK_TYPE, MAX) is not None
-    assert quick(body, MSGPACK_TYPE + "; charset=binary", MAX) is None  # the general path's
-    assert quick(body, JSON_TYPE, MAX) is None
-    assert quick(body, None, MAX) is None
-    assert quick(body, MSGPACK_TYPE, len(body) - 1) is None  # the general path's 413
-    with pytest.raises(ProtocolError) as e:  # duplicate keys: msgpack's own refusal, shared
-        quick(body[:1].replace(b"\x84", b"\x85") + body[1:] + b"\xa1t\x00", MSGPACK_TYPE, MAX)
-    assert e.value.code == "duplicate_key"
+    codec = StepCodec(m, MAX)
+    body = msgpack.packb(_valid(m, np.random.default_rng(0)), use_bin_type=True)
+    twice = body[:1].replace(b"\x84", b"\x85") + body[1:] + b"\xa1t\x00"
+    assert _outcome(codec, twice, MSGPACK_TYPE)[:3] == ("refused", 400, "duplicate_key")
+    assert step_codec._msgpack_keys_unique(body) is True
+    assert step_codec._msgpack_keys_unique(twice) is False
+    assert step_codec._msgpack_keys_unique(msgpack.packb([[0] * 600])) is None  # to msgpack's
+    nested = msgpack.packb({"a": [[0] * 600], "b": {"c": 1, "d": [{"e": 1}]}})
+    assert step_codec._msgpack_keys_unique(nested) is None
+    with pytest.raises(ProtocolError) as e:
+        codec(body, "text/plain")
+    assert e.value.status == 415
+    with pytest.raises(ProtocolError) as e:
+        codec(body, MSGPACK_TYPE + "; x=1") if len(body) > MAX else StepCodec(m, 10)(
+            body, MSGPACK_TYPE)
+    assert (e.value.status, e.value.code) == (413, "too_large")
 
 
-def test_a_float_bound_compares_as_numpy_does_or_is_left_to_it(tmp_path: Path) -> None:
-    """An input bound that float32 cannot hold: the quick path's double comparison may leave
-    a value to the general path, never accept one the general path refuses."""
+WORDED = {
+    "unknown key": ({"surprise": 1}, "surprise"),
+    "unknown key in a packed array": ({"observation": {"state": {
+        "dtype": "float32", "shape": [2], "data": "AAAAAAAAAAA=", "scale": 1}}},
+        "observation.state.scale"),
+    "packed array of a bad dtype": ({"observation": {"state": {
+        "dtype": "int8", "shape": [2], "data": "AAA="}}}, "observation.state.dtype"),
+    "input of a number": ({"observation": {"state": 5}}, "observation.state"),
+    "missing action": ({"nominal_action": None}, "nominal_action"),
+    "fence owner": ({"fence": {"owner": "a/b", "epoch": 1}}, "fence.owner"),
+    "fence epoch": ({"fence": {"owner": "h:80", "epoch": -1}}, "fence.epoch"),
+    "data of a list": ({"observation": {"state": {"dtype": "float32", "shape": [2],
+                                                  "data": [1]}}}, "observation.state.data"),
+}
+
+
+@pytest.mark.parametrize("name", list(WORDED))
+def test_msgspec_errors_are_worded_as_the_wire_words_them(name: str) -> None:
+    """msgspec's texts are not its API (pinned in pyproject.toml): each kind read here."""
+    change, field = WORDED[name]
+    doc = {"episode_id": "e", "t": 1, "observation": {"state": [0.0, 0.0]},
+           "nominal_action": [0.0, 0.0], **change}
+    if doc["nominal_action"] is None:
+        del doc["nominal_action"]
+    for body, ctype in ((json.dumps(doc).encode(), JSON_TYPE),
+                        (msgpack.packb(doc), MSGPACK_TYPE)):
+        with pytest.raises(ProtocolError) as e:
+            parse_step_request(body, ctype)
+        assert (e.value.status, e.value.code, e.value.field) == (422, "invalid_request", field)
+        assert e.value.message.startswith(f"{field}: ")
+
+
+def test_a_fence_and_nulls_decode_by_the_exact_path_alike() -> None:
+    doc = {"episode_id": "e", "t": 3.0, "observation": {}, "nominal_action": [0.0],
+           "fence": {"owner": "h:8000", "epoch": 7.0}, "filter": None}
+    req = parse_step_request(json.dumps(doc).encode(), JSON_TYPE)
+    assert req == parse_step_request(msgpack.packb(doc), MSGPACK_TYPE)
+    assert (req.t, req.fence.epoch, req.filter) == (3, 7, None)
+    assert type(req.t) is int and type(req.fence.epoch) is int
+
+
+def test_the_structs_have_the_openapi_documents_fields() -> None:
     m = _manifest("toy")
-    spec = m.observation[0]
-    edge = copy.deepcopy(m)
-    edge.observation[0] = spec.model_copy(update={"low": -0.1, "high": 0.1})
-    quick, checker = QuickStep(edge), StepChecker(edge)
-    for x in (np.float32(0.1), np.nextafter(np.float32(0.1), np.float32(1)), np.float32(-0.1),
-              np.nextafter(np.float32(-0.1), np.float32(-1)), np.float32(0.0)):
-        data = _valid(edge, np.random.default_rng(0))
-        data["observation"][spec.name] = _packed(np.full(spec.shape, x, dtype=np.float32))
-        body = msgpack.packb(data, use_bin_type=True)
-        general = _general(body, MSGPACK_TYPE, checker)
-        fast = quick(body, MSGPACK_TYPE, MAX)
-        if isinstance(general, ProtocolError):
-            assert fast is None, float(x)
-        elif fast is not None:
-            _agree(fast, general)
-    assert quick(msgpack.packb(_valid(edge, np.random.default_rng(1)) | {
-        "observation": {spec.name: _packed(np.zeros(spec.shape, np.float32))}},
-        use_bin_type=True), MSGPACK_TYPE, MAX) is not None
+    documented = step_request_schema(m, ["none"])["properties"]
+    assert set(documented) == set(FIELDS)
