@@ -162,7 +162,7 @@ def _add_fit(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--delta-rate", type=float, default=None, metavar="RATE",
                    help="set the intervention threshold delta where the filter would act on "
                         "this share of the never-failing calibration episodes' steps (default "
-                        "0.1)")
+                        "0.2)")
     p.add_argument("--baselines", action="store_true",
                    help="also train ACoFi's and UNISafe's networks (for a five-filter study; "
                         "doubles the time)")

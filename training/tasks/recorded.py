@@ -83,10 +83,11 @@ class RecordedPreset(Preset):
     """The synthetic control-rate shift: every k-th frame (the model told one step passed)."""
     min_held_out: int = 3
     """Failing and never-failing episodes each held-out split needs (training/fit_checks.py)."""
-    delta_rate: float | None = 0.1
+    delta_rate: float | None = 0.2
     """delta is set where the pessimistic filter would act on this share of the calibration
     episodes' steps (at least `delta`; training/fit_quality.calibrated_delta); None keeps
-    `delta`."""
+    `delta`. Four fifths of the gate's budget for safe episodes: most of the budget goes to
+    foreseeing failures, the rest is margin for episodes unlike the calibration ones."""
 
 
 DEFAULTS = RecordedPreset(
