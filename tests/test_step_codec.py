@@ -257,11 +257,12 @@ def test_keys_twice_are_refused_in_either_form() -> None:
     body = msgpack.packb(_valid(m, np.random.default_rng(0)), use_bin_type=True)
     twice = body[:1].replace(b"\x84", b"\x85") + body[1:] + b"\xa1t\x00"
     assert _outcome(codec, twice, MSGPACK_TYPE)[:3] == ("refused", 400, "duplicate_key")
-    assert step_codec._msgpack_keys_unique(body) is True
-    assert step_codec._msgpack_keys_unique(twice) is False
-    assert step_codec._msgpack_keys_unique(msgpack.packb([[0] * 600])) is None  # to msgpack's
-    nested = msgpack.packb({"a": [[0] * 600], "b": {"c": 1, "d": [{"e": 1}]}})
-    assert step_codec._msgpack_keys_unique(nested) is None
+    req = step_codec._MSGPACK.decode(twice)  # msgspec alone keeps the last t
+    assert step_codec._msgpack_keys_unique(body, req) is True
+    assert step_codec._msgpack_keys_unique(twice, req) is False
+    doc = {"episode_id": "e", "t": 1, "observation": {"s": [[{"a": 1}]]}, "nominal_action": [0.0]}
+    packed = msgpack.packb(doc).replace(b"\x81\xa1a\x01", b"\x82\xa1a\x01\xa1a\x02")
+    assert _outcome(codec, packed, MSGPACK_TYPE)[:3] == ("refused", 400, "duplicate_key")
     with pytest.raises(ProtocolError) as e:
         codec(body, "text/plain")
     assert e.value.status == 415

@@ -21,6 +21,7 @@ from __future__ import annotations
 import re
 from typing import Annotated, Any, Literal
 
+import msgpack
 import msgspec
 import numpy as np
 from msgspec import Meta, Struct
@@ -131,17 +132,16 @@ def parse_step_request(body: bytes, content_type: str | None,
 def _quick(body: bytes, kind: str) -> StepRequest:
     try:
         req = (_MSGPACK if kind == MSGPACK_TYPE else _JSON).decode(body)
-        members = _settle(req)
+        members, free = _settle(req)
     except (msgspec.MsgspecError, ProtocolError, RecursionError, ValueError) as e:
         raise _DoubtError from e
     if kind == MSGPACK_TYPE:
-        unique = _msgpack_keys_unique(body)
-        if unique is None:  # too long to skim here: msgpack's parser, keys checked per map
+        if free:  # objects inside nested lists: msgpack's parser, keys checked per map
             try:
                 _msgpack_loads(body)
             except ProtocolError as e:
                 raise _DoubtError from e
-        elif not unique:
+        elif not _msgpack_keys_unique(body, req):
             raise _DoubtError
     elif _colons(body) != members:  # a key twice, a null, or a ':' in a string
         raise _DoubtError
@@ -162,9 +162,10 @@ def _exact(body: bytes, kind: str) -> StepRequest:
     return req
 
 
-def _settle(req: StepRequest) -> int:
+def _settle(req: StepRequest) -> tuple[int, int]:
     """The checks msgspec cannot make, and integer fields sent as integral floats made ints.
-    Returns the body's object members when it holds no nulls (JSON's duplicate-key check)."""
+    Returns the body's object members when it holds no nulls (JSON's duplicate-key check) and
+    how many of them are inside nested lists."""
     req.t = _integral(req.t, "t", INT64_MAX)
     if req.obs_age is not None:
         req.obs_age = _integral(req.obs_age, "obs_age", MAX_OBS_AGE)
@@ -175,12 +176,15 @@ def _settle(req: StepRequest) -> int:
     for name in ("executed_action", "obs_age", "filter", "episode_secret", "deadline_ms"):
         members += getattr(req, name) is not None
     members += len(req.observation)
+    members += 3 * sum(type(v) is Packed for v in (*req.observation.values(), req.nominal_action,
+                                                   req.executed_action))
+    free = 0
     for key, value in req.observation.items():
-        members += _bounded(value, f"observation.{key}", 3)
-    members += _bounded(req.nominal_action, "nominal_action", 2)
+        free += _bounded(value, f"observation.{key}", 3)
+    free += _bounded(req.nominal_action, "nominal_action", 2)
     if req.executed_action is not None:
-        members += _bounded(req.executed_action, "executed_action", 2)
-    return members
+        free += _bounded(req.executed_action, "executed_action", 2)
+    return members + free, free
 
 
 def _integral(x: int | float, field: str, high: int) -> int:
@@ -193,12 +197,13 @@ def _integral(x: int | float, field: str, high: int) -> int:
 
 
 def _bounded(value: Packed | list[Any], field: str, depth: int) -> int:
-    """A free-form value bounded like any body; returns its object members."""
+    """A free-form value bounded like any body; returns the object members inside nested lists
+    (a packed array's three are counted by `_settle`)."""
     if type(value) is Packed:
         if type(value.data) is not bytes and type(value.data) is not str:
             raise ProtocolError(422, "invalid_request", f"{field}.data: base64 text or raw bytes",
                                 f"{field}.data")
-        return 3
+        return 0
     return _check_tree(value, json_floats=False, depth=depth)[0]
 
 
@@ -233,63 +238,51 @@ def _refusal(text: str, data: dict[str, Any]) -> ProtocolError:
                          field)
 
 
-def _msgpack_keys_unique(b: bytes, budget: int = 512) -> bool | None:
-    """Whether every map of a msgpack body (already decoded, so well formed) has distinct keys,
-    by a skim of its headers; None past `budget` items (a nested-list image)."""
-    frames: list[list[Any]] = []  # [items left, keys of a map or None]
-    i = 0
-    for _ in range(budget):
-        keys = None
-        if frames:
-            top = frames[-1]
-            if top[1] is not None and top[0] % 2 == 0:
-                keys = top[1]
-            top[0] -= 1
-        c = b[i]
-        n = 0  # a container's items
-        if c <= 0x7F or c >= 0xE0 or c in (0xC0, 0xC2, 0xC3):
-            size = 1
-        elif c <= 0x8F:
-            size, n = 1, 2 * (c & 0x0F)
-        elif c <= 0x9F:
-            size, n = 1, c & 0x0F
-        elif c <= 0xBF:
-            size = 1 + (c & 0x1F)
-            if keys is not None:
-                k = b[i + 1:i + size]
-                if k in keys:
+def _msgpack_keys_unique(body: bytes, req: StepRequest) -> bool:
+    """Whether the body's objects that msgspec decoded as the structs (the request, its
+    observation, packed arrays and fence) have distinct keys: msgpack's C unpacker reads their
+    headers and keys and skips every other value, led by what msgspec found in each place."""
+    u = msgpack.Unpacker(raw=False, read_size=len(body), max_buffer_size=len(body))
+    u.feed(body)
+    top = _keys(u)
+    seen = set()
+    for _ in range(top):
+        key = u.unpack()
+        seen.add(key)
+        value = getattr(req, key)
+        if key == "observation":
+            inputs = _keys(u)
+            names = set()
+            for _ in range(inputs):
+                name = u.unpack()
+                names.add(name)
+                if not _packed_unique(u, req.observation[name]):
                     return False
-                keys.add(k)
-        elif c in _FIXED:
-            size = _FIXED[c]
-        elif c in _SIZED:
-            w = _SIZED[c]
-            size = 1 + w + int.from_bytes(b[i + 1:i + 1 + w], "big")
-            if keys is not None:
-                k = b[i + 1 + w:i + size]
-                if k in keys:
-                    return False
-                keys.add(k)
-        elif c in _CONTAINERS:
-            w, per = _CONTAINERS[c]
-            size, n = 1 + w, per * int.from_bytes(b[i + 1:i + 1 + w], "big")
-        else:
-            return None  # ext types: left to the exact path
-        i += size
-        if n:
-            frames.append([n, set() if c <= 0x8F or c >= 0xDE else None])
-        while frames and frames[-1][0] == 0:
-            frames.pop()
-        if not frames:
-            return True
-    return None
+            if len(names) != inputs:
+                return False
+        elif key == "fence" and value is not None:
+            if len({_skip_value(u) for _ in range(_keys(u))}) != 2:
+                return False
+        elif not _packed_unique(u, value):
+            return False
+    return top == len(seen)
 
 
-_FIXED = {0xCA: 5, 0xCB: 9, 0xCC: 2, 0xCD: 3, 0xCE: 5, 0xCF: 9, 0xD0: 2, 0xD1: 3, 0xD2: 5,
-          0xD3: 9}
-_SIZED = {0xC4: 1, 0xC5: 2, 0xC6: 4, 0xD9: 1, 0xDA: 2, 0xDB: 4}
-"""str and bin: the width of the length after the marker."""
-_CONTAINERS = {0xDC: (2, 1), 0xDD: (4, 1), 0xDE: (2, 2), 0xDF: (4, 2)}
+def _keys(u: msgpack.Unpacker) -> int:
+    return int(u.read_map_header())
+
+
+def _skip_value(u: msgpack.Unpacker) -> str:
+    key = u.unpack()
+    u.skip()
+    return str(key)
+
+
+def _packed_unique(u: msgpack.Unpacker, value: Any) -> bool:
+    if type(value) is not Packed:
+        u.skip()
+        return True
+    return len({_skip_value(u) for _ in range(_keys(u))}) == 3
 
 
 class StepCodec:
