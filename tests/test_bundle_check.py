@@ -29,22 +29,32 @@ def _failures(bundle: Path, key: Path | None = None) -> dict[str, str]:
 
 
 @pytest.mark.parametrize("name", COMMITTED_BUNDLES)
-def test_the_committed_bundles_pass_every_check(name: str) -> None:
+def test_the_committed_bundles_pass_every_check_but_a_weak_ones_quality(name: str) -> None:
+    """Every committed bundle passes every check; one whose own quality block says weak (shipped
+    to be measured, not served) fails exactly the quality check, naming the metrics it missed."""
+    manifest = json.loads((ROOT / "exported_models" / name / "manifest.json").read_text())
+    weak = (manifest.get("quality") or {}).get("verdict") == "weak"
     r = subprocess.run(
         [sys.executable, "-c",
          "import sys; from service.bundle.check import main; rc = main(sys.argv[1:]); "
          "assert 'torch' not in sys.modules, 'the checker imported torch'; sys.exit(rc)",
          "check", str(ROOT / "exported_models" / name), "--key", str(KEY)],
         capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.returncode == (1 if weak else 0), r.stdout + r.stderr
     lines = r.stdout.splitlines()
-    assert lines[-1].split(": ", 1)[1].startswith("PASS")
+    assert lines[-1].split(": ", 1)[1].startswith("FAIL (1 check" if weak else "PASS")
     quality = [line for line in lines if "  quality" in line]
-    assert len(quality) == 1 and not quality[0].startswith("FAIL")
+    assert len(quality) == 1 and quality[0].startswith("FAIL") == weak
+    if weak:
+        missed = [m["name"] for m in manifest["quality"]["metrics"]
+                  if m["value"] is None or (m["value"] < m["threshold"]
+                                            if m["direction"] == "at_least"
+                                            else m["value"] > m["threshold"])]
+        assert missed and all(name_ in quality[0] for name_ in missed)
     for part in ("manifest", "signature", "files", "signatures", "latent", "run", "gradient",
                  "policy"):
         assert any(line.startswith("PASS") and f"  {part}" in line for line in lines), part
-    assert not any(line.startswith("FAIL") for line in lines)
+    assert sum(line.startswith("FAIL") for line in lines) == int(weak)
 
 
 def test_a_tampered_network_fails_with_the_file_named(tmp_path: Path) -> None:
