@@ -21,3 +21,11 @@ class ProtocolError(Exception):
 
     def body(self) -> dict[str, Any]:
         return {"error": {"code": self.code, "message": self.message, "field": self.field}}
+
+
+def too_large(limit: int, size: int | None = None) -> ProtocolError:
+    """413 `too_large`: a body past `limit` bytes, with its size when it is known (declared, or
+    read whole), worded once for every face and for the decoder."""
+    if size is None:
+        return ProtocolError(413, "too_large", f"body exceeds {limit} bytes")
+    return ProtocolError(413, "too_large", f"body of {size} bytes exceeds {limit}")

@@ -28,7 +28,7 @@ from msgspec import Meta, Struct
 
 from service.bundle.manifest import Manifest
 from service.wire.codec import INT64_MAX, INT64_MIN, _check_tree, _msgpack_loads, decode_body
-from service.wire.errors import ProtocolError
+from service.wire.errors import ProtocolError, too_large
 from service.wire.names import EPISODE_ID_PATTERN, JSON_TYPE, MSGPACK_TYPE
 from service.wire.schema import (
     EPISODE_SECRET_PATTERN,
@@ -119,7 +119,7 @@ def parse_step_request(body: bytes, content_type: str | None,
     """Bytes to a StepRequest, not yet checked against a bundle; every failure is a
     ProtocolError with a status."""
     if len(body) > max_bytes:
-        raise ProtocolError(413, "too_large", f"body of {len(body)} bytes exceeds {max_bytes}")
+        raise too_large(max_bytes, len(body))
     if isinstance(body, bytearray | memoryview):
         body = bytes(body)
     kind = _kind(content_type)
