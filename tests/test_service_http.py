@@ -381,13 +381,13 @@ def test_the_fast_route_answers_a_refusal_at_once_and_parses_the_rest_later() ->
     assert route is not None
     headers = {b"content-type": b"application/msgpack", b"accept": b"application/msgpack"}
     parsed: list[bytes] = []
-    submit = rt.submit
+    decode = rt.front.decode
 
-    def counting_submit(body: bytes, *args: Any, **kwargs: Any) -> Future[Any]:
+    def counting_decode(body: bytes, *args: Any) -> Any:
         parsed.append(body)
-        return submit(body, *args, **kwargs)
+        return decode(body, *args)
 
-    rt.submit = counting_submit  # type: ignore[method-assign]
+    rt.front.decode = counting_decode  # type: ignore[assignment]
     try:
         later = route._fast(headers, msgpack.packb(step_body("screened", 0)), 0.0)
         assert callable(later) and not isinstance(later, Reply | Future)

@@ -19,7 +19,6 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.fronts.auth import bearer
 from service.fronts.runtime import Runtime
 from service.fronts.step_route import (
     CLIENT_KEY,
@@ -62,13 +61,11 @@ class TokenGuard:
         if self.runtime.tokens is None or scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        header = asgi_headers(scope).get(b"authorization", b"")
-        ok, client = self.runtime.client_of(bearer(header) if header else b"")
+        front = self.runtime.front
+        client, refused = front.authorize(asgi_headers(scope).get(b"authorization", b""))
         scope.setdefault("state", {})[CLIENT_KEY] = client
-        if not ok and not scope["path"].startswith(HEALTH_PREFIX):
-            self.runtime.metrics.error("unauthorized")
-            await send_error(send, ProtocolError(401, "unauthorized",
-                                                 "a valid bearer token is required"))
+        if refused is not None and not scope["path"].startswith(HEALTH_PREFIX):
+            await send_error(send, front.refused(refused))
             return
         await self.app(scope, receive, send)
 

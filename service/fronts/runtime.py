@@ -1,9 +1,10 @@
 """The runtime both fronts serve: the verified bundle, the filter, the episodes and the engine.
 
 `service.fronts.app` (HTTP) and `service.fronts.zenoh_endpoint` build on one `Runtime`, so an
-episode can step over either transport and every step goes through the one step engine. It is
-the fronts' shared part (it parses and checks a step's body, checks a token, answers /model and
-/health), so it lives with them: the engine below it knows nothing of bodies or tokens.
+episode can step over either transport and every step goes through the one step engine, by the
+one way in (`front`, service/fronts/step_front.py: the token, the screen, the parse and every
+refusal's words). It is the fronts' shared part (it also answers /model and /health), so it
+lives with them: the engine below it knows nothing of bodies or tokens.
 """
 
 from __future__ import annotations
@@ -29,9 +30,9 @@ from service.engine.runner import Answer
 from service.engine.scheduler import StepEngine
 from service.fronts.auth import Tokens
 from service.fronts.settings import ServiceSettings
+from service.fronts.step_front import Admitted, StepFront
 from service.ops.metrics import Metrics
-from service.wire.errors import ProtocolError
-from service.wire.names import EPISODE_HEADER, JSON_TYPE
+from service.wire.names import JSON_TYPE
 from service.wire.step_codec import StepCodec
 
 log = logging.getLogger("skeptic.service")
@@ -106,6 +107,9 @@ class Runtime:
             bundle_digest=self.bundle.digest, bundle_quality=self.quality,
             config=config.engine, audit=self.audit, metrics=self.metrics,
         )
+        self.front = StepFront(self.engine, self.decode, self.metrics, self.tokens,
+                               self.max_body_bytes)
+        """Every face's way in for a step (HTTP and zenoh alike)."""
         self.ready = False
 
     def warm_up(self) -> None:
@@ -144,32 +148,16 @@ class Runtime:
     def submit(self, body: bytes, content_type: str | None, *, arrival: float | None = None,
                reply_type: str = JSON_TYPE, client: str | None = None,
                screened: bool = False, episode_header: str | None = None) -> Future[Answer]:
-        """Parse, validate and queue one step body (raises the ProtocolError refusing it);
-        `client`: the token's client, who owns the episodes it starts; `screened`: it holds
-        a place from `engine.precheck(hold=True)`, given up here whatever happens;
-        `episode_header`: the X-Episode-Id a proxy routed the step by, which must name the
-        body's episode (else the step may have reached a worker that does not own it)."""
-        t0 = time.perf_counter() if arrival is None else arrival
-        try:
-            req, checked = self.decode(body, content_type)
-            if episode_header is not None and episode_header != req.episode_id:
-                raise ProtocolError(400, "episode_header_mismatch",
-                                    f"{EPISODE_HEADER} names another episode than the body's "
-                                    "episode_id (the proxy routed the step by the header)",
-                                    "episode_id")
-        except BaseException:
-            if screened:
-                self.engine.release()
-            raise
-        return self.engine.submit(req, checked, arrival=t0, reply_type=reply_type, client=client,
-                                  screened=screened)
-
-    def client_of(self, token: bytes) -> tuple[bool, str | None]:
-        """Whether a presented bearer token may pass, and the client it names."""
-        if self.tokens is None:
-            return True, None
-        name = self.tokens.client(token)
-        return name is not None, name
+        """One step body by the front's way in, without a transport (raises the ProtocolError
+        refusing it); `client`: the token's client, who owns the episodes it starts;
+        `screened`: it holds a place from `engine.precheck(hold=True)`, given up here whatever
+        happens; `episode_header`: the X-Episode-Id a proxy routed the step by."""
+        step = Admitted(client, time.perf_counter() if arrival is None else arrival, screened)
+        out = self.front.submit(step, body, content_type, reply_type=reply_type,
+                                episode_header=episode_header)
+        if isinstance(out, Future):
+            return out
+        raise out
 
     def step(self, body: bytes, content_type: str | None) -> dict[str, Any]:
         """One step, waiting for its answer (for callers without an event loop)."""

@@ -25,10 +25,12 @@ does (a msgpack map marker is msgpack; '{', and anything else, JSON). Answers us
 encoding; errors are the JSON error body of HTTP (service/fronts/zenoh_replies.py).
 
 Zenoh runs the callbacks on its own network threads (`indirect=False`: no Python thread per
-declaration); they stamp a step's arrival, screen it and enqueue. The screen is the HTTP
-front's: a default-deadline step that admission would refuse now, or one that finds the inbox
-full, is refused there and then, before it is queued or parsed, so that a refusal does not wait
-behind the answers the worker is sending.
+declaration); they stamp a step's arrival, screen it and enqueue. The screen, the parse and the
+submit are the step front's, the HTTP face's too (service/fronts/step_front.py): a step the
+screen refuses (its token, its size, a shard not served here, a default-deadline step that
+admission would refuse now), or one that finds the inbox full, is refused there and then,
+before it is queued or parsed, so that a refusal does not wait behind the answers the worker is
+sending.
 One worker thread takes requests in the order they were enqueued, runs the filter and replies or
 publishes, so that a slow step never stalls zenoh's network threads. Order holds per key (a
 declaration's callbacks run on the network task of the link they came in on, in arrival order);
@@ -50,13 +52,16 @@ import re
 import threading
 import time
 import weakref
+from concurrent.futures import Future
 from typing import Any, NamedTuple
 
 import zenoh
 
+from service.engine.runner import Answer
 from service.fronts.runtime import Runtime
+from service.fronts.step_front import Admitted, queue_full
 from service.fronts.zenoh_fleet import FleetMember
-from service.fronts.zenoh_replies import Replies, internal_error
+from service.fronts.zenoh_replies import ATTACHMENT, Replies
 from service.fronts.zenoh_session import (
     STEP_CONGESTION,
     ZenohSettings,
@@ -66,7 +71,6 @@ from service.fronts.zenoh_session import (
     session_config,
 )
 from service.ops.logs import RateLimitedLog
-from service.wire.codec import content_type_of, default_deadline
 from service.wire.errors import ProtocolError
 from service.wire.names import KEY_ROOT, Keys, base_of, fleet_prefix, shard_in
 
@@ -95,10 +99,10 @@ class _Step(NamedTuple):
 
     origin: Any
     """The zenoh.Query or zenoh.Sample."""
-    arrival: float
-    """When the callback saw it (time.perf_counter): its deadline runs from here."""
-    held: bool
-    """It holds a place from `engine.precheck(hold=True)`, given up at submit or release."""
+    payload: bytes
+    """Its body, copied out of zenoh once."""
+    admitted: Admitted
+    """Its client, arrival and held place (the front's screen)."""
 
 
 class ZenohEndpoint(Replies, FleetMember):
@@ -106,6 +110,7 @@ class ZenohEndpoint(Replies, FleetMember):
 
     def __init__(self, runtime: Runtime, settings: ZenohSettings) -> None:
         self.runtime = runtime
+        self.front = runtime.front
         self.settings = settings
         self.keys = Keys.for_robot(settings.robot)
         self.fleet: Any = None
@@ -220,7 +225,7 @@ class ZenohEndpoint(Replies, FleetMember):
         if waiting >= limit:
             self.runtime.metrics.refused("zenoh_queue")
             if kind in ("step", "request"):  # refused from here, not queued behind the rest
-                self._refuse_here(kind, obj, self._overloaded())
+                self._refuse_here(kind, obj, queue_full(self.settings.max_pending))
                 return
             kind = "overloaded_query"
         elif kind in ("step", "request"):
@@ -230,24 +235,19 @@ class ZenohEndpoint(Replies, FleetMember):
         self._inbox.put((kind, obj))
 
     def _screen(self, kind: str, obj: Any) -> _Step | None:
-        """A step's arrival, and admission's verdict on the default deadline before the queue:
-        None when it was refused here (the refusal sent). Only an authorised step of a shard
-        served here is screened; the worker answers the others as before."""
+        """The front's screen of a step, before the queue: None when it was refused here (the
+        refusal sent)."""
         arrival = time.perf_counter()
-        if not self._authorized(obj.attachment) or self._not_owner(str(obj.key_expr)):
-            return _Step(obj, arrival, False)
-        engine = self.runtime.engine
-        refusal = engine.precheck(hold=True, count=False)
-        if refusal is None:
-            return _Step(obj, arrival, True)
         payload = payload_of(obj.payload)
-        if not default_deadline(payload):  # its own deadline decides, after the parse
-            return _Step(obj, arrival, False)
-        self.runtime.metrics.refused("deadline")
-        self._refuse_here(kind, obj, refusal)
+        admitted = self.front.screen(payload_of(obj.attachment), payload, arrival,
+                                     moved=self._not_owner(str(obj.key_expr)), where=ATTACHMENT)
+        if isinstance(admitted, Admitted):
+            return _Step(obj, payload, admitted)
+        self._refuse_here(kind, obj, admitted, payload)
         return None
 
-    def _refuse_here(self, kind: str, obj: Any, e: ProtocolError) -> None:
+    def _refuse_here(self, kind: str, obj: Any, e: ProtocolError,
+                     payload: bytes | None = None) -> None:
         """A step refused on the callback's thread: the error reply, or on `action`."""
         if kind == "step":
             try:
@@ -255,7 +255,8 @@ class ZenohEndpoint(Replies, FleetMember):
             finally:
                 obj.drop()
         else:
-            self._publish_error(e, payload_of(obj.payload), base_of(str(obj.key_expr)))
+            self._publish_error(e, payload_of(obj.payload) if payload is None else payload,
+                                base_of(str(obj.key_expr)))
 
     # -- the worker ----------------------------------------------------------------------------
 
@@ -293,32 +294,25 @@ class ZenohEndpoint(Replies, FleetMember):
                 if isinstance(query, zenoh.Query) and not deferred:
                     query.drop()  # finalise now: the querier stops waiting for more replies
 
-    def _submit(self, origin: Any, key: str, payload: bytes, encoding: str | None,
-                attachment: zenoh.ZBytes | None, arrival: float, held: bool) -> bool:
-        """Hand one step to the engine; its answer comes back to this thread as an "answer"
-        item. Returns False when it was refused at once (the refusal is already sent)."""
-        try:
-            try:
-                if not self._authorized(attachment):
-                    raise self._unauthorized()
-                ctype = content_type_of(encoding, payload)
-            except BaseException:
-                if held:  # from here on runtime.submit gives the place back, whatever happens
-                    self.runtime.engine.release()
-                raise
-            fut = self.runtime.submit(payload, ctype, arrival=arrival, reply_type=ctype,
-                                      client=self._client(attachment), screened=held)
-        except ProtocolError as e:
-            self._refuse(origin, e, payload)
+    def _submit(self, origin: Any, key: str, step: _Step, encoding: str | None) -> bool:
+        """Hand one step to the engine by the front (its shard's ownership looked at again: it
+        may have left while the step waited); its answer comes back to this thread as an
+        "answer" item. Returns False when it was refused at once (the refusal is already
+        sent)."""
+        out = self.front.submit(step.admitted, step.payload, encoding, sniff=True,
+                                moved=self._not_owner(key))
+        if not isinstance(out, Future):
+            self._refuse(origin, out, step.payload)
             return False
         self._pending += 1
         shard = shard_in(key) if self.fleet is not None else None
         if shard is not None:
             self._shard_pending[shard] += 1
-        fut.add_done_callback(lambda f: self._inbox.put(("answer", (origin, key, payload, f))))
+        payload = step.payload
+        out.add_done_callback(lambda f: self._inbox.put(("answer", (origin, key, payload, f))))
         return True
 
-    def _refuse(self, origin: Any, e: ProtocolError, payload: bytes) -> None:
+    def _refuse(self, origin: Any, e: BaseException, payload: bytes) -> None:
         if isinstance(origin, zenoh.Query):
             self._reply_err(origin, e)
         else:
@@ -331,18 +325,12 @@ class ZenohEndpoint(Replies, FleetMember):
         shard = shard_in(key) if self.fleet is not None else None
         if shard is not None:
             self._shard_pending[shard] -= 1
-        # the error read, not raised: raised here, its traceback would hold this frame, which
-        # holds the future, which holds the error (a cycle per error, for the collector)
-        error = fut.exception()
-        if error is not None:
-            if not isinstance(error, ProtocolError):  # logged as the HTTP face logs it
-                self._log("answer", "unhandled error answering a zenoh step", exc_info=error)
-                error = internal_error()
-            self._refuse(origin, error, payload)
+        answer = self.front.finish(fut)
+        if not isinstance(answer, Answer):
+            self._refuse(origin, answer, payload)
             if isinstance(origin, zenoh.Query):
                 origin.drop()
             return
-        answer = fut.result()
         try:
             if shard is not None:
                 self._shard_episodes[shard].add(answer.response["episode_id"])
@@ -360,25 +348,10 @@ class ZenohEndpoint(Replies, FleetMember):
 
     def _step_query(self, step: _Step) -> bool:
         query = step.origin
-        key = str(query.key_expr)
-        moved = self._not_owner(key)
-        if moved is not None:  # the shard left since the screen
-            if step.held:
-                self.runtime.engine.release()
-            self._reply_err(query, moved)
-            return False
-        return self._submit(query, key, payload_of(query.payload), encoding_of(query.encoding),
-                            query.attachment, step.arrival, step.held)
+        return self._submit(query, str(query.key_expr), step, encoding_of(query.encoding))
 
     def _request_sample(self, step: _Step) -> bool:
         sample = step.origin
         key = str(sample.key_expr)
-        moved = self._not_owner(key)
-        if moved is not None:
-            if step.held:
-                self.runtime.engine.release()
-            self._publish_error(moved, payload_of(sample.payload), base_of(key))
-            return False
-        self._submit(base_of(key), key, payload_of(sample.payload), encoding_of(sample.encoding),
-                     sample.attachment, step.arrival, step.held)
+        self._submit(base_of(key), key, step, encoding_of(sample.encoding))
         return False

@@ -23,18 +23,12 @@ from typing import Any
 import zenoh
 
 from service.fronts.runtime import Runtime
+from service.fronts.step_front import NotOwnerError
 from service.fronts.zenoh_session import ZenohSettings
 from service.wire.errors import ProtocolError
 from service.wire.names import Keys, shard_in
 
 log = logging.getLogger("skeptic.zenoh")
-
-
-class NotOwnerError(ProtocolError):
-    """503 `not_owner`: a fleet step reached a worker its shard just left; nothing changed."""
-
-    def __init__(self, message: str) -> None:
-        super().__init__(503, "not_owner", message)
 
 
 class FleetMember:
@@ -189,5 +183,4 @@ class FleetMember:
         """In a fleet, the refusal of a step whose shard this worker does not serve (now)."""
         if self.fleet is None or (not self.fenced and self.fleet.owns(shard_in(key))):
             return None
-        return NotOwnerError(f"shard {shard_in(key)} is not served here (it is moving): "
-                             "send the step again")
+        return NotOwnerError(shard_in(key))

@@ -4,8 +4,8 @@ queryables that are not steps (the model, health, an episode, its end).
 Errors are always the JSON error body of HTTP, `{"error": {"code", "message", "field"}}`, plus
 `"status"` (the HTTP status), sent as an error reply on queries and on `action` for the pub/sub
 path (with `episode_id` and `t` when the request let them be read), so that a client never waits
-for an answer that will not come. Every token check is the runtime's (`Runtime.client_of`), with
-the token as the zenoh attachment.
+for an answer that will not come. Every token check and every refusal's words are the step
+front's (service/fronts/step_front.py), with the token as the zenoh attachment.
 """
 
 from __future__ import annotations
@@ -16,17 +16,20 @@ from typing import Any
 
 import zenoh
 
-from service.engine.admission import OverloadedError
-from service.fronts.auth import bearer
 from service.fronts.runtime import Runtime
+from service.fronts.step_front import StepFront, queue_full, refusal_json, unauthorized
 from service.fronts.zenoh_session import STEP_CONGESTION, ZenohSettings, payload_of
 from service.wire.codec import content_type_of, decode_body, encode_body
 from service.wire.errors import ProtocolError
 from service.wire.names import EPISODE_ID_PATTERN, JSON_TYPE, MSGPACK_TYPE
 
+ATTACHMENT = "the zenoh attachment"
+"""Where a zenoh client presents its token (what a 401 says)."""
 
-def error_body(e: ProtocolError, **ids: Any) -> dict[str, Any]:
-    return {**e.body(), "status": e.status, **{k: v for k, v in ids.items() if v is not None}}
+
+def error_json(e: ProtocolError, **ids: Any) -> bytes:
+    """The wire's error body with the status and, when the request let them be read, its ids."""
+    return refusal_json(e, status=e.status, **{k: v for k, v in ids.items() if v is not None})
 
 
 def _peek_ids(payload: bytes) -> dict[str, Any]:
@@ -45,14 +48,11 @@ def _peek_ids(payload: bytes) -> dict[str, Any]:
             "t": t if isinstance(t, int) and not isinstance(t, bool) else None}
 
 
-def internal_error() -> ProtocolError:
-    return ProtocolError(500, "internal", "internal error; the episode was not changed")
-
-
 class Replies:
     """The zenoh endpoint's answers (a part of `ZenohEndpoint`, which holds the state below)."""
 
     runtime: Runtime
+    front: StepFront
     settings: ZenohSettings
     fleet: Any
     worker_id: str | None
@@ -61,22 +61,15 @@ class Replies:
     _diagnostics: Any
     _episode_key: re.Pattern[str]
 
-    def _count_error(self, e: ProtocolError) -> None:
-        self.runtime.metrics.error(e.code)
-
     def _authorized(self, attachment: zenoh.ZBytes | None) -> bool:
-        return self.runtime.client_of(bearer(payload_of(attachment)))[0]
+        return self.front.client_of(payload_of(attachment))[0]
 
     def _client(self, attachment: zenoh.ZBytes | None) -> str | None:
-        return self.runtime.client_of(bearer(payload_of(attachment)))[1]
+        return self.front.client_of(payload_of(attachment))[1]
 
-    def _unauthorized(self) -> ProtocolError:
-        return ProtocolError(401, "unauthorized",
-                             "a valid bearer token is required (as the zenoh attachment)")
-
-    def _reply_err(self, query: zenoh.Query, e: ProtocolError, **ids: Any) -> None:
-        self._count_error(e)
-        query.reply_err(encode_body(error_body(e, **ids)), encoding=zenoh.Encoding.APPLICATION_JSON)
+    def _reply_err(self, query: zenoh.Query, e: BaseException, **ids: Any) -> None:
+        e = self.front.refused(e, "a zenoh request")
+        query.reply_err(error_json(e, **ids), encoding=zenoh.Encoding.APPLICATION_JSON)
 
     def _reply(self, query: zenoh.Query, key: str, data: Any, ctype: str = JSON_TYPE) -> None:
         query.reply(key, encode_body(data, ctype), encoding=ctype, express=True)
@@ -89,10 +82,9 @@ class Replies:
             self._session.put(key, body, encoding=encoding, express=True,
                               congestion_control=STEP_CONGESTION)
 
-    def _publish_error(self, e: ProtocolError, payload: bytes, base: str) -> None:
-        self._count_error(e)
-        body = error_body(e, **_peek_ids(payload))
-        self._put(f"{base}/action", encode_body(body), JSON_TYPE, self._action)
+    def _publish_error(self, e: BaseException, payload: bytes, base: str) -> None:
+        e = self.front.refused(e, "a zenoh request")
+        self._put(f"{base}/action", error_json(e, **_peek_ids(payload)), JSON_TYPE, self._action)
 
     def _publish_diagnostics(self, r: dict[str, Any], base: str) -> None:
         """For monitors: JSON whatever the request's encoding (a retry publishes again)."""
@@ -101,16 +93,12 @@ class Replies:
         self._put(f"{base}/diagnostics", encode_body(d), JSON_TYPE,
                   self._diagnostics)
 
-    def _overloaded(self) -> ProtocolError:
-        return OverloadedError(f"more than {self.settings.max_pending} requests are waiting",
-                          retry_after=1.0)
-
     def _overloaded_query(self, query: zenoh.Query) -> None:
-        self._reply_err(query, self._overloaded())
+        self._reply_err(query, queue_full(self.settings.max_pending))
 
     def _model_query(self, query: zenoh.Query) -> None:
         if not self._authorized(query.attachment):
-            self._reply_err(query, self._unauthorized())
+            self._reply_err(query, unauthorized(ATTACHMENT))
             return
         self._reply(query, str(query.key_expr), self.runtime.model_info())
 
@@ -135,7 +123,7 @@ class Replies:
         m = self._episode_key.match(key)
         try:
             if not self._authorized(query.attachment):
-                raise self._unauthorized()
+                raise unauthorized(ATTACHMENT)
             if m is None or not re.fullmatch(EPISODE_ID_PATTERN, m.group(1)):
                 raise ProtocolError(422, "invalid_episode_id",
                                     "ids are 1 to 64 of [A-Za-z0-9_.-]", "id")
