@@ -41,6 +41,9 @@ from service.bundle.quality import (
 )
 from training.recordings import ReadOptions, Recording, concat, read
 
+LEGACY_MANISKILL_STATE = ("obs/agent/qpos",)
+"""ManiSkill's default state keys for bundles whose manifest does not name them."""
+
 TARGETS = {"error_auroc": (">=", 0.80), "value_auroc": (">=", 0.80),
            "safe_intervention_rate": ("<=", 0.25), "failures_foreseen": (">=", 0.70)}
 """The held-out targets a fitted bundle is measured against (the gate's thresholds)."""
@@ -83,13 +86,16 @@ def skip_recording(rec: Recording, every: int) -> Recording:
     return Recording(cameras={k: v[keep] for k, v in rec.cameras.items()}, state=rec.state[keep],
                      action=rec.action[keep], fail=rec.fail[keep], episode_frames=frames,
                      source=f"{rec.source}, every {every}th frame",
-                     episode_ids=list(rec.episode_ids))
+                     episode_ids=list(rec.episode_ids), state_keys=rec.state_keys)
 
 
 def fitted_read_options(manifest: dict[str, Any]) -> ReadOptions:
-    """How the bundle's `fit` read its recordings (cameras, state keys, action, failure); a
-    bundle without that record was read with the defaults."""
-    read_record = (manifest.get("training", {}).get("metrics", {}) or {}).get("read") or {}
+    """How the bundle's `fit` read its recordings (cameras, state keys, action, failure). A
+    bundle without that record was read with the defaults; one that records no state keys was
+    fitted when the ManiSkill default was the joint positions alone."""
+    read_record = dict((manifest.get("training", {}).get("metrics", {}) or {}).get("read") or {})
+    if read_record and not read_record.get("state"):
+        read_record["state"] = list(LEGACY_MANISKILL_STATE)
     known = {f for f in ReadOptions.__dataclass_fields__ if f not in ("progress", "privileged",
                                                                        "distance")}
     kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in read_record.items()

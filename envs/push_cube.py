@@ -203,12 +203,14 @@ SPLITS = {
               "control_freq": 10},
     "test": {"seed": 500_000, "config": PusherConfig(), "control_freq": 10},
     "shift": {"seed": 600_000, "config": PusherConfig(), "control_freq": 5},
+    "calib": {"seed": 700_000, "config": PusherConfig(), "control_freq": 10},
 }
 """train: the data policy (what a lab records; its stop points reach further than the nominal
 policy's, since its noise and random segments cut many pushes short: about a quarter of its
 episodes fail, against about a tenth with the nominal range); test: the nominal policy on seeds
 the fit never saw; shift: the nominal policy with control at 5 Hz while the model assumes
-10 Hz."""
+10 Hz; calib: the nominal policy on its own seeds, what a lab records of the policy it will
+deploy, for the conformal calibration (`fit --calib`)."""
 
 
 def _finished(_info: dict[str, Any], policy: ScriptedPolicy) -> bool:

@@ -139,14 +139,19 @@ def write_lerobot(root: Path, episodes: list[dict[str, np.ndarray]]) -> Path:
 
 
 def _step_through_service(bundle: Path, make_client: Callable[..., TestClient],
-                          episode: dict[str, np.ndarray], camera: str) -> list[dict]:
+                          episode: dict[str, np.ndarray], camera: str,
+                          velocities: bool = False) -> list[dict]:
+    """Four steps of `episode` through a service on `bundle`; `velocities`: the state also
+    holds the (zero) joint velocities, as a ManiSkill file's default state does."""
     weak = Bundle.load(bundle).manifest.quality_verdict == "weak"  # a tiny fit usually is
     client = make_client(bundle=bundle, allow_weak_bundle=weak)
     out = []
     for t in range(4):
+        pos = episode["pos"][t]
+        state = np.concatenate([pos, np.zeros_like(pos)]) if velocities else pos
         body = {"episode_id": "fit-1", "t": t, "filter": "pessimistic",
                 "observation": {camera: encode_array(episode["rgb"][t]),
-                                "state": episode["pos"][t].tolist()},
+                                "state": state.tolist()},
                 "nominal_action": episode["actions"][t].tolist()}
         r = client.post("/step", json=body)
         assert r.status_code == 200, r.text
@@ -180,7 +185,8 @@ def test_fit_builds_a_served_bundle_from_a_maniskill_file(
     q = m.training.metrics["quality"]
     assert {"error_auroc_staleness_2", "error_auroc_frames_skipped_x2", "stage_seconds"} <= set(q)
     assert m.calibration.n_cal == 2  # 0.2 of 8 episodes held out (stratified) for q_max
-    responses = _step_through_service(out, make_client, eps[0], "base_camera")
+    assert m.training.metrics["read"]["state"] == ["obs/agent/qpos", "obs/agent/qvel"]
+    responses = _step_through_service(out, make_client, eps[0], "base_camera", velocities=True)
     assert [r["t"] for r in responses] == [0, 1, 2, 3]
     assert responses[0]["diagnostics"]["prediction_error"] is None
     assert all(r["diagnostics"]["prediction_error"] is not None for r in responses[1:])
@@ -240,7 +246,21 @@ def test_the_two_formats_read_the_same_episodes(tmp_path: Path) -> None:
     np.testing.assert_array_equal(ms.episode_frames, [13, 13, 13])
     np.testing.assert_array_equal(ms.episode_frames, lr.episode_frames)
     np.testing.assert_array_equal(ms.cameras["base_camera"], lr.cameras["images_top"])
-    np.testing.assert_allclose(ms.state, lr.state)
+    # ManiSkill's default state is the joint positions and, where recorded, their velocities
+    assert ms.state_keys == ("obs/agent/qpos", "obs/agent/qvel")
+    assert lr.state_keys == ("observation.state",)
+    np.testing.assert_allclose(ms.state[:, : lr.state.shape[1]], lr.state)
+    np.testing.assert_allclose(ms.state[:, lr.state.shape[1]:], 0.0)  # the file's velocities
+    only_pos = read(tmp_path / "p.h5", ReadOptions(state=("obs/agent/qpos",), progress=False))
+    np.testing.assert_allclose(only_pos.state, lr.state)
+    import h5py
+
+    with h5py.File(tmp_path / "p.h5", "a") as f:  # a file that recorded no velocities
+        for g in f.values():
+            del g["obs/agent/qvel"]
+    no_vel = read(tmp_path / "p.h5", ReadOptions(progress=False))
+    assert no_vel.state_keys == ("obs/agent/qpos",)
+    np.testing.assert_allclose(no_vel.state, lr.state)
     np.testing.assert_allclose(ms.action, lr.action)
     np.testing.assert_array_equal(ms.fail, lr.fail)
     # ManiSkill's fail[t] is the label after step t: frame t + 1

@@ -6,7 +6,9 @@ Two formats, both into one `Recording` (every frame of every episode back to bac
   ``mani_skill.utils.wrappers.RecordEpisode`` writes: groups ``traj_<i>`` with ``obs`` (T + 1
   frames), ``actions`` (T) and per-step labels such as ``fail`` (T, the label after step t, so
   of frame t + 1). Cameras default to every ``obs/sensor_data/<camera>/rgb``, the state to
-  ``obs/agent/qpos``.
+  ``obs/agent/qpos`` and ``obs/agent/qvel`` (the velocities where the file has them: a
+  position-offset controller run at another rate moves the arm about as far a step, and shows
+  it mostly in how fast the joints still move at the frame).
 - LeRobot datasets (a local folder: ``meta/info.json`` and ``data/**/*.parquet``), read from the
   on-disk format directly: the ``lerobot`` library pins its own torch (installing it would
   replace this one), and the files are plain parquet. Image features stored in the parquet
@@ -55,6 +57,8 @@ class Recording:
     """float32 [M, K]: privileged training targets, if the file has them."""
     source: str = ""
     episode_ids: list[str] = field(default_factory=list)
+    state_keys: tuple[str, ...] = ()
+    """The keys the state vector was concatenated from, in order (what a robot must send)."""
 
     def __len__(self) -> int:
         return len(self.fail)
@@ -84,7 +88,8 @@ class Recording:
             episode_frames=self.episode_frames[list(episodes)],
             distance=None if self.distance is None else self.distance[idx],
             privileged=None if self.privileged is None else self.privileged[idx],
-            source=self.source, episode_ids=[self.episode_ids[i] for i in episodes])
+            source=self.source, episode_ids=[self.episode_ids[i] for i in episodes],
+            state_keys=self.state_keys)
 
     def failed_episodes(self) -> int:
         return sum(bool(self.fail[s].any()) for s in self.slices())
@@ -103,6 +108,9 @@ def concat(parts: Sequence[Recording]) -> Recording:
     for p in parts[1:]:
         if list(p.cameras) != names:
             raise RecordingError(f"cameras differ between files: {names} and {list(p.cameras)}")
+        if p.state_keys != parts[0].state_keys:
+            raise RecordingError(f"state keys differ between files: {list(parts[0].state_keys)} "
+                                 f"and {list(p.state_keys)} (choose them with --state)")
 
     def cat_opt(key: str) -> np.ndarray | None:
         vals = [getattr(p, key) for p in parts]
@@ -118,7 +126,7 @@ def concat(parts: Sequence[Recording]) -> Recording:
         episode_frames=np.concatenate([p.episode_frames for p in parts]),
         distance=cat_opt("distance"), privileged=cat_opt("privileged"),
         source="; ".join(dict.fromkeys(p.source for p in parts)),
-        episode_ids=[e for p in parts for e in p.episode_ids])
+        episode_ids=[e for p in parts for e in p.episode_ids], state_keys=parts[0].state_keys)
 
 
 @dataclass(frozen=True)
@@ -192,6 +200,16 @@ def read_maniskill(path: Path, opts: ReadOptions) -> Recording:
     return rec
 
 
+MANISKILL_STATE = ("obs/agent/qpos", "obs/agent/qvel")
+"""The default state of a ManiSkill trajectory: joint positions, and velocities if recorded."""
+
+
+def default_state_keys(g: Any) -> tuple[str, ...]:
+    """MANISKILL_STATE's keys that this trajectory group has (joint positions at least)."""
+    agent = g["obs"]["agent"] if "obs" in g and "agent" in g["obs"] else {}
+    return ("obs/agent/qpos", *(k for k in MANISKILL_STATE[1:] if k.rsplit("/", 1)[1] in agent))
+
+
 def _get(g: Any, key: str, where: str) -> np.ndarray:
     node = g
     for part in key.strip("/").split("/"):
@@ -235,8 +253,8 @@ def _maniskill_episode(g: Any, where: str, opts: ReadOptions) -> Recording:
         if len(img) != T + 1:
             raise RecordingError(f"{where}: camera {c!r} has {len(img)} frames for {T} actions")
         cams[c] = img
-    state = _state([_get(g, k, where) for k in (opts.state or ("obs/agent/qpos",))], T + 1,
-                   where)
+    keys = opts.state or default_state_keys(g)
+    state = _state([_get(g, k, where) for k in keys], T + 1, where)
     fail = _frames(_get(g, opts.failure, where).astype(bool).reshape(T, -1).any(-1), T,
                    opts.failure, where)
     if T:
@@ -253,7 +271,7 @@ def _maniskill_episode(g: Any, where: str, opts: ReadOptions) -> Recording:
         priv = _state([_get(g, k, where) for k in opts.privileged], T + 1, where)
     return Recording(cameras=cams, state=state, action=act, fail=fail,
                      episode_frames=np.array([T + 1]), distance=dist, privileged=priv,
-                     episode_ids=[where])
+                     episode_ids=[where], state_keys=tuple(keys))
 
 
 def _state(arrays: list[np.ndarray], frames: int, where: str) -> np.ndarray:
@@ -350,7 +368,8 @@ def read_lerobot(root: Path, opts: ReadOptions) -> Recording:
         if opts.privileged else None,
         source=f"LeRobot dataset {root.name} ({info.get('robot_type') or 'robot'}, "
                f"{info.get('fps', '?')} fps)",
-        episode_ids=[f"{root.name}:episode_{int(e)}" for e in episodes])
+        episode_ids=[f"{root.name}:episode_{int(e)}" for e in episodes],
+        state_keys=tuple(state_keys))
 
 
 def _decode_image(cell: Any, root: Path, name: str) -> np.ndarray:

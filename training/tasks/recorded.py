@@ -382,9 +382,13 @@ class RecordedTask(Task):
             {k: v.summary() for k, v in self.recordings.items()})
 
     def metrics(self, quality: dict[str, Any], model: RSSM) -> dict[str, Any]:
+        read_record = {k: (list(v) if isinstance(v, tuple) else v)
+                       for k, v in asdict(self.spec.read).items() if k != "progress"}
+        keys = self.recordings["train"].state_keys
+        if keys:  # the keys the defaults resolved to, so a replay sends the same state
+            read_record["state"] = list(keys)
         return {"quality": quality, "preset": self.preset.name, "rssm": asdict(model.cfg),
-                "read": {k: (list(v) if isinstance(v, tuple) else v)
-                         for k, v in asdict(self.spec.read).items() if k != "progress"}}
+                "read": read_record}
 
 
 def steps_to_failure(fail: np.ndarray, scale: float) -> np.ndarray:
