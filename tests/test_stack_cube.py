@@ -45,7 +45,8 @@ def test_recorded_episodes_read_as_fit_reads_them(tmp_path: Path) -> None:
     rec = read(Path(path), ReadOptions(progress=False))
     assert list(rec.cameras) == ["base_camera"] and rec.cameras["base_camera"].shape[1:] == (
         64, 64, 3)
-    assert rec.state.shape[1] == 9 and rec.action.shape[1] == 4 and len(rec.episode_frames) == 2
+    assert rec.state_keys == ("obs/agent/qpos", "obs/agent/qvel")  # 9 joints, both
+    assert rec.state.shape[1] == 18 and rec.action.shape[1] == 4 and len(rec.episode_frames) == 2
     assert not list(tmp_path.glob("*.part*"))  # renamed when complete
     # a second run finds the shard and records nothing
     assert record(str(tmp_path), "calib", episodes=2, shard_size=2, progress=False) == [path]
